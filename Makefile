@@ -1,0 +1,35 @@
+# Two entry points for a fresh machine: `make demo` and `make test`.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+STAMP := $(VENV)/.presist-installed
+
+.PHONY: setup test demo bench clean
+
+setup: $(STAMP)
+
+# apt: open3d needs libusb at import time. torch: timm needs torchvision, and the
+# torch/torchvision pair this machine kind keeps on disk is 2.14.1/0.29.1 (PyPI's
+# torchvision does not import beside the on-disk 2.13.0 CPU wheel); elsewhere take
+# any pair pip resolves. The project's own requirement stays a range.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p | grep -q libusb-1.0.so.0; then \
+		(apt-get install -y libusb-1.0-0 || (apt-get update && apt-get install -y libusb-1.0-0)); fi
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q "torch==2.14.1" "torchvision==0.29.1" || $(PIP) install -q "torch>=2.3" torchvision
+	$(PIP) install -q -e ".[dev]"
+	touch $(STAMP)
+
+test: setup
+	HF_HUB_OFFLINE=1 $(PY) -m pytest -q
+
+demo: setup
+	HF_HUB_OFFLINE=1 $(VENV)/bin/presist demo --out demo_out
+
+bench: setup
+	$(PY) scripts/bench_filter.py
+	$(PY) scripts/bench_ransac.py
+
+clean:
+	rm -rf $(VENV) demo_out

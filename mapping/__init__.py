@@ -1,0 +1,1 @@
+"""Images → COLMAP map with per-point persistence priors."""

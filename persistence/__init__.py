@@ -1,0 +1,1 @@
+"""Survival priors, persistence filters and prior sources."""

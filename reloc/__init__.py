@@ -1,0 +1,1 @@
+"""Query → pruned pose, evaluation, reports, and the presist CLI."""

@@ -1,0 +1,69 @@
+"""The single `presist` command: one subcommand per stage.
+
+Each stage module exposes ``add_arguments(parser)`` and ``run(args) -> int``; it is
+imported only when its subcommand is used, so ``presist --help`` stays fast and a
+missing optional dependency of one stage never breaks the others.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("mapping.synth", "generate the synthetic multi-day grocery store dataset"),
+    "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
+    "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
+    "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
+    "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
+    "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="presist",
+        description="Persistence-aware SfM relocalization: drop map points that have "
+        "probably left before EPnP RANSAC.",
+    )
+    p.add_argument("--verbose", action="store_true", help="show COLMAP/library logs")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = "--verbose" in argv
+    if verbose:
+        argv.remove("--verbose")
+    else:
+        # COLMAP logs every image at INFO; keep the console for progress bars.
+        os.environ.setdefault("GLOG_minloglevel", "2")
+    cmd = next((a for a in argv if not a.startswith("-")), None)
+    if cmd not in COMMANDS:
+        parser = _top_parser()
+        if cmd is not None:
+            parser.error(f"unknown command {cmd!r}; choose from {', '.join(COMMANDS)}")
+        args = parser.parse_args(argv)
+        parser.print_help()
+        return 0 if ("-h" in argv or "--help" in argv) else 2
+    argv.remove(cmd)
+    module_name, help_ = COMMANDS[cmd]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"presist {cmd}", description=help_)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv)
+    args.verbose = verbose
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted; finished work is kept and a rerun resumes", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
