@@ -1,0 +1,222 @@
+"""VLM survival priors (q25, q75) per mask via an OpenAI-compatible server.
+
+Works with vLLM, Ollama and hosted APIs:
+``presist priors lang | lang-single | lang-per-horizon DATASET --endpoint URL --model NAME --out priors.jsonl``.
+
+Dataset → one MaskItem per instance mask (map images by default, or ``--images``) → the
+persistence.lang pipeline → ``priors.jsonl`` (+ ``<out>.failures.jsonl`` for masks that failed,
+and one summary line). mapping/priors.py adds the positional DATASET, ``--out`` and sets
+``args.source``; this module adds the rest.
+
+Exit codes: 0 every mask predicted; 1 some masks failed (priors written for the others, the
+failures file says why); 2 nothing could run (bad dataset or options, server unreachable, unknown
+model, key refused).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from mapping.dataset import Dataset, DatasetError, atomic_write_text, load
+from persistence.lang import PROMPT_VERSION
+from persistence.lang.cache import ResponseCache, default_cache_dir
+from persistence.lang.client import ClientConfig, LangError, api_key_from_env
+from persistence.lang.durations import DurationError, format_duration, parse_duration
+from persistence.lang.pipeline import DEFAULT_HORIZONS_S, SOURCES, LangConfig, MaskItem, RunResult, predict
+from persistence.lang.views import ViewOptions
+
+__all__ = ["add_arguments", "iter_mask_items", "run", "select_images"]
+
+_SOURCE_HELP = {
+    "lang": "three steps: scene description (once per image) + instance description → text-only reasoning",
+    "lang-single": "baseline: one query with the three images → q25, q75 directly",
+    "lang-per-horizon": "baseline: P(still there) at each horizon → least-squares Weibull fit → q25, q75",
+}
+
+
+def _horizons(text: str) -> tuple[float, ...]:
+    try:
+        hs = tuple(parse_duration(p) for p in text.split(",") if p.strip())
+    except DurationError as e:
+        raise argparse.ArgumentTypeError(f"--horizons: {e}") from None
+    if len(hs) < 2 or any(h <= 0 for h in hs) or any(b <= a for a, b in zip(hs, hs[1:])):
+        raise argparse.ArgumentTypeError(
+            f"--horizons: need at least 2 increasing positive durations, comma separated, got {text!r}"
+        )
+    return hs
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser, source: str = "lang") -> None:
+    if source not in SOURCES:
+        raise ValueError(f"priors_lang: source {source!r} is not one of {', '.join(SOURCES)}")
+    parser.description = (parser.description or "") + (" " if parser.description else "") + _SOURCE_HELP[source]
+    g = parser.add_argument_group("language model server (any OpenAI-compatible chat-completions API)")
+    g.add_argument("--endpoint", required=True, metavar="URL",
+                   help="API base, e.g. http://127.0.0.1:8000/v1 (vLLM) or http://127.0.0.1:11434/v1 (Ollama); "
+                        "key from $PRESIST_API_KEY or $OPENAI_API_KEY")
+    g.add_argument("--model", required=True, metavar="NAME", help="model name as the server lists it")
+    g.add_argument("--concurrency", type=_positive_int, default=8, help="chat requests in flight (default 8)")
+    g.add_argument("--timeout", type=float, default=120.0, metavar="S", help="per request (default 120 s)")
+    g.add_argument("--retries", type=int, default=3, help="retries after HTTP 5xx/429/timeouts (default 3)")
+    g.add_argument("--retry-delay", type=float, default=1.0, metavar="S",
+                   help="back-off base: waits S, 2S, 4S, ... (default 1 s)")
+    g.add_argument("--repair-tries", type=int, default=2,
+                   help="repair turns for a malformed answer before the mask fails (default 2)")
+    g.add_argument("--temperature", type=float, default=0.0)
+    s = parser.add_argument_group("what to predict")
+    s.add_argument("--images", nargs="+", metavar="NAME",
+                   help="only these images (names as in images.jsonl; commas also separate); default: all map images")
+    s.add_argument("--no-label-hints", action="store_true",
+                   help="do not tell the model the dataset's instance labels")
+    s.add_argument("--max-side", type=_positive_int, default=768, metavar="PX",
+                   help="long side of the full-image views sent (default 768)")
+    s.add_argument("--crop-side", type=_positive_int, default=512, metavar="PX",
+                   help="long side of the crop view sent (default 512)")
+    if source == "lang-per-horizon":
+        s.add_argument("--horizons", type=_horizons, default=DEFAULT_HORIZONS_S,
+                       help="comma-separated durations asked about (default: "
+                            + ", ".join(format_duration(h) for h in DEFAULT_HORIZONS_S) + ")")
+    c = parser.add_argument_group("cache and outputs")
+    c.add_argument("--cache", metavar="DIR",
+                   help="answer cache (default $PRESIST_CACHE, else $XDG_CACHE_HOME/presist, else ~/.cache/presist)")
+    c.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
+    c.add_argument("--refresh", action="store_true", help="ask again even when an answer is cached")
+    c.add_argument("--failures", metavar="PATH", help="failed masks (default <out>.failures.jsonl)")
+
+
+def select_images(ds: Dataset, names: list[str] | None) -> list[str]:
+    """The images to predict: ``names`` (validated, in dataset order) or every map image."""
+    if not names:
+        return [im.name for im in ds.by_role("map")]
+    wanted = [n.strip() for arg in names for n in arg.split(",") if n.strip()]
+    known = {im.name for im in ds.images}
+    unknown = [n for n in wanted if n not in known]
+    if unknown:
+        raise ValueError(
+            f"--images: {', '.join(repr(n) for n in unknown[:10])} not in {ds.root / 'images.jsonl'}"
+        )
+    chosen = set(wanted)
+    return [im.name for im in ds.images if im.name in chosen]
+
+
+def iter_mask_items(ds: Dataset, names: list[str]) -> Iterator[MaskItem]:
+    """One item per listed instance, image and mask loaded once per image (lazily)."""
+    for name in names:
+        inst = ds.instances(name)
+        if not inst:
+            continue
+        ids = ds.load_mask(name)
+        if ids is None:
+            continue
+        image = ds.load_image(name)
+        for mid in sorted(inst):
+            yield MaskItem(name, image, ids == mid, int(mid), inst[mid].label or None)
+
+
+def _write_failures(path: Path, result: RunResult) -> None:
+    if result.failures:
+        atomic_write_text(path, "".join(json.dumps(f.to_json()) + "\n" for f in result.failures))
+    elif path.exists():
+        path.unlink()  # a stale list from an earlier run would contradict this one
+
+
+def run(args: argparse.Namespace) -> int:
+    source = getattr(args, "source", None) or "lang"
+    prog = f"presist priors {source}"
+
+    def fail(msg: str) -> int:
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return 2
+
+    if source not in SOURCES:
+        return fail(f"unknown source {source!r}; expected one of {', '.join(SOURCES)}")
+    from persistence.priors_file import PriorRecord, write_priors
+
+    try:
+        ds = load(args.dataset)
+        names = select_images(ds, args.images)
+        cfg = LangConfig(
+            model=args.model,
+            concurrency=args.concurrency,
+            temperature=args.temperature,
+            repair_tries=args.repair_tries,
+            label_hints=not args.no_label_hints,
+            horizons_s=getattr(args, "horizons", DEFAULT_HORIZONS_S),
+            refresh=args.refresh,
+            views=ViewOptions(full_max_side=args.max_side, crop_max_side=args.crop_side),
+        )
+        client_cfg = ClientConfig(
+            base_url=args.endpoint,
+            model=args.model,
+            api_key=api_key_from_env(),
+            timeout_s=args.timeout,
+            retries=args.retries,
+            retry_base_delay_s=args.retry_delay,
+            max_connections=args.concurrency,
+        )
+    except (DatasetError, ValueError) as e:
+        return fail(str(e))
+    total = sum(len(ds.instances(n)) for n in names)
+    if total == 0:
+        return fail(
+            f"no instance masks in the {'chosen' if args.images else 'map'} images of {ds.root} "
+            "(masks/<image>.png + masks/<image>.json)"
+        )
+    out = Path(args.out)
+    failures_path = Path(args.failures) if args.failures else Path(str(out) + ".failures.jsonl")
+    cache = None if args.no_cache else ResponseCache(default_cache_dir(args.cache))
+    try:
+        result = predict(iter_mask_items(ds, names), client_cfg, cache, cfg, source=source, total=total)
+    except LangError as e:
+        return fail(str(e))
+
+    records = [
+        PriorRecord(
+            image=p.image_name,
+            mask_id=p.mask_id,
+            q25=p.q25,
+            q75=p.q75,
+            source=source,
+            confidence=p.confidence,
+            extra=p.extra,
+        )
+        for p in result.predictions
+    ]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_priors(out, records)
+    _write_failures(failures_path, result)
+    line = f"{prog}: {result.stats.summary()} → {out}"
+    if result.failures:
+        line += f"; failures → {failures_path}"
+    line += f" (model {args.model}, prompts {PROMPT_VERSION}"
+    line += ", no cache)" if cache is None else f", cache {cache.root})"
+    print(line)
+    return 1 if result.failures else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m mapping.priors_lang lang DATASET --out ...``) for debugging."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    source = argv.pop(0) if argv and argv[0] in SOURCES else "lang"
+    p = argparse.ArgumentParser(prog=f"presist priors {source}")
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("--out", required=True, metavar="PRIORS_JSONL")
+    add_arguments(p, source)
+    args = p.parse_args(argv)
+    args.source = source
+    args.verbose = False
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
