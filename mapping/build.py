@@ -1,0 +1,373 @@
+"""``presist map DATASET --priors priors.jsonl --out MAPDIR``: the persistence-aware map.
+
+map images → pycolmap SfM (resumable, in MAPDIR.work/) → segment association (median
+prior per 3D point) → Weibull (k, λ) → FilterBank initialized with the map's own
+detections → per-point descriptors → Sim3 to the ground-truth frame (when the map
+images have poses) → MAPDIR written atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapping.association import (
+    BACKGROUND_Q25,
+    BACKGROUND_Q75,
+    associate,
+    mean_descriptors,
+    observations_from_reconstruction,
+)
+from mapping.dataset import Dataset, DatasetError, load
+from mapping.persistent_map import PersistentMap
+from mapping.sfm import MATCHERS, SfMConfig, SfMError, config_dict, run_sfm
+from mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
+
+
+class BuildError(ValueError):
+    pass
+
+
+@dataclass
+class MapConfig:
+    background_q25: float = BACKGROUND_Q25
+    background_q75: float = BACKGROUND_Q75
+    p_miss: float = 0.2  # filter init: one detection per distinct map observation time
+    p_false: float = 0.05
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+
+    @classmethod
+    def from_any(cls, value: MapConfig | Mapping[str, Any] | None) -> MapConfig:
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        d = dict(value)
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise BuildError(f"map option(s) {sorted(unknown)} unknown; valid: {', '.join(cls.__dataclass_fields__)}")
+        d["sfm"] = SfMConfig.from_any(d.get("sfm"))
+        return cls(**d)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.background_q25 < self.background_q75:
+            raise BuildError(
+                f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, {self.background_q75}"
+            )
+        for name in ("p_miss", "p_false"):
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise BuildError(f"{name}: must be in (0, 1), got {v}")
+
+
+def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str, int], tuple[float, float]], dict[str, Any]]:
+    """(image, mask_id) -> (q25, q75) from a priors file, validated against the dataset's masks."""
+    from persistence.priors_file import read_priors
+
+    # Every mask of the dataset is "known": a file written with --role all is fine here,
+    # its query lines are simply not used by the map.
+    records = read_priors(path, known=set(ds.mask_keys(None)))
+    table = {(r.image, int(r.mask_id)): (float(r.q25), float(r.q75)) for r in records}
+    info = {
+        "path": str(Path(path).resolve()),
+        "lines": len(records),
+        "sources": dict(Counter(r.source for r in records)),
+    }
+    return table, info
+
+
+def first_observation_times(point_idx: np.ndarray, obs_time: np.ndarray, n: int) -> np.ndarray:
+    t0 = np.full(n, np.inf)
+    np.minimum.at(t0, point_idx, obs_time)
+    return t0
+
+
+def init_filter_bank(
+    k: np.ndarray, lam: np.ndarray, point_idx: np.ndarray, obs_time: np.ndarray, p_miss: float, p_false: float
+):
+    """Bank with t0 = first observation; one detection per distinct (point, time), in time order."""
+    from persistence.filter import FilterBank
+
+    n = len(k)
+    t0 = first_observation_times(point_idx, obs_time, n)
+    # Points that lost every observation (cannot happen for a COLMAP track) start now.
+    t0[~np.isfinite(t0)] = 0.0
+    bank = FilterBank(k, lam, t0)
+    if len(point_idx):
+        pairs = np.unique(np.stack([obs_time, point_idx.astype(np.float64)], axis=1), axis=0)
+        # np.unique sorts rows by time first: every filter sees its times in order.
+        bank.update(pairs[:, 1].astype(np.int64), True, pairs[:, 0], p_miss, p_false)
+    return bank
+
+
+def align_to_ground_truth(rec, ds: Dataset) -> tuple[Sim3 | None, dict[str, Any]]:
+    """gt_from_map from the registered map images that have ground-truth poses."""
+    est, gt, names = [], [], []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        try:
+            r = ds.image(im.name)
+        except KeyError:
+            continue
+        if r.cam_from_world is None:
+            continue
+        est.append(np.asarray(im.cam_from_world().matrix()))
+        gt.append(r.cam_from_world)
+        names.append(im.name)
+    if len(est) < 3:
+        return None, {"aligned": False, "reason": f"{len(est)} registered map image(s) with ground-truth poses (need 3)"}
+    est_a, gt_a = np.stack(est), np.stack(gt)
+    try:
+        sim3 = fit_sim3_to_poses(est_a, gt_a)
+    except Sim3Error as e:
+        return None, {"aligned": False, "reason": str(e)}
+    aligned = np.stack([sim3.transform_pose(P) for P in est_a])
+    dc, dr = pose_errors(aligned, gt_a)
+    centers = -np.einsum("nji,nj->ni", gt_a[:, :, :3], gt_a[:, :, 3])
+    extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
+    return sim3, {
+        "aligned": True,
+        "num_images": len(est),
+        "center_error_median": float(np.median(dc)),
+        "center_error_mean": float(np.mean(dc)),
+        "center_error_max": float(np.max(dc)),
+        "rotation_error_median_deg": float(np.median(dr)),
+        "rotation_error_max_deg": float(np.max(dr)),
+        "gt_extent": extent,
+        "center_error_median_rel": float(np.median(dc) / extent) if extent > 0 else None,
+    }
+
+
+def build_map(
+    dataset: str | os.PathLike | Dataset,
+    out: str | os.PathLike,
+    priors: str | os.PathLike | None = None,
+    config: MapConfig | Mapping[str, Any] | None = None,
+    work: str | os.PathLike | None = None,
+    verbose: bool = False,
+    log: Callable[[str], None] = print,
+) -> PersistentMap:
+    """Build MAPDIR ``out`` from the dataset's map images; returns the loaded map."""
+    cfg = MapConfig.from_any(config)
+    t_total = time.perf_counter()
+    ds = dataset if isinstance(dataset, Dataset) else load(dataset)
+    out = Path(out)
+    work = Path(work) if work is not None else out.parent / f"{out.name}.work"
+    images = ds.by_role("map")
+    if len(images) < 2:
+        raise BuildError(f"{ds.root / 'images.jsonl'}: {len(images)} image(s) with role 'map'; need at least 2")
+    names = [im.name for im in images]
+    timings: dict[str, float] = {}
+
+    prior_table: dict[tuple[str, int], tuple[float, float]] = {}
+    prior_info: dict[str, Any] = {"path": None, "lines": 0, "sources": {}}
+    has_masks = ds.has_masks("map")
+    if priors is not None:
+        prior_table, prior_info = read_prior_map(priors, ds)
+    if not has_masks:
+        log("no instance masks on the map images: every point gets the background prior")
+    elif priors is None:
+        log("no --priors given: every point gets the background prior")
+    map_keys = ds.mask_keys("map")
+    without = [k for k in map_keys if k not in prior_table] if priors is not None else []
+    if without:
+        log(f"{len(without)} of {len(map_keys)} map masks have no line in {priors} and do not vote "
+            f"(first: {without[0][0]} mask {without[0][1]})")
+
+    sfm = run_sfm(ds, images, work, cfg.sfm, verbose=verbose, log=log)
+    timings.update(sfm.timings)
+    rec = sfm.reconstruction
+
+    t = time.perf_counter()
+    obs = observations_from_reconstruction(rec, sfm.database, names)
+    timings["observations_s"] = time.perf_counter() - t
+    if obs.num_points == 0:
+        raise BuildError("the reconstruction has no 3D points")
+
+    t = time.perf_counter()
+    masks = [ds.load_mask(n) if has_masks else None for n in names]
+    timings["mask_io_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    assoc = associate(obs, masks, prior_table, (cfg.background_q25, cfg.background_q75))
+    timings["S_T_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    from persistence.weibull import weibull_from_quantiles
+
+    k, lam = weibull_from_quantiles(assoc.q25, assoc.q75)
+    obs_time = np.array([im.time for im in images], dtype=np.float64)[obs.image_idx]
+    bank = init_filter_bank(np.asarray(k), np.asarray(lam), obs.point_idx, obs_time, cfg.p_miss, cfg.p_false)
+    timings["filter_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    with __import__("pycolmap").Database.open(sfm.database) as db:
+        image_ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+    desc = mean_descriptors(obs, sfm.database, image_ids)
+    timings["descriptors_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    sim3, align = align_to_ground_truth(rec, ds)
+    timings["sim3_s"] = time.perf_counter() - t
+
+    from mapping.features import resolve_conf
+
+    n_reg = rec.num_reg_images()
+    counts = {
+        "map_images": len(images),
+        "registered_images": int(n_reg),
+        "registered_fraction": n_reg / len(images),
+        "models": sfm.num_models,
+        "pairs": sfm.num_pairs,
+        "points": obs.num_points,
+        "observations": int(len(obs.point_idx)),
+        "map_masks": len(map_keys),
+        "masks_without_prior": len(without),
+        "mask_observations_without_prior": assoc.missing_prior_obs,
+        **assoc.stats,
+    }
+    meta = {
+        "dataset": {"path": str(ds.root.resolve()), "name": ds.name},
+        "priors": {**prior_info, "masks_without_prior": len(without),
+                   "first_without_prior": list(without[0]) if without else None},
+        "background_prior": {"q25": cfg.background_q25, "q75": cfg.background_q75},
+        "filter": {"p_miss": cfg.p_miss, "p_false": cfg.p_false,
+                   "init": "t0 = first map observation; one detection per distinct observation time"},
+        "descriptors": {"kind": "mean of track SIFT descriptors, unit-L2, x512, uint8 (COLMAP database format)",
+                        "dtype": "uint8"},
+        "cameras": {k_: int(v) for k_, v in sfm.camera_ids.items()},
+        # The mapping session's clock: queries are "days since map" after map_time.
+        "map_time": float(max(im.time for im in images)),
+        "map_time_start": float(min(im.time for im in images)),
+        "poses": sfm.poses,
+        "sfm_check": sfm.sfm_check,
+        "notes": sfm.notes,
+        "alignment": align,
+        "matcher": sfm.matcher,
+        "reused": sfm.reused,
+        "counts": counts,
+        "config": {**{k_: v for k_, v in asdict(cfg).items() if k_ != "sfm"}, "sfm": config_dict(cfg.sfm)},
+        "sift": resolve_conf(cfg.sfm.sift),
+        "work": str(work.resolve()),
+        "timings": timings,
+    }
+    pmap = PersistentMap(
+        root=out,
+        reconstruction=rec,
+        point_ids=obs.point_ids,
+        xyz=obs.xyz,
+        q25=assoc.q25,
+        q75=assoc.q75,
+        k=bank.k,
+        lam=bank.lam,
+        t0=bank.t0,
+        votes=assoc.votes,
+        bank=bank,
+        descriptors=desc,
+        sim3=sim3,
+        meta=meta,
+    )
+    timings["total_s"] = time.perf_counter() - t_total  # up to writing MAPDIR
+    pmap.save(out)
+    return pmap
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _duration(text: str) -> float:
+    from mapping.priors import _duration as parse
+
+    return parse(text)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", metavar="DATASET", help="presist dataset folder")
+    parser.add_argument("--priors", metavar="PRIORS_JSONL", help="per-mask priors from `presist priors`")
+    parser.add_argument("--out", required=True, metavar="MAPDIR", help="output map folder")
+    parser.add_argument("--work", metavar="DIR", help="COLMAP work dir (default MAPDIR.work); a rerun resumes from it")
+    s = parser.add_argument_group("reconstruction")
+    s.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="auto: exhaustive up to --exhaustive-max images, above it sequential + retrieval "
+                        "(spatial with --poses known)")
+    s.add_argument("--exhaustive-max", type=int, default=SfMConfig.exhaustive_max_images, metavar="N")
+    s.add_argument("--overlap", type=int, default=SfMConfig.sequential_overlap, metavar="N",
+                   help="sequential matcher: neighbours in time order")
+    s.add_argument("--retrieval", type=int, default=SfMConfig.retrieval_num_images, metavar="N",
+                   help="sequential/retrieval matcher: bag-of-words neighbours per image (0: none)")
+    s.add_argument("--poses", choices=("auto", "sfm", "known"), default="auto",
+                   help="sfm: estimate poses; known: keep the dataset's map poses fixed and only triangulate "
+                        "points (scenes SfM cannot disambiguate, e.g. repeated shelves); auto (default): sfm, "
+                        "falling back to known when every map image has a pose and SfM fails, registers "
+                        "< 90%% or is > 5%% of the extent off them after the Sim3")
+    s.add_argument("--refine-intrinsics", action="store_true",
+                   help="also refine intrinsics given in cameras.json (unknown ones are always refined)")
+    s.add_argument("--max-features", type=int, default=None, metavar="N", help="SIFT features per image")
+    s.add_argument("--num-threads", type=int, default=-1)
+    s.add_argument("--seed", type=int, default=0)
+    p = parser.add_argument_group("persistence")
+    p.add_argument("--background-q25", type=_duration, default=BACKGROUND_Q25, metavar="DURATION",
+                   help="prior of points on no mask (default 30 days)")
+    p.add_argument("--background-q75", type=_duration, default=BACKGROUND_Q75, metavar="DURATION",
+                   help="(default 1 year)")
+    p.add_argument("--p-miss", type=float, default=MapConfig.p_miss)
+    p.add_argument("--p-false", type=float, default=MapConfig.p_false)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapping.sfm import quiet_colmap
+
+    verbose = bool(getattr(args, "verbose", False))
+    quiet_colmap(verbose)
+    sift = {} if args.max_features is None else {"max_num_features": args.max_features}
+    try:
+        cfg = MapConfig(
+            background_q25=args.background_q25,
+            background_q75=args.background_q75,
+            p_miss=args.p_miss,
+            p_false=args.p_false,
+            sfm=SfMConfig(
+                matcher=args.matcher,
+                poses=args.poses,
+                exhaustive_max_images=args.exhaustive_max,
+                sequential_overlap=args.overlap,
+                retrieval_num_images=args.retrieval,
+                refine_intrinsics=args.refine_intrinsics,
+                num_threads=args.num_threads,
+                seed=args.seed,
+                sift=sift,
+            ),
+        )
+        pmap = build_map(args.dataset, args.out, args.priors, cfg, args.work, verbose=verbose)
+    except (DatasetError, BuildError, SfMError, ValueError) as e:
+        print(f"presist map: error: {e}", file=sys.stderr)
+        return 2
+    m = pmap.meta
+    c, tm, al = m["counts"], m["timings"], m["alignment"]
+    line = (
+        f"presist map: {c['registered_images']}/{c['map_images']} map images registered, "
+        f"{c['points']} points ({c['points_with_prior']} with a mask prior, {c['points_background']} background)"
+    )
+    if c["masks_without_prior"]:
+        line += f", {c['masks_without_prior']} masks without prior"
+    if m.get("poses") == "known":
+        line += ", poses: the dataset's (fixed)"
+    chk = m.get("sfm_check") or {}
+    if chk.get("fallback_reason"):
+        line += f" because SfM {chk['fallback_reason']}"
+    elif al.get("aligned"):
+        line += (f", centre error after Sim3 {al['center_error_median']:.3g} median / "
+                 f"{al['center_error_max']:.3g} max ({100 * (al['center_error_median_rel'] or 0):.2f}% of extent)")
+    line += (f"; SIFT {tm['sift_s']:.1f} s, matching {tm['matching_s']:.1f} s, mapping {tm['mapping_s']:.1f} s, "
+             f"S_T time {1000 * tm['S_T_s']:.1f} ms → {pmap.root}")
+    print(line)
+    return 0

@@ -1,0 +1,212 @@
+"""The persistence-aware map on disk and in memory.
+
+```
+MAPDIR/
+  map.json          {"format": "presist-map", "version": 1, dataset, priors, sim3, timings, counts, config, ...}
+  sparse/           COLMAP model (Reconstruction.write; opens in COLMAP)
+  persistence.npz   per point: point_ids, xyz, q25, q75, votes + the FilterBank arrays
+                    (k, lam, t0, log_lik, log_surv_last, log_post_last, last_time, n_obs)
+  descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids
+```
+Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees
+a half-written map.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapping.sim3 import Sim3
+from persistence.filter import FilterBank
+
+FORMAT = "presist-map"
+VERSION = 1
+
+
+class MapError(ValueError):
+    pass
+
+
+@dataclass
+class PersistentMap:
+    root: Path
+    reconstruction: Any  # pycolmap.Reconstruction
+    point_ids: np.ndarray  # (N,) int64
+    xyz: np.ndarray  # (N, 3) float64, COLMAP map frame
+    q25: np.ndarray  # (N,) float64 seconds
+    q75: np.ndarray
+    k: np.ndarray
+    lam: np.ndarray
+    t0: np.ndarray  # first observation time of each point
+    votes: np.ndarray  # (N,) int32 mask observations that voted for the prior (0: background)
+    bank: FilterBank
+    descriptors: np.ndarray  # (N, 128) uint8, as mapping.features.extract_sift returns
+    sim3: Sim3 | None = None  # gt_from_map
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(len(self.point_ids))
+
+    # ------------------------------------------------------------------ queries
+    def survival(self, t: float) -> np.ndarray:
+        """Posterior P(point still there) at absolute time ``t`` for every point (bank.predict).
+
+        A point last seen by the map after ``t`` is evaluated at that last sighting
+        (it was seen then, so it was there at ``t``) instead of raising.
+        """
+        tt = np.maximum(float(t), self.bank.last_time)
+        return self.bank.predict(tt)
+
+    def camera_ids(self) -> dict[str, int]:
+        """Dataset camera id -> COLMAP camera id of the map's cameras."""
+        return {k: int(v) for k, v in self.meta.get("cameras", {}).items()}
+
+    def camera_for(self, camera_id: str) -> Any:
+        """The (possibly refined) pycolmap.Camera of a dataset camera id, or None if not in the map."""
+        cid = self.camera_ids().get(str(camera_id))
+        if cid is None or cid not in self.reconstruction.cameras:
+            return None
+        return self.reconstruction.cameras[cid]
+
+    def opencv_intrinsics(self, camera_id: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(K 3x3, dist coeffs) in OpenCV pixel convention for a map camera, or None."""
+        from mapping.dataset import CAMERA_MODELS, Camera
+
+        cam = self.camera_for(camera_id)
+        if cam is None:
+            return None
+        model = cam.model.name if hasattr(cam.model, "name") else str(cam.model)
+        params = [float(v) for v in np.asarray(cam.params)]
+        if model not in CAMERA_MODELS:
+            raise MapError(f"map camera {camera_id!r} has model {model}, which has no OpenCV equivalent here")
+        pp = (1, 2) if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else (2, 3)
+        for i in pp:
+            params[i] -= 0.5  # COLMAP pixel centres are at +0.5
+        c = Camera(str(camera_id), model, int(cam.width), int(cam.height), params)
+        return c.K(), c.dist_coeffs()
+
+    def image_poses(self) -> dict[str, np.ndarray]:
+        """cam_from_map 3x4 of every registered map image, by name."""
+        out = {}
+        for im in self.reconstruction.images.values():
+            if im.has_pose:
+                out[im.name] = np.asarray(im.cam_from_world().matrix())
+        return out
+
+    # ------------------------------------------------------------------ io
+    def save(self, root: str | os.PathLike | None = None) -> Path:
+        """Write the map to ``root`` (default: self.root) atomically: temp dir, then rename."""
+        root = Path(root if root is not None else self.root)
+        root.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
+        try:
+            (tmp / "sparse").mkdir()
+            self.reconstruction.write(tmp / "sparse")
+            arrays = self.bank.to_arrays()
+            np.savez(
+                tmp / "persistence.npz",
+                format=np.array(FORMAT),
+                version=np.array(VERSION),
+                point_ids=np.asarray(self.point_ids, dtype=np.int64),
+                xyz=np.asarray(self.xyz, dtype=np.float64),
+                q25=np.asarray(self.q25, dtype=np.float64),
+                q75=np.asarray(self.q75, dtype=np.float64),
+                votes=np.asarray(self.votes, dtype=np.int32),
+                **arrays,
+            )
+            np.save(tmp / "descriptors.npy", np.ascontiguousarray(self.descriptors))
+            meta = dict(self.meta)
+            meta.update(format=FORMAT, version=VERSION, num_points=len(self))
+            meta["sim3"] = None if self.sim3 is None else self.sim3.to_json()
+            (tmp / "map.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+            old = None
+            if root.exists():
+                old = root.parent / f".{root.name}.old-{os.getpid()}"
+                if old.exists():
+                    shutil.rmtree(old)
+                os.replace(root, old)
+            os.replace(tmp, root)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        self.root = root
+        self.meta = json.loads((root / "map.json").read_text())
+        return root
+
+    @classmethod
+    def load(cls, root: str | os.PathLike) -> PersistentMap:
+        import pycolmap
+
+        root = Path(root)
+        mj = root / "map.json"
+        if not mj.is_file():
+            raise MapError(f"{root}: not a presist map (no map.json); build one with `presist map`")
+        try:
+            meta = json.loads(mj.read_text())
+        except json.JSONDecodeError as e:
+            raise MapError(f"{mj}: not valid JSON ({e})") from None
+        if meta.get("format") != FORMAT:
+            raise MapError(f"{mj}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        if meta.get("version") != VERSION:
+            raise MapError(f"{mj}: map version {meta.get('version')!r}; this code reads version {VERSION} (rebuild the map)")
+        for f in ("persistence.npz", "descriptors.npy", "sparse"):
+            if not (root / f).exists():
+                raise MapError(f"{root}: missing {f} (incomplete map; rebuild with `presist map`)")
+        with np.load(root / "persistence.npz", allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        need = ("point_ids", "xyz", "q25", "q75", "votes")
+        missing = [k for k in need if k not in data]
+        if missing:
+            raise MapError(f"{root / 'persistence.npz'}: missing arrays {missing}")
+        bank = FilterBank.from_arrays(data, source=str(root / "persistence.npz"))
+        n = len(data["point_ids"])
+        desc = np.load(root / "descriptors.npy", allow_pickle=False)
+        for name, a in [("xyz", data["xyz"]), ("q25", data["q25"]), ("q75", data["q75"]),
+                        ("votes", data["votes"]), ("descriptors.npy", desc)]:
+            if len(a) != n:
+                raise MapError(f"{root}: {name} has {len(a)} rows, point_ids has {n}")
+        if len(bank) != n:
+            raise MapError(f"{root}: filter bank has {len(bank)} filters, point_ids has {n}")
+        rec = pycolmap.Reconstruction()
+        rec.read(root / "sparse")
+        sim3 = Sim3.from_json(meta["sim3"]) if meta.get("sim3") else None
+        return cls(
+            root=root,
+            reconstruction=rec,
+            point_ids=data["point_ids"].astype(np.int64),
+            xyz=data["xyz"].astype(np.float64),
+            q25=data["q25"].astype(np.float64),
+            q75=data["q75"].astype(np.float64),
+            k=bank.k,
+            lam=bank.lam,
+            t0=bank.t0,
+            votes=data["votes"].astype(np.int32),
+            bank=bank,
+            descriptors=desc,
+            sim3=sim3,
+            meta=meta,
+        )
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON serializable")

@@ -1,0 +1,175 @@
+"""``presist priors SOURCE DATASET --out priors.jsonl``: one survival prior per instance mask.
+
+Sources here: ``table`` (class-only baseline from a JSON table), ``constant`` (one
+q25/q75 for all) and ``oracle`` (the dataset's true quantiles, synthetic data). The
+learned sources (``lang``, ``lang-single``, ``lang-per-horizon``, ``vis``) live in
+modules imported only when used; a build without them says so.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+from mapping.dataset import Dataset, DatasetError, load
+
+# source -> module providing add_arguments(parser, source) and run(args) -> int
+LAZY_SOURCES: dict[str, str] = {
+    "lang": "mapping.priors_lang",
+    "lang-single": "mapping.priors_lang",
+    "lang-per-horizon": "mapping.priors_lang",
+    "vis": "mapping.priors_vis",
+}
+BUILTIN = ("table", "constant", "oracle")
+ROLES = ("map", "query", "all")
+
+
+def _duration(text: str) -> float:
+    from persistence.lang.durations import DurationError, parse_duration
+
+    try:
+        v = parse_duration(text)
+    except DurationError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive duration, got {text!r}")
+    return v
+
+
+def _lazy_module(source: str):
+    """(module, None), or (None, why) when this build cannot provide the source.
+
+    A missing module says "not installed"; a module that fails to import (e.g. a
+    missing optional dependency) must not break the other sources, so it is reported
+    only when that source is used.
+    """
+    name = LAZY_SOURCES[source]
+    try:
+        return importlib.import_module(name), None
+    except ModuleNotFoundError as e:
+        if e.name is not None and (name == e.name or name.startswith(e.name + ".")):
+            return None, f"source {source!r} is not installed in this build"
+        return None, f"source {source!r} is unavailable: {e}"
+    except ImportError as e:
+        return None, f"source {source!r} is unavailable: {e}"
+
+
+def _common(p: argparse.ArgumentParser, role: bool = True) -> None:
+    p.add_argument("dataset", metavar="DATASET", help="presist dataset folder")
+    p.add_argument("--out", required=True, metavar="PRIORS_JSONL", help="where to write priors.jsonl")
+    if role:
+        p.add_argument("--role", choices=ROLES, default="map",
+                       help="masks of which images (default: map; all = map and query)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="source", metavar="SOURCE", required=True)
+    t = sub.add_parser("table", help="per-label quantiles from a class table (class-only baseline)")
+    _common(t)
+    t.add_argument("--table", metavar="PATH",
+                   help="class table JSON (default: the one shipped in persistence/data/class_table.json)")
+    c = sub.add_parser("constant", help="the same q25/q75 for every mask")
+    _common(c)
+    c.add_argument("--q25", type=_duration, required=True, metavar="DURATION",
+                   help="seconds, or with a unit: 600, '10 min', '2 days'")
+    c.add_argument("--q75", type=_duration, required=True, metavar="DURATION")
+    o = sub.add_parser("oracle", help="the dataset's true_q25/true_q75 per track (upper bound, synthetic data)")
+    _common(o)
+    for source in LAZY_SOURCES:
+        mod, why = _lazy_module(source)
+        if mod is None:
+            p = sub.add_parser(source, help=f"({why})", add_help=False)
+            p.add_argument("rest", nargs=argparse.REMAINDER)
+            p.set_defaults(source=source, _missing=why)
+            continue
+        p = sub.add_parser(source, help=(mod.__doc__ or "").strip().splitlines()[0][:80] if mod.__doc__ else None)
+        _common(p, role=False)  # the module adds its own image selection
+        mod.add_arguments(p, source)
+        p.set_defaults(source=source)
+
+
+def _masks(ds: Dataset, role: str):
+    from persistence.prior_sources import MaskInfo
+
+    keys = ds.mask_keys(None if role == "all" else role)
+    out = []
+    for name, mid in keys:
+        inst = ds.instances(name)[mid]
+        out.append(MaskInfo(name, mid, inst.label, inst.track))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    source = args.source
+    prog = f"presist priors {source}"
+    if getattr(args, "_missing", None):
+        print(f"{prog}: error: {args._missing}", file=sys.stderr)
+        return 2
+    if source in LAZY_SOURCES:
+        mod, why = _lazy_module(source)
+        if mod is None:
+            print(f"{prog}: error: {why}", file=sys.stderr)
+            return 2
+        return int(mod.run(args) or 0)
+
+    from persistence.prior_sources import (
+        ClassTableError,
+        OracleError,
+        constant_priors,
+        load_class_table,
+        oracle_priors,
+        table_priors,
+    )
+    from persistence.priors_file import write_priors
+
+    t_start = time.perf_counter()
+    try:
+        ds = load(args.dataset)
+        masks = _masks(ds, args.role)
+        if not masks:
+            print(f"{prog}: error: no instance masks in the {args.role} images of {ds.root} "
+                  "(masks/<image>.png + masks/<image>.json)", file=sys.stderr)
+            return 2
+        detail = ""
+        if source == "table":
+            table = load_class_table(args.table)
+            records = table_priors(masks, table)
+            fallback = Counter(r.extra.get("label") for r in records if r.extra.get("fallback"))
+            detail = f"table {table.path}: {len(records) - sum(fallback.values())} matched a label"
+            if fallback:
+                top = ", ".join(f"{k!r}" for k, _ in fallback.most_common(5))
+                detail += f", {sum(fallback.values())} took the default (labels not in the table: {top})"
+        elif source == "constant":
+            records = constant_priors(masks, args.q25, args.q75)
+            detail = f"q25={args.q25:g} s, q75={args.q75:g} s"
+        elif source == "oracle":
+            truth = {tid: (t.true_q25, t.true_q75) for tid, t in ds.tracks.items()}
+            records = oracle_priors(masks, truth)
+            detail = f"{len({r.extra['track'] for r in records})} tracks"
+        else:  # argparse only lets known sources through
+            raise AssertionError(source)
+    except (DatasetError, ClassTableError, OracleError, ValueError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_priors(out, records)
+    dt = time.perf_counter() - t_start
+    print(f"{prog}: {len(records)} masks of {len({m.image for m in masks})} {args.role} images → {out} "
+          f"({detail}; predictor time {dt:.2f} s)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="presist priors")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    args.verbose = False
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,701 @@
+"""COLMAP reconstruction of a dataset's map images with pycolmap, resumable.
+
+Work dir layout (kept between runs so that a rerun resumes):
+```
+WORK/
+  database.db     COLMAP database: cameras, images, keypoints, descriptors, matches
+  work.json       SIFT options and dataset camera -> COLMAP camera ids (checked on resume)
+  pairs.txt       the image pairs that were (or are being) matched
+  sparse/<k>/     the models from incremental mapping; sparse/done.json once finished
+```
+Each step detects finished work (features already in the database, pairs already
+matched, a finished model for the same images and matches) and skips it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from mapping.dataset import Camera, Dataset, ImageRecord, atomic_write_text, opencv_to_colmap_px
+from mapping.features import resolve_conf, sift_options
+
+MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
+POSES = ("auto", "sfm", "known")
+
+
+class SfMError(RuntimeError):
+    pass
+
+
+@dataclass
+class SfMConfig:
+    matcher: str = "auto"  # auto: exhaustive up to exhaustive_max_images, else sequential (spatial with known poses)
+    # sfm: poses from incremental mapping. known: the dataset's map poses are kept fixed and
+    # only points are triangulated (for scenes SfM cannot disambiguate, e.g. repeated shelves).
+    # auto: sfm; when every map image has a pose and SfM fails, registers too few images or
+    # disagrees with the poses after the Sim3, triangulate with the poses instead (and say so).
+    poses: str = "auto"
+    auto_min_registered: float = 0.9  # fraction of the map images
+    auto_max_center_error: float = 0.05  # median centre error / extent of the true centres
+    spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
+    spatial_max_angle_deg: float = 75.0
+    known_max_reproj_error: float = 4.0  # pixels
+    known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
+    exhaustive_max_images: int = 40
+    sequential_overlap: int = 8  # neighbours in (time, name) order, plus i+2^j beyond
+    retrieval_num_images: int = 8  # bag-of-words neighbours per image (cross-session links)
+    refine_intrinsics: bool = False  # known intrinsics stay fixed unless asked
+    default_focal_length_factor: float = 1.2  # focal = factor * max(w, h) without EXIF
+    min_num_matches: int = 15
+    max_ratio: float = 0.8
+    num_threads: int = -1
+    seed: int = 0
+    mapping_retries: int = 4  # relaxed-initialization attempts when too few images register
+    retry_below_fraction: float = 0.5
+    sift: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_any(cls, value: SfMConfig | Mapping[str, Any] | None) -> SfMConfig:
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        unknown = set(value) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"SfM option(s) {sorted(unknown)} unknown; valid: {', '.join(cls.__dataclass_fields__)}")
+        return cls(**dict(value))
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher {self.matcher!r}: choose one of {', '.join(MATCHERS)}")
+        if self.poses not in POSES:
+            raise ValueError(f"poses {self.poses!r}: choose one of {', '.join(POSES)}")
+
+
+@dataclass
+class SfMResult:
+    reconstruction: pycolmap.Reconstruction
+    database: Path
+    camera_ids: dict[str, int]  # dataset camera id -> COLMAP camera id
+    matcher: str
+    num_pairs: int
+    timings: dict[str, float]
+    reused: list[str]
+    num_models: int
+    notes: list[str] = field(default_factory=list)
+    poses: str = "sfm"  # what produced the poses: sfm or known
+    sfm_check: dict[str, Any] | None = None  # auto: how the SfM attempt compared with the poses
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def quiet_colmap(verbose: bool) -> None:
+    """COLMAP logs every image at INFO; keep the console for progress bars."""
+    if not verbose:
+        os.environ.setdefault("GLOG_minloglevel", "2")
+        pycolmap.logging.minloglevel = 2
+    else:
+        pycolmap.logging.minloglevel = 0
+
+
+def _tqdm(**kw: Any) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(disable=None, leave=False, **kw)
+
+
+def colmap_params(cam: Camera) -> list[float]:
+    """Dataset (OpenCV pixel convention) params -> COLMAP params (principal point +0.5)."""
+    assert cam.params is not None
+    p = list(cam.params)
+    if cam.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        p[1], p[2] = opencv_to_colmap_px(np.array(p[1:3])).tolist()
+    else:
+        p[2], p[3] = opencv_to_colmap_px(np.array(p[2:4])).tolist()
+    return p
+
+
+def _db_images(db: pycolmap.Database) -> dict[str, pycolmap.Image]:
+    return {im.name: im for im in db.read_all_images()}
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def extract(
+    ds: Dataset, images: Sequence[ImageRecord], work: Path, config: SfMConfig, reused: list[str]
+) -> dict[str, int]:
+    """SIFT for every image not yet in the database; returns dataset -> COLMAP camera ids."""
+    db_path = work / "database.db"
+    state_path = work / "work.json"
+    sift = resolve_conf(config.sift)
+    state = json.loads(state_path.read_text()) if state_path.exists() else {}
+    if state and state.get("sift") != sift:
+        raise SfMError(
+            f"{work} holds features extracted with other SIFT options ({state.get('sift')}); "
+            f"delete {work} or choose another --work dir"
+        )
+    camera_ids: dict[str, int] = {k: int(v) for k, v in state.get("camera_ids", {}).items()}
+    with pycolmap.Database.open(db_path) as db:
+        existing = _db_images(db)
+        done = {n for n, im in existing.items() if db.exists_keypoints(im.image_id) and db.exists_descriptors(im.image_id)}
+        camera_of = {r.name: r.camera for r in images}
+        for name, im in existing.items():  # recover the camera map when work.json was lost
+            if name in camera_of:
+                camera_ids.setdefault(camera_of[name], int(im.camera_id))
+    todo = [im for im in images if im.name not in done]
+    if len(todo) < len(images):
+        reused.append(f"features of {len(images) - len(todo)}/{len(images)} images already in the database")
+    if todo:
+        opts = sift_options(sift)
+        opts.num_threads = config.num_threads
+        groups: dict[str, list[str]] = {}
+        for im in todo:
+            groups.setdefault(im.camera, []).append(im.name)
+        bar = _tqdm(total=len(todo), desc="SIFT", unit="img")
+        for cam_id, names in groups.items():
+            cam = ds.cameras[cam_id]
+            chunk = max(4, math.ceil(len(names) / 20))  # a few calls so the bar moves
+            for i in range(0, len(names), chunk):
+                reader = pycolmap.ImageReaderOptions()
+                reader.camera_model = cam.model
+                reader.default_focal_length_factor = config.default_focal_length_factor
+                if cam_id in camera_ids:
+                    reader.existing_camera_id = camera_ids[cam_id]
+                elif cam.params is not None:
+                    reader.camera_params = ",".join(repr(float(v)) for v in colmap_params(cam))
+                pycolmap.extract_features(
+                    db_path,
+                    ds.root / "images",
+                    image_names=names[i : i + chunk],
+                    camera_mode=pycolmap.CameraMode.SINGLE,
+                    reader_options=reader,
+                    extraction_options=opts,
+                    device=pycolmap.Device.cpu,
+                )
+                if cam_id not in camera_ids:
+                    with pycolmap.Database.open(db_path) as db:
+                        got = db.read_image_with_name(names[i]) if db.exists_image(names[i]) else None
+                    if got is None:
+                        raise SfMError(f"COLMAP did not import {ds.image_path(names[i])}")
+                    camera_ids[cam_id] = int(got.camera_id)
+                bar.update(len(names[i : i + chunk]))
+        bar.close()
+    with pycolmap.Database.open(db_path) as db:
+        # Known intrinsics edited in cameras.json since the features were extracted: the
+        # features stay valid, the camera is updated (and mapping reruns: its key changes).
+        for cam_id in {im.camera for im in images}:
+            cam = ds.cameras[cam_id]
+            if cam.params is None or cam_id not in camera_ids:
+                continue
+            dbcam = db.read_camera(camera_ids[cam_id])
+            want = colmap_params(cam)
+            if len(dbcam.params) != len(want) or np.abs(np.asarray(dbcam.params) - want).max() > 1e-9:
+                dbcam.params = want
+                dbcam.has_prior_focal_length = True
+                db.update_camera(dbcam)
+        existing = _db_images(db)
+        missing = [im.name for im in images if im.name not in existing or not db.exists_keypoints(existing[im.name].image_id)]
+    if missing:
+        raise SfMError(f"feature extraction failed for {len(missing)} image(s), first: {ds.image_path(missing[0])}")
+    atomic_write_text(state_path, json.dumps({"sift": sift, "camera_ids": camera_ids}, indent=2) + "\n")
+    return camera_ids
+
+
+# ----------------------------------------------------------------------------- pairs
+
+
+def choose_matcher(config: SfMConfig, n: int) -> str:
+    if config.matcher != "auto":
+        return config.matcher
+    if n <= config.exhaustive_max_images:
+        return "exhaustive"
+    return "spatial" if config.poses == "known" else "sequential"
+
+
+def spatial_pairs(images: Sequence[ImageRecord], num_images: int, max_angle_deg: float) -> list[tuple[str, str]]:
+    """Each image with its nearest cameras (by centre) whose optical axes differ < max_angle."""
+    posed = [im for im in images if im.cam_from_world is not None]
+    if len(posed) < 2:
+        return []
+    P = np.stack([im.cam_from_world for im in posed])
+    centers = -np.einsum("nji,nj->ni", P[:, :, :3], P[:, :, 3])
+    axes = P[:, 2, :3]
+    d = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
+    d[axes @ axes.T < np.cos(np.radians(max_angle_deg))] = np.inf
+    np.fill_diagonal(d, np.inf)
+    out = set()
+    for i, row in enumerate(np.argsort(d, axis=1, kind="stable")[:, :num_images]):
+        for j in row:
+            if np.isfinite(d[i, j]):
+                out.add(tuple(sorted((posed[i].name, posed[int(j)].name))))
+    return sorted(out)
+
+
+def sequential_pairs(names: Sequence[str], overlap: int) -> list[tuple[str, str]]:
+    """Each image with its ``overlap`` successors, plus successors at 2^j beyond (loop hints)."""
+    n = len(names)
+    steps = set(range(1, overlap + 1)) | {2**j for j in range(overlap) if 2**j > overlap}
+    return [(names[i], names[i + d]) for i in range(n) for d in sorted(steps) if i + d < n]
+
+
+def exhaustive_pairs(names: Sequence[str]) -> list[tuple[str, str]]:
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+
+
+def _kmeans(x: np.ndarray, k: int, iters: int, rng: np.random.Generator) -> np.ndarray:
+    centers = x[rng.choice(len(x), size=k, replace=False)].copy()
+    for _ in range(iters):
+        # Unit-norm rows: nearest centre = largest dot product.
+        assign = np.argmax(x @ centers.T, axis=1)
+        sums = np.zeros_like(centers)
+        np.add.at(sums, assign, x)
+        counts = np.bincount(assign, minlength=k)
+        empty = counts == 0
+        sums[empty] = x[rng.choice(len(x), size=int(empty.sum()), replace=False)]
+        centers = sums / np.linalg.norm(sums, axis=1, keepdims=True).clip(1e-12)
+    return centers
+
+
+def retrieval_pairs(
+    descriptors: Mapping[str, np.ndarray], num_images: int, seed: int = 0, num_words: int = 1024
+) -> list[tuple[str, str]]:
+    """Top-``num_images`` neighbours per image by tf-idf bag of visual words.
+
+    The vocabulary is trained on the map's own descriptors (no downloaded tree), which
+    is enough to find the overlapping images of other sessions for a few hundred images.
+    """
+    names = list(descriptors)
+    if len(names) < 2 or num_images <= 0:
+        return []
+    rng = np.random.default_rng(seed)
+    per = max(1, 60000 // len(names))
+    sample = []
+    for n in names:
+        d = descriptors[n]
+        if len(d):
+            sample.append(d[rng.choice(len(d), size=min(per, len(d)), replace=False)])
+    x = np.concatenate(sample).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True).clip(1e-12)
+    k = int(min(num_words, max(8, len(x) // 30)))
+    centers = _kmeans(x, k, iters=8, rng=rng)
+    hist = np.zeros((len(names), k), np.float32)
+    for i, n in enumerate(names):
+        d = descriptors[n].astype(np.float32)
+        if len(d):
+            hist[i] = np.bincount(np.argmax(d @ centers.T, axis=1), minlength=k)
+    idf = np.log(len(names) / np.maximum((hist > 0).sum(0), 1))
+    h = hist * idf
+    h /= np.linalg.norm(h, axis=1, keepdims=True).clip(1e-12)
+    sim = h @ h.T
+    np.fill_diagonal(sim, -np.inf)
+    top = np.argsort(-sim, axis=1, kind="stable")[:, : min(num_images, len(names) - 1)]
+    out = set()
+    for i, row in enumerate(top):
+        for j in row:
+            a, b = sorted((names[i], names[int(j)]))
+            out.add((a, b))
+    return sorted(out)
+
+
+def make_pairs(
+    images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path
+) -> list[tuple[str, str]]:
+    order = [im.name for im in sorted(images, key=lambda r: (r.time, r.name))]
+    if matcher == "exhaustive":
+        return exhaustive_pairs(order)
+    if matcher == "spatial":
+        missing = [im.name for im in images if im.cam_from_world is None]
+        if missing:
+            raise SfMError(f"the spatial matcher needs poses; {len(missing)} map image(s) have none, first {missing[0]}")
+        return spatial_pairs(images, config.spatial_num_images, config.spatial_max_angle_deg)
+    pairs: set[tuple[str, str]] = set()
+    if matcher == "sequential":
+        pairs |= {tuple(sorted(p)) for p in sequential_pairs(order, config.sequential_overlap)}
+    if config.retrieval_num_images > 0 or matcher == "retrieval":
+        with pycolmap.Database.open(db_path) as db:
+            ims = _db_images(db)
+            desc = {n: np.asarray(db.read_descriptors(ims[n].image_id).data) for n in order}
+        k = config.retrieval_num_images if config.retrieval_num_images > 0 else 10
+        pairs |= set(retrieval_pairs(desc, k, seed=config.seed))
+    return sorted(pairs)
+
+
+# ----------------------------------------------------------------------------- matching
+
+
+def match(
+    pairs: Sequence[tuple[str, str]], work: Path, config: SfMConfig, reused: list[str]
+) -> int:
+    """Match and verify every pair not yet verified in the database."""
+    db_path = work / "database.db"
+    with pycolmap.Database.open(db_path) as db:
+        ids = {n: im.image_id for n, im in _db_images(db).items()}
+        todo = [p for p in pairs if not db.exists_two_view_geometry(ids[p[0]], ids[p[1]])]
+    if len(todo) < len(pairs):
+        reused.append(f"matches of {len(pairs) - len(todo)}/{len(pairs)} pairs already in the database")
+    if not todo:
+        return len(pairs)
+    mopts = pycolmap.FeatureMatchingOptions()
+    mopts.use_gpu = False
+    mopts.num_threads = config.num_threads
+    mopts.sift.max_ratio = config.max_ratio
+    vopts = pycolmap.TwoViewGeometryOptions()
+    vopts.min_num_inliers = config.min_num_matches
+    vopts.ransac.random_seed = config.seed
+    pairs_file = work / "pairs.txt"
+    bar = _tqdm(total=len(todo), desc="matching", unit="pair")
+    block = max(50, math.ceil(len(todo) / 25))
+    for i in range(0, len(todo), block):
+        chunk = todo[i : i + block]
+        atomic_write_text(pairs_file, "".join(f"{a} {b}\n" for a, b in chunk))
+        popts = pycolmap.ImportedPairingOptions()
+        popts.match_list_path = str(pairs_file)
+        popts.block_size = len(chunk)
+        pycolmap.match_image_pairs(
+            db_path,
+            matching_options=mopts,
+            pairing_options=popts,
+            verification_options=vopts,
+            device=pycolmap.Device.cpu,
+        )
+        bar.update(len(chunk))
+    bar.close()
+    atomic_write_text(pairs_file, "".join(f"{a} {b}\n" for a, b in pairs))
+    return len(pairs)
+
+
+# ----------------------------------------------------------------------------- mapping
+
+
+def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig) -> dict[str, Any]:
+    with pycolmap.Database.open(db_path) as db:
+        num_verified = int(db.num_verified_image_pairs())
+        num_inliers = int(db.num_inlier_matches())
+        cameras = {str(int(c.camera_id)): [float(v) for v in c.params] for c in db.read_all_cameras()}
+    return {
+        "cameras": cameras,
+        "images": sorted(im.name for im in images),
+        "num_verified_pairs": num_verified,
+        "num_inlier_matches": num_inliers,
+        "refine_intrinsics": config.refine_intrinsics,
+        "min_num_matches": config.min_num_matches,
+        "seed": config.seed,
+        "mapping_retries": config.mapping_retries,
+        "retry_below_fraction": config.retry_below_fraction,
+        "relaxed": RELAXED_INIT,
+    }
+
+
+def _largest(models: Mapping[int, pycolmap.Reconstruction] | Sequence[pycolmap.Reconstruction]) -> tuple[pycolmap.Reconstruction, int]:
+    recs = list(models.values()) if isinstance(models, Mapping) else list(models)
+    if not recs:
+        raise SfMError(
+            "incremental mapping produced no model: too few verified matches between the map images "
+            "(try --matcher exhaustive, more overlap between images, or more features)"
+        )
+    best = max(recs, key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    return best, len(recs)
+
+
+# Forward motion (a walk down a street) leaves little parallax per pair: COLMAP's default
+# initialization (tri angle >= 16 deg, forward motion <= 0.95) then finds no pair. The
+# fallback accepts such pairs and keeps lower-angle points.
+RELAXED_INIT = {
+    "mapper.init_min_tri_angle": 4.0,
+    "mapper.init_max_forward_motion": 0.99,
+    "mapper.filter_min_tri_angle": 1.0,
+    "triangulation.min_angle": 1.0,
+}
+
+
+def _pipeline_options(
+    ds: Dataset, images: Sequence[ImageRecord], camera_ids: Mapping[str, int], config: SfMConfig
+) -> pycolmap.IncrementalPipelineOptions:
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.min_num_matches = config.min_num_matches
+    opts.num_threads = config.num_threads
+    opts.random_seed = config.seed
+    opts.mapper.random_seed = config.seed
+    opts.triangulation.random_seed = config.seed
+    opts.image_names = [im.name for im in images]
+    # COLMAP drops models under 10 images; small maps are legitimate here (we keep the largest).
+    opts.min_model_size = min(opts.min_model_size, 3)
+    known = {camera_ids[c] for c in {im.camera for im in images} if ds.cameras[c].params is not None}
+    unknown = {camera_ids[c] for c in {im.camera for im in images} if ds.cameras[c].params is None}
+    if not config.refine_intrinsics and known:
+        opts.constant_cameras = set(known)
+        if not unknown:
+            # All intrinsics are known: keep every intrinsic fixed in BA and registration.
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+            opts.mapper.abs_pose_refine_focal_length = False
+            opts.mapper.abs_pose_refine_extra_params = False
+    return opts
+
+
+def _read_models(dirs: Sequence[Path]) -> list[pycolmap.Reconstruction]:
+    out = []
+    for d in dirs:
+        rec = pycolmap.Reconstruction()
+        rec.read(d)
+        out.append(rec)
+    return out
+
+
+def reconstruct(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    reused: list[str],
+    notes: list[str] | None = None,
+) -> tuple[pycolmap.Reconstruction, int]:
+    """Incremental mapping; retried with a relaxed initialization (and other seeds) while
+    fewer than ``config.retry_below_fraction`` of the images register."""
+    db_path = work / "database.db"
+    sparse = work / "sparse"
+    done_path = sparse / "done.json"
+    key = {**_mapping_key(images, db_path, config), "poses": "sfm"}
+    if done_path.exists():
+        try:
+            done = json.loads(done_path.read_text())
+        except json.JSONDecodeError:
+            done = {}
+        dirs = [sparse / d for d in done.get("models", [])]
+        if done.get("key") == key and done.get("failed"):
+            reused.append(f"mapping already tried ({sparse})")
+            raise SfMError(done["failed"])
+        if done.get("key") == key and dirs and all(d.is_dir() for d in dirs):
+            reused.append(f"model already reconstructed ({sparse})")
+            if notes is not None and done.get("attempt") != "default":
+                notes.append(f"mapping used the {done.get('attempt')} initialization")
+            return _largest(_read_models(dirs))
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    sparse.mkdir(parents=True)
+
+    best: tuple[pycolmap.Reconstruction, int] | None = None
+    best_attempt, best_dirs = "", []
+    # COLMAP's choice among candidate initial pairs is random; on hard (forward-motion)
+    # sequences one seed finds a good pair where another does not, so retry a few.
+    attempts = [("default", {}, config.seed)] + [
+        (f"relaxed-seed{config.seed + i}", RELAXED_INIT, config.seed + i) for i in range(config.mapping_retries)
+    ]
+    for attempt, overrides, seed in attempts:
+        opts = _pipeline_options(ds, images, camera_ids, config)
+        opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = seed
+        for dotted, value in overrides.items():
+            group, name = dotted.split(".")
+            setattr(getattr(opts, group), name, value)
+        out = sparse / attempt
+        out.mkdir()
+        pycolmap.set_random_seed(seed)
+        bar = _tqdm(total=len(images), desc=f"mapping ({attempt})", unit="img")
+        models = pycolmap.incremental_mapping(
+            db_path, ds.root / "images", out, options=opts, next_image_callback=lambda: bar.update(1)
+        )
+        bar.close()
+        if models:
+            cand = _largest(models)
+            if best is None or cand[0].num_reg_images() > best[0].num_reg_images():
+                best, best_attempt = cand, attempt
+                best_dirs = [f"{attempt}/{k}" for k in sorted(models)]
+            if best[0].num_reg_images() >= config.retry_below_fraction * len(images):
+                break
+    if best is None:
+        try:
+            _largest([])  # raises with the explanation
+        except SfMError as e:
+            # Remembered, so that a rerun (or --poses auto falling back) does not retry it.
+            atomic_write_text(done_path, json.dumps({"key": key, "failed": str(e)}) + "\n")
+            raise
+    assert best is not None
+    if best_attempt != "default" and notes is not None:
+        notes.append(f"mapping used the {best_attempt} initialization (the default registered too few images)")
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": best_attempt, "models": best_dirs}) + "\n")
+    return best
+
+
+def triangulate_known(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    reused: list[str],
+) -> tuple[pycolmap.Reconstruction, int]:
+    """Points triangulated from the dataset's map poses (kept fixed), matches from the database."""
+    db_path = work / "database.db"
+    sparse = work / "sparse_known"  # beside an SfM model, so auto can resume either
+    done_path = sparse / "done.json"
+    key = {**_mapping_key(images, db_path, config), "poses": "known"}
+    if done_path.exists():
+        try:
+            done = json.loads(done_path.read_text())
+        except json.JSONDecodeError:
+            done = {}
+        dirs = [sparse / d for d in done.get("models", [])]
+        if done.get("key") == key and dirs and all(d.is_dir() for d in dirs):
+            reused.append(f"model already triangulated ({sparse})")
+            return _largest(_read_models(dirs))
+    missing = [im.name for im in images if im.cam_from_world is None]
+    if missing:
+        raise SfMError(f"--poses known needs cam_from_world for every map image; {len(missing)} have none, "
+                       f"first {missing[0]}")
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    (sparse / "known").mkdir(parents=True)
+    rec = pycolmap.Reconstruction()
+    with pycolmap.Database.open(db_path) as db:
+        cams = {int(c.camera_id): c for c in db.read_all_cameras()}
+        dbims = _db_images(db)
+        for cid in sorted({int(camera_ids[im.camera]) for im in images}):
+            rec.add_camera_with_trivial_rig(cams[cid])
+        for im in images:
+            d = dbims[im.name]
+            kp = db.read_keypoints(d.image_id)[:, :2].astype(np.float64)
+            image = pycolmap.Image(name=im.name, keypoints=kp, camera_id=d.camera_id, image_id=d.image_id)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(im.cam_from_world, dtype=np.float64)))
+    opts = _pipeline_options(ds, images, camera_ids, config)
+    # With the poses known, a point seen in two images is as well determined as its
+    # triangulation angle allows (the angle and reprojection filters still apply).
+    opts.triangulation.ignore_two_view_tracks = False
+    opts.triangulation.min_angle = opts.mapper.filter_min_tri_angle = config.known_min_tri_angle
+    err = config.known_max_reproj_error
+    opts.mapper.filter_max_reproj_error = err
+    opts.triangulation.merge_max_reproj_error = opts.triangulation.complete_max_reproj_error = err
+    out = pycolmap.triangulate_points(rec, db_path, ds.root / "images", sparse / "known",
+                                      clear_points=True, options=opts, refine_intrinsics=False)
+    out.write(sparse / "known")
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "known", "models": ["known"]}) + "\n")
+    return out, 1
+
+
+# ----------------------------------------------------------------------------- entry
+
+
+def run_sfm(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: str | os.PathLike,
+    config: SfMConfig | Mapping[str, Any] | None = None,
+    verbose: bool = False,
+    log: Callable[[str], None] = print,
+) -> SfMResult:
+    """Features, matching and incremental mapping of ``images``; resumes from ``work``."""
+    cfg = SfMConfig.from_any(config)
+    quiet_colmap(verbose)
+    if len(images) < 2:
+        raise SfMError(f"{ds.root}: need at least 2 map images to reconstruct, got {len(images)}")
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    reused: list[str] = []
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    camera_ids = extract(ds, images, work, cfg, reused)
+    timings["sift_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    matcher = choose_matcher(cfg, len(images))
+    pairs = make_pairs(images, matcher, cfg, work / "database.db")
+    timings["pairs_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    num_pairs = match(pairs, work, cfg, reused)
+    timings["matching_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    notes: list[str] = []
+    has_poses = all(im.cam_from_world is not None for im in images)
+    poses, check = cfg.poses, None
+    if poses == "auto":
+        poses = "sfm"
+        if not has_poses:
+            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+        else:
+            try:
+                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+                check = compare_with_poses(rec, images)
+                why = None
+                if check["registered_fraction"] < cfg.auto_min_registered:
+                    why = (f"registered {check['registered']}/{len(images)} images "
+                           f"(< {100 * cfg.auto_min_registered:.0f}%)")
+                elif check["center_error_median_rel"] > cfg.auto_max_center_error:
+                    why = (f"camera centres {100 * check['center_error_median_rel']:.1f}% of the extent off the "
+                           f"dataset's poses after the Sim3 (> {100 * cfg.auto_max_center_error:.0f}%)")
+            except SfMError as e:
+                why = f"failed ({e})"
+                check = {"error": str(e)}
+            if why is not None:
+                check["fallback_reason"] = why
+                notes.append(f"SfM {why}: triangulating with the dataset's map poses instead (--poses known)")
+                poses = "known"
+                if choose_matcher(cfg, len(images)) != "exhaustive":
+                    t_match = time.perf_counter()
+                    extra = spatial_pairs(images, cfg.spatial_num_images, cfg.spatial_max_angle_deg)
+                    num_pairs = match(sorted(set(pairs) | set(extra)), work, cfg, reused)
+                    dt = time.perf_counter() - t_match
+                    timings["matching_s"] += dt
+                    t += dt  # keep mapping_s for mapping
+    if poses == "known":
+        rec, num_models = triangulate_known(ds, images, work, camera_ids, cfg, reused)
+        if cfg.poses == "known":
+            notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
+    elif poses == "sfm" and cfg.poses == "sfm":
+        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+    timings["mapping_s"] = time.perf_counter() - t
+    for line in reused:
+        log(f"reused: {line}")
+    for line in notes:
+        log(line)
+    return SfMResult(rec, work / "database.db", dict(camera_ids), matcher, num_pairs, timings, reused, num_models,
+                     notes, poses, check)
+
+
+def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecord]) -> dict[str, Any]:
+    """How an SfM model agrees with the images' given poses (after a Sim3)."""
+    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
+
+    by_name = {im.name: im for im in images}
+    est, gt = [], []
+    for im in rec.images.values():
+        r = by_name.get(im.name)
+        if im.has_pose and r is not None and r.cam_from_world is not None:
+            est.append(np.asarray(im.cam_from_world().matrix()))
+            gt.append(r.cam_from_world)
+    out: dict[str, Any] = {"registered": len(est), "registered_fraction": len(est) / max(1, len(images))}
+    all_gt = np.stack([r.cam_from_world for r in images if r.cam_from_world is not None])
+    centers = -np.einsum("nji,nj->ni", all_gt[:, :, :3], all_gt[:, :, 3])
+    extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
+    out["gt_extent"] = extent
+    try:
+        if len(est) < 3:
+            raise Sim3Error("fewer than 3 registered images")
+        sim3 = fit_sim3_to_poses(np.stack(est), np.stack(gt))
+    except Sim3Error:
+        out["center_error_median_rel"] = float("inf")
+        return out
+    dc, dr = pose_errors([sim3.transform_pose(P) for P in est], gt)
+    out.update(center_error_median=float(np.median(dc)), rotation_error_median_deg=float(np.median(dr)),
+               center_error_median_rel=float(np.median(dc) / extent) if extent > 0 else 0.0)
+    return out
+
+
+def config_dict(config: SfMConfig) -> dict[str, Any]:
+    d = asdict(config)
+    d["sift"] = resolve_conf(config.sift)
+    return d
