@@ -1,0 +1,55 @@
+"""Benchmark `presist synth`: wall/CPU time and counts for the tiny and default presets.
+
+    python scripts/bench_synth.py [--preset tiny default] [--seed 0] [--keep DIR]
+
+Prints one line per preset: wall seconds, CPU seconds (all threads), images, map images,
+sessions, objects and tracks by context, and the per-image time. The generator's goal is
+< 10 s for ``tiny`` and < 60 s for ``default`` on 2 cores; the machine's load average is
+printed too, since other processes on a shared machine inflate wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", nargs="+", default=["tiny", "default"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep", type=Path, default=None, help="write the datasets here (kept) instead of a temp dir")
+    args = ap.parse_args(argv)
+
+    t_import = time.perf_counter()
+    from mapping import synth
+
+    t_import = time.perf_counter() - t_import
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_synth_"))
+    print(f"cpus={os.cpu_count()} load_avg={' '.join(f'{x:.2f}' for x in os.getloadavg())} import={t_import:.2f}s")
+    ok = True
+    for preset in args.preset:
+        out = root / f"{preset}_seed{args.seed}"
+        wall, cpu = time.perf_counter(), time.process_time()
+        synth.generate(out, preset, args.seed, force=True)
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        st = synth.generate.last_stats  # type: ignore[attr-defined]
+        goal = {"tiny": 10.0, "default": 60.0}.get(preset)
+        ctx = " ".join(f"{k}={v}" for k, v in st["by_context"].items())
+        print(
+            f"{preset}: wall={wall:.1f}s cpu={cpu:.1f}s images={st['images']} map={st['map_images']} "
+            f"sessions={st['sessions']} objects={st['objects']} per_image={wall / st['images'] * 1000:.0f}ms "
+            f"goal={goal}s {'OK' if goal is None or wall < goal else 'SLOW'} | {ctx}"
+        )
+        ok &= goal is None or wall < goal
+    if args.keep is None:
+        shutil.rmtree(root, ignore_errors=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
