@@ -1,0 +1,157 @@
+"""``presist demo``: synth -> priors -> maps -> localize -> report, end to end, resumable.
+
+```
+OUT/
+  demo.json              preset, seed and the stages already finished (a rerun skips them)
+  dataset/               the synthetic store (presist synth)
+  priors_table.jsonl     class-only table prior        priors_oracle.jsonl  true per-track prior
+  sfm_work/              ONE COLMAP reconstruction, shared by both maps (only the priors differ)
+  map_table/ map_oracle/ persistence-aware maps
+  query_features/         query SIFT, extracted once for the three localization runs
+  results/{none,table,oracle}.jsonl   localization of every query image
+  report/                report.json, report.md, PNG plots
+```
+Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
+both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from mapping.dataset import atomic_write_text
+
+METHODS = ("none", "table", "oracle")
+
+
+class DemoError(ValueError):
+    pass
+
+
+class _State:
+    def __init__(self, out: Path, preset: str, seed: int):
+        self.path = out / "demo.json"
+        self.doc: dict[str, Any] = {"preset": preset, "seed": seed, "done": {}}
+        if self.path.exists():
+            old = json.loads(self.path.read_text())
+            if (old.get("preset"), old.get("seed")) != (preset, seed):
+                raise DemoError(
+                    f"{out} holds a demo with preset {old.get('preset')!r}, seed {old.get('seed')}; "
+                    f"use another --out or delete it to run preset {preset!r}, seed {seed}"
+                )
+            self.doc = old
+
+    def done(self, stage: str) -> bool:
+        return stage in self.doc["done"]
+
+    def mark(self, stage: str, seconds: float) -> None:
+        self.doc["done"][stage] = {"seconds": round(seconds, 3), "finished": time.time()}
+        atomic_write_text(self.path, json.dumps(self.doc, indent=2) + "\n")
+
+
+def _stage(state: _State, name: str, outputs: list[Path], fn, log=print) -> None:
+    if state.done(name) and all(p.exists() for p in outputs):
+        log(f"[demo] {name}: done before, reused")
+        return
+    log(f"[demo] {name} ...")
+    t = time.perf_counter()
+    fn()
+    dt = time.perf_counter() - t
+    state.mark(name, dt)
+    log(f"[demo] {name}: {dt:.1f} s")
+
+
+def _cli(argv: list[str]) -> None:
+    from reloc import cli
+
+    rc = cli.main(argv)
+    if rc != 0:
+        raise DemoError(f"`presist {' '.join(argv)}` failed with exit code {rc}")
+
+
+def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: bool = False,
+             log=print) -> dict[str, Any]:
+    """Run (or resume) the whole pipeline in ``out``; returns the report dict."""
+    from mapping.build import build_map
+    from mapping.synth import generate
+
+    from reloc.localize import LocalizeConfig, localize_to_file
+    from reloc.pruning import PruneConfig
+    from reloc.ransac import RansacConfig
+    from reloc.report import text_table, write_report
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = _State(out, preset, seed)
+    ds_dir = out / "dataset"
+    work = out / "sfm_work"
+    priors = {src: out / f"priors_{src}.jsonl" for src in ("table", "oracle")}
+    maps = {src: out / f"map_{src}" for src in ("table", "oracle")}
+    results = {m: out / "results" / f"{m}.jsonl" for m in METHODS}
+
+    _stage(state, "synth", [ds_dir / "dataset.json"], lambda: generate(ds_dir, preset=preset, seed=seed), log)
+    for src in ("oracle", "table"):
+        _stage(state, f"priors_{src}", [priors[src]],
+               lambda src=src: _cli(["priors", src, str(ds_dir), "--out", str(priors[src])]), log)
+    map_conf = {"sfm": {"seed": seed}}
+    for src in ("table", "oracle"):
+        # Same work dir: the second map reuses the first one's reconstruction.
+        _stage(state, f"map_{src}", [maps[src] / "map.json"],
+               lambda src=src: build_map(ds_dir, maps[src], priors[src], map_conf, work=work, verbose=verbose,
+                                         log=lambda s: log(f"  {s}")), log)
+    plans = {
+        "none": (maps["table"], PruneConfig(enabled=False)),
+        "table": (maps["table"], PruneConfig(threshold=0.25)),
+        "oracle": (maps["oracle"], PruneConfig(threshold=0.25)),
+    }
+    for method, (map_dir, prune) in plans.items():
+        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed))
+
+        def go(map_dir=map_dir, conf=conf, method=method) -> None:
+            results[method].parent.mkdir(parents=True, exist_ok=True)
+            # localize_to_file resumes on its own; the stage mark only says it finished.
+            localize_to_file(map_dir, ds_dir, results[method], conf, feature_cache=out / "query_features")
+
+        _stage(state, f"localize_{method}", [results[method]], go, log)
+    rep_dir = out / "report"
+    rep = write_report([results[m] for m in METHODS], rep_dir)
+    state.mark("report", 0.0)
+    log("")
+    log(text_table(rep["methods"]))
+    log("")
+    log(f"report: {rep_dir / 'report.md'}  (report.json, "
+        f"{', '.join(rep['plots'].values()) or 'no plots'} beside it)")
+    log(f"results: {results['none'].parent}/  maps: {maps['table']}, {maps['oracle']}  dataset: {ds_dir}")
+    return rep
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="demo_out", help="demo directory (default demo_out); a rerun resumes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--preset", choices=("default", "tiny"), default="default",
+                        help="synthetic store size (tiny: a quick smoke run)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        run_demo(args.out, args.preset, args.seed, verbose=bool(getattr(args, "verbose", False)))
+    except DemoError as e:
+        print(f"presist demo: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="presist demo", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    args.verbose = False
+    return run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,538 @@
+"""``presist localize``: query images against a persistence-aware map.
+
+Per query image (the dataset's role "query" images): SIFT with the map's settings -> 2D-3D
+nearest-neighbour + ratio matching against the map's point descriptors -> survival pruning at the
+query time (drop matched points with S(t) < threshold; or prune the map before matching) -> EPnP
+RANSAC + refinement -> errors against ground truth through the map's Sim3.
+
+``results.jsonl`` gets one line per query, failures included. Lines carry a ``config_id`` (map,
+dataset, every option except the image list); a rerun skips images already done with the same
+config, so an interrupted run resumes. The file is rewritten atomically every few queries and at
+the end, so finished lines are never lost.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .evaluate import query_errors
+from .matching import DescriptorMatcher, MatchConfig
+from .pruning import PruneConfig, prune
+from .ransac import ESTIMATORS, REFINERS, RansacConfig, estimate_pose
+
+DAY = 86400.0
+
+
+class LocalizeError(ValueError):
+    pass
+
+
+@dataclass
+class LocalizeConfig:
+    name: str | None = None  # method label in results/report; default "none" or "prune@<thr>"
+    estimator: str = "ours"  # ours | pycolmap | opencv
+    seed: int = 0
+    prune: PruneConfig = field(default_factory=PruneConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    sift: dict[str, Any] | None = None  # None: the map's SIFT options (meta), else these
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise LocalizeError(f"estimator: expected one of {ESTIMATORS}, got {self.estimator!r}")
+        self.prune = PruneConfig.from_dict(self.prune)
+        self.match = MatchConfig.from_dict(self.match)
+        self.ransac = RansacConfig.from_dict(self.ransac)
+
+    @property
+    def method(self) -> str:
+        if self.name:
+            return self.name
+        return f"prune@{self.prune.threshold:g}" if self.prune.enabled else "none"
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | "LocalizeConfig" | None) -> "LocalizeConfig":
+        if d is None:
+            return cls()
+        if isinstance(d, cls):
+            return d
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise LocalizeError(f"unknown localize option(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["name"] = self.method
+        return d
+
+
+# ----------------------------------------------------------------------------- map helpers
+
+
+def _deep_get(d: Any, *paths: tuple[str, ...]) -> Any:
+    for path in paths:
+        cur = d
+        for key in path:
+            if not isinstance(cur, dict) or key not in cur:
+                cur = None
+                break
+            cur = cur[key]
+        if cur is not None:
+            return cur
+    return None
+
+
+def map_sift_conf(pmap: Any) -> dict[str, Any] | None:
+    meta = getattr(pmap, "meta", {}) or {}
+    conf = _deep_get(meta, ("sift",), ("sfm", "sift"), ("config", "sift"), ("features", "sift"),
+                     ("config", "sfm", "sift"), ("sfm_config", "sift"))
+    return dict(conf) if isinstance(conf, dict) else None
+
+
+def map_st_time(pmap: Any) -> float | None:
+    meta = getattr(pmap, "meta", {}) or {}
+    v = _deep_get(meta, ("timings", "S_T_s"), ("timings", "st_time_s"), ("timings", "st_s"),
+                  ("st_time_s",), ("timings", "persistence_s"))
+    return float(v) if isinstance(v, (int, float)) else None
+
+
+def map_time(pmap: Any) -> float:
+    """Reference time for ``days_since_map``: the map's recorded map time, else the earliest t0."""
+    meta = getattr(pmap, "meta", {}) or {}
+    v = _deep_get(meta, ("map_time",), ("map_time_s",), ("time", "map"), ("times", "map_end"))
+    if isinstance(v, (int, float)):
+        return float(v)
+    t0 = np.asarray(getattr(pmap, "t0", []), dtype=np.float64)
+    return float(t0.min()) if t0.size else 0.0
+
+
+def _fingerprint(pmap: Any) -> str:
+    root = getattr(pmap, "root", None)
+    if root is None:
+        return f"mem:{id(pmap)}"
+    root = Path(root).resolve()
+    stamp = ""
+    mj = root / "map.json"
+    if mj.exists():
+        st = mj.stat()
+        stamp = f"{st.st_size}:{st.st_mtime_ns}"
+    return f"{root}|{stamp}"
+
+
+def query_intrinsics(pmap: Any, ds: Any, im: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """(K, dist, (w, h)) of the query camera: the dataset's, else the map's refined camera."""
+    cam = ds.cameras[im.camera]
+    if cam.params is not None:
+        return cam.K(), cam.dist_coeffs(), (cam.width, cam.height)
+    if hasattr(pmap, "opencv_intrinsics"):
+        got = pmap.opencv_intrinsics(im.camera)
+        if got is not None:
+            return got[0], got[1], (cam.width, cam.height)
+    from mapping.dataset import Camera
+
+    rec = getattr(pmap, "reconstruction", None)
+    if rec is not None:
+        # A map image taken with the same dataset camera carries SfM's estimate of it.
+        map_names = {m.name for m in ds.by_role("map") if m.camera == im.camera}
+        for image in rec.images.values():
+            if image.name in map_names:
+                c = rec.cameras[image.camera_id]
+                model = c.model.name if hasattr(c.model, "name") else str(c.model)
+                params = [float(v) for v in c.params]
+                # COLMAP principal points are in COLMAP pixels (+0.5): shift to OpenCV.
+                pc = Camera(im.camera, model, cam.width, cam.height, params)
+                K = pc.K()
+                K[0, 2] -= 0.5
+                K[1, 2] -= 0.5
+                return K, pc.dist_coeffs(), (cam.width, cam.height)
+    raise LocalizeError(
+        f"camera {im.camera!r} of query {im.name} has unknown intrinsics (params: null in cameras.json) "
+        "and no map image with that camera was reconstructed; give its params in cameras.json"
+    )
+
+
+def _descriptors_float(d: np.ndarray) -> np.ndarray:
+    f = np.asarray(d, dtype=np.float32)
+    n = np.linalg.norm(f, axis=1, keepdims=True)
+    return f / np.maximum(n, 1e-12)
+
+
+def query_seed(seed: int, image: str) -> int:
+    """Per-query RANSAC seed from the run seed and the image name (order/resume independent)."""
+    return (int(seed) * 1_000_003 + zlib.crc32(image.encode())) % (2**32)
+
+
+# ----------------------------------------------------------------------------- localization
+
+
+class Localizer:
+    """Holds one map's matcher (index built once) and localizes queries one by one."""
+
+    def __init__(
+        self,
+        pmap: Any,
+        conf: LocalizeConfig | dict[str, Any] | None = None,
+        feature_cache: str | os.PathLike | None = None,
+    ):
+        self.pmap = pmap
+        # Query SIFT is the same for every method run on one dataset: cache it when asked (demo).
+        self.feature_cache = Path(feature_cache) if feature_cache is not None else None
+        self.conf = LocalizeConfig.from_dict(conf)
+        self.xyz = np.asarray(pmap.xyz, dtype=np.float64)
+        self.desc = _descriptors_float(pmap.descriptors)
+        if len(self.desc) != len(self.xyz):
+            raise LocalizeError(f"map {getattr(pmap, 'root', '')}: {len(self.desc)} descriptors for {len(self.xyz)} points")
+        self.sift = self.conf.sift if self.conf.sift is not None else map_sift_conf(pmap)
+        self.t_map = map_time(pmap)
+        self.st_time = map_st_time(pmap)
+        self._matcher: DescriptorMatcher | None = None
+
+    @property
+    def matcher(self) -> DescriptorMatcher:
+        if self._matcher is None:
+            self._matcher = DescriptorMatcher(self.desc, self.conf.match)
+        return self._matcher
+
+    def features(self, ds: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
+        from mapping.features import extract_sift, load_gray, resolve_conf
+
+        cache = None
+        if self.feature_cache is not None:
+            st = ds.image_path(name).stat()
+            key = json.dumps([resolve_conf(self.sift), name, st.st_size, st.st_mtime_ns], sort_keys=True, default=str)
+            cache = self.feature_cache / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
+            if cache.exists():
+                with np.load(cache) as z:
+                    return z["keypoints"], z["descriptors"]
+        # COLMAP's decoder and grey weights: a query image gets exactly the features a map image would.
+        kp, desc = extract_sift(load_gray(ds.image_path(name)), self.sift)
+        if cache is not None:
+            import io
+
+            from mapping.dataset import atomic_write_bytes
+
+            buf = io.BytesIO()
+            np.savez(buf, keypoints=kp, descriptors=desc)
+            atomic_write_bytes(cache, buf.getvalue())
+        return kp, desc
+
+    def localize_one(self, ds: Any, im: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        kp, qdesc = self.features(ds, im.name)
+        t_feat = time.perf_counter() - t0
+        K, dist, size = query_intrinsics(self.pmap, ds, im)
+        row = self.localize_features(im, kp, qdesc, K, dist, size)
+        row["time_features_s"] = t_feat
+        return row
+
+    def localize_features(
+        self,
+        im: Any,
+        kp: np.ndarray,
+        qdesc: np.ndarray,
+        K: np.ndarray,
+        dist: np.ndarray | None,
+        size: tuple[int, int] | None = None,
+    ) -> dict[str, Any]:
+        """Matching -> pruning -> RANSAC -> errors for one query's features (OpenCV pixels)."""
+        conf = self.conf
+        t_prune = 0.0
+        t0 = time.perf_counter()
+        qdesc = _descriptors_float(qdesc)  # same unit-L2 float rows as the map's
+        if conf.prune.enabled and conf.prune.before_matching:
+            pr = prune(self.pmap.bank, im.time, np.arange(len(self.xyz)), conf.prune)
+            t_prune += pr.time_s
+            rows = np.flatnonzero(pr.keep)
+            t0 = time.perf_counter()
+            m = DescriptorMatcher(self.desc[rows], conf.match).match(qdesc) if rows.size else None
+            if m is None:
+                q_idx = np.zeros(0, np.int64)
+                map_idx = np.zeros(0, np.int64)
+            else:
+                q_idx, map_idx = m.query_idx, rows[m.map_idx]
+            n_matches = len(q_idx)
+            t_match = time.perf_counter() - t0
+            n_kept = n_matches
+        else:
+            m = self.matcher.match(qdesc)
+            t_match = time.perf_counter() - t0
+            q_idx, map_idx = m.query_idx, m.map_idx
+            n_matches = len(q_idx)
+            if conf.prune.enabled:
+                pr = prune(self.pmap.bank, im.time, map_idx, conf.prune)
+                t_prune += pr.time_s
+                q_idx, map_idx = q_idx[pr.keep], map_idx[pr.keep]
+            n_kept = len(q_idx)
+
+        rconf = conf.ransac
+        res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
+                            seed=query_seed(conf.seed, im.name))
+        t_ransac = res.time_s
+        ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)
+        t_err, r_err = (None, None)
+        if res.success:
+            t_err, r_err = query_errors(res.cam_from_world, im.cam_from_world, getattr(self.pmap, "sim3", None))
+        pose = None if res.cam_from_world is None else np.round(res.cam_from_world, 9).tolist()
+        return {
+            "image": im.name,
+            "session": im.session,
+            "time": float(im.time),
+            "method": conf.method,
+            "n_features": int(len(kp)),
+            "n_matches": int(n_matches),
+            "n_kept": int(n_kept),
+            "n_inliers": int(res.n_inliers),
+            "inlier_ratio": (res.n_inliers / n_kept) if ran and n_kept else None,
+            "iterations": res.iterations if ran else None,
+            "success": bool(res.success),
+            "t_err": t_err,
+            "r_err_deg": r_err,
+            "time_s": t_match + t_prune + t_ransac,
+            "time_match_s": t_match,
+            "time_prune_s": t_prune,
+            "time_ransac_s": t_ransac,
+            "time_features_s": None,
+            "days_since_map": (float(im.time) - self.t_map) / DAY,
+            "st_time_s": self.st_time,
+            "estimator": conf.estimator,
+            "refine": rconf.refine,
+            "threshold": conf.prune.threshold if conf.prune.enabled else None,
+            "prune_before_matching": bool(conf.prune.enabled and conf.prune.before_matching),
+            "cam_from_map": pose,
+        }
+
+
+def select_queries(ds: Any, images: Iterable[str] | None = None) -> list[Any]:
+    queries = ds.by_role("query")
+    if images:
+        wanted = list(images)
+        by_name = {im.name: im for im in queries}
+        missing = [n for n in wanted if n not in by_name]
+        if missing:
+            raise LocalizeError(
+                f"--images: {missing[:5]} are not query images of {ds.root / 'images.jsonl'} (role must be 'query')"
+            )
+        queries = [by_name[n] for n in dict.fromkeys(wanted)]
+    return sorted(queries, key=lambda im: (im.time, im.name))
+
+
+def localize(
+    pmap: Any,
+    dataset: Any,
+    conf: LocalizeConfig | dict[str, Any] | None = None,
+    images: Iterable[str] | None = None,
+    skip: set[str] | None = None,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+    progress: bool | None = None,
+    feature_cache: str | os.PathLike | None = None,
+) -> list[dict[str, Any]]:
+    """Localize the dataset's query images (or ``images``) against the map; one dict per query."""
+    from tqdm import tqdm
+
+    loc = Localizer(pmap, conf, feature_cache)
+    queries = [im for im in select_queries(dataset, images) if not skip or im.name not in skip]
+    out = []
+    disable = None if progress is None else not progress
+    for im in tqdm(queries, desc=f"localize [{loc.conf.method}]", unit="img", disable=disable):
+        row = loc.localize_one(dataset, im)
+        out.append(row)
+        if on_result is not None:
+            on_result(row)
+    return out
+
+
+# ----------------------------------------------------------------------------- results file
+
+
+def config_id(pmap: Any, dataset: Any, conf: LocalizeConfig) -> str:
+    doc = {"map": _fingerprint(pmap), "dataset": str(Path(dataset.root).resolve()), "conf": conf.to_dict()}
+    return hashlib.sha1(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class ResultsWriter:
+    """results.jsonl kept in memory and rewritten atomically (every few lines and at close)."""
+
+    def __init__(self, path: Path, cid: str, method: str, every_n: int = 10, every_s: float = 5.0):
+        from mapping.dataset import atomic_write_text
+
+        self._write = atomic_write_text
+        self.path = Path(path)
+        self.cid, self.method = cid, method
+        self.every_n, self.every_s = every_n, every_s
+        self.other: list[str] = []  # lines of other methods: kept as they are
+        self.mine: list[dict[str, Any]] = []
+        stale: list[str] = []
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                if not line.strip():
+                    continue
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a torn last line from a killed writer: that query is simply redone
+                if not isinstance(row, dict):
+                    continue
+                if row.get("config_id") == cid:
+                    self.mine.append(row)
+                elif row.get("method") == method:
+                    stale.append(line)
+                else:
+                    self.other.append(line)
+        if stale:
+            bak = self.path.with_name(self.path.name + ".stale")
+            kept = bak.read_text() if bak.exists() else ""  # earlier stale lines stay too
+            self._write(bak, kept + "".join(s + "\n" for s in stale))
+            print(f"{self.path}: {len(stale)} line(s) of method {method!r} from another configuration "
+                  f"moved to {bak}", file=sys.stderr)
+        self.done = {r["image"] for r in self.mine}
+        self._pending = 0
+        self._last = time.monotonic()
+
+    def add(self, row: dict[str, Any]) -> None:
+        row = {**row, "config_id": self.cid}
+        self.mine.append(row)
+        self.done.add(row["image"])
+        self._pending += 1
+        if self._pending >= self.every_n or time.monotonic() - self._last > self.every_s:
+            self.flush()
+
+    def flush(self) -> None:
+        text = "".join(line + "\n" for line in self.other) + "".join(json.dumps(r) + "\n" for r in self.mine)
+        self._write(self.path, text)
+        self._pending = 0
+        self._last = time.monotonic()
+
+
+def localize_to_file(
+    map_dir: str | os.PathLike | Any,
+    dataset: str | os.PathLike | Any,
+    out: str | os.PathLike,
+    conf: LocalizeConfig | dict[str, Any] | None = None,
+    images: Iterable[str] | None = None,
+    progress: bool | None = None,
+    feature_cache: str | os.PathLike | None = None,
+) -> list[dict[str, Any]]:
+    """Localize into ``out`` (resuming); returns the lines of this configuration, in query order."""
+    from mapping.dataset import Dataset, load
+
+    conf = LocalizeConfig.from_dict(conf)
+    pmap = _load_map(map_dir) if isinstance(map_dir, (str, os.PathLike)) else map_dir
+    ds = dataset if isinstance(dataset, Dataset) else load(dataset)
+    cid = config_id(pmap, ds, conf)
+    writer = ResultsWriter(Path(out), cid, conf.method)
+    try:
+        localize(pmap, ds, conf, images, skip=writer.done, on_result=writer.add, progress=progress,
+                 feature_cache=feature_cache)
+    finally:
+        writer.flush()
+    wanted = [im.name for im in select_queries(ds, images)]
+    by_name = {r["image"]: r for r in writer.mine}
+    return [by_name[n] for n in wanted if n in by_name]
+
+
+def _load_map(path: str | os.PathLike) -> Any:
+    try:
+        from mapping import PersistentMap
+    except ImportError:
+        from mapping.persistent_map import PersistentMap
+    return PersistentMap.load(Path(path))
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map", metavar="MAPDIR", help="map directory from presist map")
+    parser.add_argument("dataset", metavar="DATASET", help="dataset whose role 'query' images are localized")
+    parser.add_argument("--out", required=True, help="results.jsonl (resumed when it exists)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--threshold", type=float, default=0.25, help="drop matched points with survival below this (0.25)")
+    g.add_argument("--no-prune", action="store_true", help="no survival pruning (the unfiltered baseline)")
+    parser.add_argument("--prune-before-matching", action="store_true",
+                        help="drop low-survival map points before matching instead of pruning the matches")
+    parser.add_argument("--name", help="method label in results/report (default: 'none' or 'prune@THR')")
+    parser.add_argument("--estimator", choices=ESTIMATORS, default="ours",
+                        help="ours: EPnP RANSAC with iteration count; pycolmap: COLMAP LO-RANSAC; opencv: solvePnPRansac")
+    parser.add_argument("--refine", choices=REFINERS, default="lm", help="refinement of our RANSAC's pose (lm)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--images", nargs="+", help="only these query images (names as in images.jsonl)")
+    parser.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for 2D-3D matching (0.8)")
+    parser.add_argument("--matcher", choices=("auto", "brute", "flann"), default="auto")
+    parser.add_argument("--max-error", type=float, default=8.0, help="inlier reprojection threshold in pixels (8)")
+    parser.add_argument("--min-inliers", type=int, default=12, help="inliers needed to call a query localized (12)")
+    parser.add_argument("--confidence", type=float, default=0.99, help="RANSAC confidence p (0.99)")
+    parser.add_argument("--min-iterations", type=int, default=50)
+    parser.add_argument("--max-iterations", type=int, default=10000)
+    parser.add_argument("--sample-size", type=int, default=4, help="EPnP minimal sample size (4)")
+    parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
+
+
+def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
+    return LocalizeConfig(
+        name=args.name,
+        estimator=args.estimator,
+        seed=args.seed,
+        prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
+                          before_matching=args.prune_before_matching),
+        match=MatchConfig(ratio=args.ratio, method=args.matcher),
+        ransac=RansacConfig(
+            sample_size=args.sample_size,
+            max_error_px=args.max_error,
+            confidence=args.confidence,
+            min_iterations=args.min_iterations,
+            max_iterations=args.max_iterations,
+            refine=args.refine,
+            min_inliers=args.min_inliers,
+            seed=args.seed,
+        ),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapping.dataset import DatasetError
+
+    try:
+        conf = config_from_args(args)
+        rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
+                                feature_cache=args.feature_cache)
+    except (DatasetError, LocalizeError, ValueError) as e:
+        if getattr(args, "verbose", False):
+            raise
+        print(f"presist localize: {e}", file=sys.stderr)
+        return 2
+    n = len(rows)
+    ok = sum(r["success"] for r in rows)
+    ratios = [r["inlier_ratio"] for r in rows if r["inlier_ratio"] is not None]
+    iters = [r["iterations"] for r in rows if r["iterations"] is not None]
+    terr = [r["t_err"] for r in rows if r["t_err"] is not None]
+    ratio = f"{np.mean(ratios) * 100:.1f} %" if ratios else "—"
+    its = f"{np.mean(iters):.0f}" if iters else "—"
+    err = f"{np.median(terr):.3f}" if terr else "—"
+    print(f"localize [{conf.method}]: {ok}/{n} localized, inlier ratio {ratio}, iterations {its}, "
+          f"median t err {err} -> {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="presist localize", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    args.verbose = False
+    return run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

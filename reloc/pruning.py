@@ -1,0 +1,94 @@
+"""Survival pruning: drop map points whose probability of still being there at the query time is low.
+
+The survival of point i at time t comes from the map's persistence filter bank,
+``bank.predict(t, index)`` (posterior P(point still exists at t | its observations, its prior)).
+A point is kept when its survival is >= the threshold (the method's 0.25 by default), so
+``threshold = 0`` keeps everything.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class PruneConfigError(ValueError):
+    pass
+
+
+class _Bank(Protocol):
+    def predict(self, t: float, index: np.ndarray | None = None) -> np.ndarray: ...
+
+
+@dataclass
+class PruneConfig:
+    enabled: bool = True
+    threshold: float = 0.25
+    before_matching: bool = False  # prune the map's descriptors before matching instead of the matches
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.threshold <= 1.0:
+            raise PruneConfigError(f"threshold: a survival probability in [0, 1], got {self.threshold}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | "PruneConfig" | None) -> "PruneConfig":
+        if d is None:
+            return cls()
+        if isinstance(d, cls):
+            return d
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise PruneConfigError(f"unknown pruning option(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class PruneResult:
+    keep: np.ndarray  # (K,) bool over the points given
+    survival: np.ndarray  # (K,) float survival probabilities (NaN when pruning is off)
+    time_s: float
+
+    @property
+    def n_kept(self) -> int:
+        return int(self.keep.sum())
+
+
+def survival_at(bank: _Bank, t: float, index: np.ndarray | None = None) -> np.ndarray:
+    """Survival probability of the bank's points (all, or rows ``index``) at time ``t``."""
+    if index is not None:
+        index = np.asarray(index, dtype=np.int64)
+        if index.size == 0:
+            return np.zeros(0)
+    # The bank predicts only forward from each point's last observation; a query older than that
+    # observation is evaluated at the observation (the point was seen then, so it existed at t).
+    last = getattr(bank, "last_time", None)
+    if last is not None:
+        last = np.asarray(last, dtype=np.float64)
+        tt = np.maximum(float(t), last if index is None else last[index])
+        s = np.asarray(bank.predict(tt, index), dtype=np.float64).reshape(-1)
+    else:
+        s = np.asarray(bank.predict(float(t), index), dtype=np.float64).reshape(-1)
+    expected = None if index is None else len(index)
+    if expected is not None and len(s) != expected:
+        raise ValueError(f"filter bank returned {len(s)} survival values for {expected} points")
+    return s
+
+
+def prune(
+    bank: _Bank, t: float, map_idx: np.ndarray | None, conf: PruneConfig | dict[str, Any] | None = None
+) -> PruneResult:
+    """Keep-mask over ``map_idx`` (rows of the map; None: every point) at query time ``t``."""
+    conf = PruneConfig.from_dict(conf)
+    t0 = time.perf_counter()
+    if not conf.enabled:
+        n = len(map_idx) if map_idx is not None else 0
+        return PruneResult(np.ones(n, dtype=bool), np.full(n, np.nan), time.perf_counter() - t0)
+    s = survival_at(bank, t, map_idx)
+    keep = s >= conf.threshold
+    return PruneResult(keep, s, time.perf_counter() - t0)
