@@ -398,6 +398,19 @@ def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig
     }
 
 
+def _auto_key(images: Sequence[ImageRecord], work: Path, config: SfMConfig) -> dict[str, Any]:
+    return {**_mapping_key(images, work / "database.db", config), "poses": "auto",
+            "auto_min_registered": config.auto_min_registered, "auto_max_center_error": config.auto_max_center_error}
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
 def _largest(models: Mapping[int, pycolmap.Reconstruction] | Sequence[pycolmap.Reconstruction]) -> tuple[pycolmap.Reconstruction, int]:
     recs = list(models.values()) if isinstance(models, Mapping) else list(models)
     if not recs:
@@ -624,8 +637,18 @@ def run_sfm(
     poses, check = cfg.poses, None
     if poses == "auto":
         poses = "sfm"
+        auto_path = work / "auto.json"
+        prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
             rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+        elif prev is not None and prev.get("key") == _auto_key(images, work, cfg):
+            # The fallback's extra matches changed the database, so the SfM attempt's own
+            # cache key no longer matches: reuse the decision instead of mapping again.
+            check = prev["check"]
+            poses = "known"
+            reused.append(f"SfM check already done ({auto_path})")
+            notes.append(f"SfM {check['fallback_reason']} in an earlier run: triangulating with the dataset's "
+                         "map poses (--poses known)")
         else:
             try:
                 rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
@@ -651,6 +674,8 @@ def run_sfm(
                     dt = time.perf_counter() - t_match
                     timings["matching_s"] += dt
                     t += dt  # keep mapping_s for mapping
+                atomic_write_text(auto_path, json.dumps({"key": _auto_key(images, work, cfg), "check": check},
+                                                        indent=1, default=float) + "\n")
     if poses == "known":
         rec, num_models = triangulate_known(ds, images, work, camera_ids, cfg, reused)
         if cfg.poses == "known":

@@ -331,6 +331,11 @@ def test_auto_poses_fall_back_to_known_when_sfm_disagrees(fox_sfm, tmp_path):
     assert any("model already reconstructed" in r for r in res.reused)  # the SfM attempt was reused
     im = next(iter(res.reconstruction.images.values()))
     np.testing.assert_allclose(np.asarray(im.cam_from_world().matrix()), ds.image(im.name).cam_from_world, atol=1e-6)
+    # A rerun neither maps nor checks again: the decision and the triangulated model are reused.
+    again = run_sfm(ds, ds.by_role("map"), mine, {"auto_max_center_error": 0.0}, log=lambda s: None)
+    assert again.poses == "known" and again.sfm_check == res.sfm_check
+    assert any("SfM check already done" in r for r in again.reused)
+    assert any("model already triangulated" in r for r in again.reused)
     # Without poses there is nothing to fall back to: SfM is kept.
     nop = [D.ImageRecord(r.name, r.session, r.time, r.camera, r.role, None) for r in ds.by_role("map")]
     res2 = run_sfm(ds, nop, mine, {"auto_max_center_error": 0.0}, log=lambda s: None)
