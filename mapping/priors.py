@@ -85,7 +85,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             p.add_argument("rest", nargs=argparse.REMAINDER)
             p.set_defaults(source=source, _missing=why)
             continue
-        p = sub.add_parser(source, help=(mod.__doc__ or "").strip().splitlines()[0][:80] if mod.__doc__ else None)
+        # A module may describe each of its sources (priors_lang serves three).
+        doc = getattr(mod, "SOURCE_HELP", {}).get(source) or ((mod.__doc__ or "").strip().splitlines() or [None])[0]
+        p = sub.add_parser(source, help=doc)
         _common(p, role=False)  # the module adds its own image selection
         mod.add_arguments(p, source)
         p.set_defaults(source=source)

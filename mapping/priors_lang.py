@@ -30,8 +30,8 @@ from persistence.lang.views import ViewOptions
 
 __all__ = ["add_arguments", "iter_mask_items", "run", "select_images"]
 
-_SOURCE_HELP = {
-    "lang": "three steps: scene description (once per image) + instance description → text-only reasoning",
+SOURCE_HELP = {
+    "lang": "PreSIST-Lang, three steps: scene description (once per image) + instance description → text-only reasoning",
     "lang-single": "baseline: one query with the three images → q25, q75 directly",
     "lang-per-horizon": "baseline: P(still there) at each horizon → least-squares Weibull fit → q25, q75",
 }
@@ -59,7 +59,7 @@ def _positive_int(text: str) -> int:
 def add_arguments(parser: argparse.ArgumentParser, source: str = "lang") -> None:
     if source not in SOURCES:
         raise ValueError(f"priors_lang: source {source!r} is not one of {', '.join(SOURCES)}")
-    parser.description = (parser.description or "") + (" " if parser.description else "") + _SOURCE_HELP[source]
+    parser.description = (parser.description or "") + (" " if parser.description else "") + SOURCE_HELP[source]
     g = parser.add_argument_group("language model server (any OpenAI-compatible chat-completions API)")
     g.add_argument("--endpoint", required=True, metavar="URL",
                    help="API base, e.g. http://127.0.0.1:8000/v1 (vLLM) or http://127.0.0.1:11434/v1 (Ollama); "
