@@ -1,0 +1,112 @@
+"""Where do the 2D-3D outliers of a demo come from, and which ones does pruning remove?
+
+    python scripts/analyze_pruning.py DEMO_DIR [--threshold 0.25] [--max-error 8]
+
+Needs a finished ``presist demo`` directory (dataset with ground truth, ``map_table``,
+``map_oracle``, cached query features). For every query it matches like ``presist localize``,
+then labels each correspondence with ground truth:
+
+* the point's object: the track that most of its map observations fall on (masks), or
+  ``structure`` (no mask: floor, walls, ceiling) — its context from ``tracks.jsonl``;
+* whether that object is still in the store at the query time (``tracks.jsonl``);
+* whether the correspondence is a true inlier: reprojection error under the query's
+  ground-truth pose below ``--max-error`` pixels.
+
+Prints one markdown table: per context, the share of correspondences, their true-inlier rate,
+how many are on departed objects, and the fraction each prior prunes.
+"""
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+def point_tracks(pmap, ds) -> list[str | None]:
+    """Majority track of each map point's observations (None: no mask under most of them)."""
+    rec = pmap.reconstruction
+    names = {int(i): im.name for i, im in rec.images.items()}
+    masks: dict[str, tuple[np.ndarray, dict]] = {}
+    out: list[str | None] = []
+    for pid in pmap.point_ids:
+        votes: dict[str | None, int] = defaultdict(int)
+        for el in rec.points3D[int(pid)].track.elements:
+            name = names[int(el.image_id)]
+            if name not in masks:
+                masks[name] = (ds.load_mask(name), ds.instances(name))
+            m, inst = masks[name]
+            xy = rec.images[int(el.image_id)].points2D[int(el.point2D_idx)].xy - 0.5  # COLMAP -> OpenCV px
+            u, v = int(round(xy[0])), int(round(xy[1]))
+            i = int(m[min(max(v, 0), m.shape[0] - 1), min(max(u, 0), m.shape[1] - 1)]) if m is not None else 0
+            votes[inst[i].track if i in inst else None] += 1
+        out.append(max(votes.items(), key=lambda kv: kv[1])[0])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("demo", type=Path)
+    ap.add_argument("--threshold", type=float, default=0.25)
+    ap.add_argument("--max-error", type=float, default=8.0)
+    a = ap.parse_args(argv)
+
+    from mapping import PersistentMap
+    from mapping.dataset import load
+    from reloc.localize import Localizer, _descriptors_float
+
+    ds = load(a.demo / "dataset")
+    maps = {s: PersistentMap.load(a.demo / f"map_{s}") for s in ("table", "oracle")}
+    if not np.array_equal(maps["table"].point_ids, maps["oracle"].point_ids):
+        raise SystemExit("map_table and map_oracle have different points (not one shared reconstruction)")
+    pmap = maps["table"]
+    tracks = ds.tracks
+    owner = point_tracks(pmap, ds)
+    ctx = np.array(["structure" if t is None else tracks[t].context for t in owner])
+    loc = Localizer(pmap, {"prune": {"enabled": False}}, feature_cache=a.demo / "query_features")
+    K = ds.cameras[ds.by_role("query")[0].camera].K()
+
+    acc: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    n_queries = 0
+    for im in ds.by_role("query"):
+        kp, qd = loc.features(ds, im.name)
+        m = loc.matcher.match(_descriptors_float(qd))
+        X = pmap.xyz[m.map_idx]
+        P = im.cam_from_world  # maps are in the dataset frame (known poses or Sim3 ~ identity)
+        Xc = X @ P[:, :3].T + P[:, 3]
+        uv = Xc[:, :2] / Xc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+        inlier = (Xc[:, 2] > 0) & (np.linalg.norm(uv - kp[m.query_idx], axis=1) < a.max_error)
+        gone = np.array([
+            owner[j] is not None and tracks[owner[j]].first_seen_absent is not None
+            and tracks[owner[j]].first_seen_absent <= im.time for j in m.map_idx
+        ], dtype=bool)
+        pruned = {s: pm.survival(im.time)[m.map_idx] < a.threshold for s, pm in maps.items()}
+        n_queries += 1
+        for c in np.unique(ctx[m.map_idx]):
+            sel = ctx[m.map_idx] == c
+            d = acc[c]
+            d["n"] += sel.sum()
+            d["inl"] += (sel & inlier).sum()
+            d["gone"] += (sel & gone).sum()
+            for s in maps:
+                d[f"pr_{s}"] += (sel & pruned[s]).sum()
+                d[f"pr_{s}_out"] += (sel & pruned[s] & ~inlier).sum()
+            d["out"] += (sel & ~inlier).sum()
+    total = sum(d["n"] for d in acc.values())
+    tot_out = sum(d["out"] for d in acc.values())
+    print(f"{n_queries} queries, {total / n_queries:.0f} correspondences per query, "
+          f"{100 * (1 - tot_out / total):.1f} % true inliers (ground-truth pose, {a.max_error:g} px)\n")
+    print("| point on | share of corr. | true inliers | on departed objects | share of all outliers "
+          "| pruned (table) | pruned (oracle) | outliers pruned (oracle) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for c, d in sorted(acc.items(), key=lambda kv: -kv[1]["n"]):
+        n = d["n"]
+        print(f"| {c} | {100 * n / total:.1f} % | {100 * d['inl'] / n:.1f} % | {100 * d['gone'] / n:.1f} % | "
+              f"{100 * d['out'] / tot_out:.1f} % | {100 * d['pr_table'] / n:.1f} % | {100 * d['pr_oracle'] / n:.1f} % | "
+              f"{100 * d['pr_oracle_out'] / max(d['out'], 1):.1f} % |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
