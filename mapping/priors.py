@@ -166,11 +166,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="presist priors")
-    add_arguments(p)
-    args = p.parse_args(argv)
-    args.verbose = False
-    return run(args)
+    from reloc.cli import stage_main
+
+    return stage_main("priors", argv)
 
 
 if __name__ == "__main__":

@@ -343,11 +343,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="presist synth", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    args.verbose = False
-    return run(args)
+    from reloc.cli import stage_main
+
+    return stage_main("synth", argv)
 
 
 if __name__ == "__main__":

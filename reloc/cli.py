@@ -65,5 +65,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def stage_main(command: str, argv: list[str] | None = None) -> int:
+    """``python -m <stage module> ARGS`` runs as ``presist <command> ARGS``."""
+    return main([command, *(sys.argv[1:] if argv is None else argv)])
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -20,12 +20,13 @@ import sys
 import time
 import zlib
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .config import DictConfig
 from .evaluate import query_errors
 from .matching import DescriptorMatcher, MatchConfig
 from .pruning import PruneConfig, prune
@@ -39,7 +40,10 @@ class LocalizeError(ValueError):
 
 
 @dataclass
-class LocalizeConfig:
+class LocalizeConfig(DictConfig):
+    _error = LocalizeError
+    _what = "localize option"
+
     name: str | None = None  # method label in results/report; default "none" or "prune@<thr>"
     estimator: str = "ours"  # ours | pycolmap | opencv
     seed: int = 0
@@ -60,18 +64,6 @@ class LocalizeConfig:
         if self.name:
             return self.name
         return f"prune@{self.prune.threshold:g}" if self.prune.enabled else "none"
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | "LocalizeConfig" | None) -> "LocalizeConfig":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise LocalizeError(f"unknown localize option(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -527,11 +519,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="presist localize", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    args.verbose = False
-    return run(args)
+    from reloc.cli import stage_main
+
+    return stage_main("localize", argv)
 
 
 if __name__ == "__main__":

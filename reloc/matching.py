@@ -9,10 +9,12 @@ results are not bit-reproducible. Exact search is the default for maps up to 50k
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from .config import DictConfig
 
 METHODS = ("auto", "brute", "flann")
 
@@ -22,7 +24,10 @@ class MatchConfigError(ValueError):
 
 
 @dataclass
-class MatchConfig:
+class MatchConfig(DictConfig):
+    _error = MatchConfigError
+    _what = "matching option"
+
     ratio: float = 0.8  # accept when d1 < ratio * d2 (distances, not squared)
     method: str = "auto"  # auto | brute | flann
     flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many points
@@ -36,21 +41,6 @@ class MatchConfig:
             raise MatchConfigError(f"ratio: must be in (0, 1], got {self.ratio}")
         if self.method not in METHODS:
             raise MatchConfigError(f"method: expected one of {METHODS}, got {self.method!r}")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | "MatchConfig" | None) -> "MatchConfig":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise MatchConfigError(f"unknown matching option(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

@@ -8,10 +8,12 @@ A point is kept when its survival is >= the threshold (the method's 0.25 by defa
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from .config import DictConfig
 
 
 class PruneConfigError(ValueError):
@@ -23,7 +25,10 @@ class _Bank(Protocol):
 
 
 @dataclass
-class PruneConfig:
+class PruneConfig(DictConfig):
+    _error = PruneConfigError
+    _what = "pruning option"
+
     enabled: bool = True
     threshold: float = 0.25
     before_matching: bool = False  # prune the map's descriptors before matching instead of the matches
@@ -31,21 +36,6 @@ class PruneConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:
             raise PruneConfigError(f"threshold: a survival probability in [0, 1], got {self.threshold}")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | "PruneConfig" | None) -> "PruneConfig":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise PruneConfigError(f"unknown pruning option(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

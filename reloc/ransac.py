@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from .config import DictConfig
 from .refine import refine_gtsam, refine_lm, rodrigues_batch, rotation_to_rvec
 
 ESTIMATORS = ("ours", "pycolmap", "opencv")
@@ -37,7 +38,10 @@ class RansacConfigError(ValueError):
 
 
 @dataclass
-class RansacConfig:
+class RansacConfig(DictConfig):
+    _error = RansacConfigError
+    _what = "RANSAC option"
+
     sample_size: int = 4  # EPnP needs >= 4 points
     max_error_px: float = 8.0  # inlier threshold on the reprojection error (OpenCV's default)
     confidence: float = 0.99
@@ -68,21 +72,6 @@ class RansacConfig:
             raise RansacConfigError(f"refine: expected one of {REFINERS}, got {self.refine!r}")
         if self.batch_size < 1:
             raise RansacConfigError(f"batch_size: must be >= 1, got {self.batch_size}")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | "RansacConfig" | None) -> "RansacConfig":
-        if d is None:
-            return cls()
-        if isinstance(d, cls):
-            return d
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise RansacConfigError(f"unknown RANSAC option(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**d)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 @dataclass

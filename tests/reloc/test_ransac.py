@@ -10,7 +10,6 @@ from reloc.evaluate import pose_errors
 from reloc.ransac import (
     RansacConfig,
     RansacConfigError,
-    epnp_ransac,
     estimate_pose,
     normalize_points,
     num_trials,
