@@ -297,13 +297,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", metavar="DIR", help="COLMAP work dir (default MAPDIR.work); a rerun resumes from it")
     s = parser.add_argument_group("reconstruction")
     s.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="auto: exhaustive up to --exhaustive-max images, above it sequential + retrieval "
+                   help="auto: exhaustive up to --exhaustive-max images, above it sequential (+ retrieval) "
                         "(spatial with --poses known)")
     s.add_argument("--exhaustive-max", type=int, default=SfMConfig.exhaustive_max_images, metavar="N")
     s.add_argument("--overlap", type=int, default=SfMConfig.sequential_overlap, metavar="N",
                    help="sequential matcher: neighbours in time order")
-    s.add_argument("--retrieval", type=int, default=SfMConfig.retrieval_num_images, metavar="N",
-                   help="sequential/retrieval matcher: bag-of-words neighbours per image (0: none)")
+    s.add_argument("--retrieval", type=int, default=None, metavar="N",
+                   help="sequential/retrieval matcher: bag-of-words neighbours per image (0: none; "
+                        "default 8 when the map images span several sessions, else 0)")
     s.add_argument("--poses", choices=("auto", "sfm", "known"), default="auto",
                    help="sfm: estimate poses; known: keep the dataset's map poses fixed and only triangulate "
                         "points (scenes SfM cannot disambiguate, e.g. repeated shelves); auto (default): sfm, "

@@ -53,7 +53,11 @@ class SfMConfig:
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
     sequential_overlap: int = 8  # neighbours in (time, name) order, plus i+2^j beyond
-    retrieval_num_images: int = 8  # bag-of-words neighbours per image (cross-session links)
+    # Bag-of-words neighbours per image, for links across sessions. None: 8 when the map images
+    # come from several sessions, else 0: within one walk the sequential pairs (with their 2^j
+    # loop hints) suffice, and retrieval mostly links copies of the same product in other
+    # aisles, which folded the synthetic store's aisles onto each other (24 % centre error).
+    retrieval_num_images: int | None = None
     refine_intrinsics: bool = False  # known intrinsics stay fixed unless asked
     default_focal_length_factor: float = 1.2  # focal = factor * max(w, h) without EXIF
     min_num_matches: int = 15
@@ -309,6 +313,13 @@ def retrieval_pairs(
     return sorted(out)
 
 
+def retrieval_neighbours(images: Sequence[ImageRecord], config: SfMConfig) -> int:
+    """Retrieval neighbours per image: the configured number, else 8 for multi-session maps, else 0."""
+    if config.retrieval_num_images is not None:
+        return int(config.retrieval_num_images)
+    return 8 if len({im.session for im in images}) > 1 else 0
+
+
 def make_pairs(
     images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path
 ) -> list[tuple[str, str]]:
@@ -323,11 +334,12 @@ def make_pairs(
     pairs: set[tuple[str, str]] = set()
     if matcher == "sequential":
         pairs |= {tuple(sorted(p)) for p in sequential_pairs(order, config.sequential_overlap)}
-    if config.retrieval_num_images > 0 or matcher == "retrieval":
+    k = retrieval_neighbours(images, config)
+    if k > 0 or matcher == "retrieval":
         with pycolmap.Database.open(db_path) as db:
             ims = _db_images(db)
             desc = {n: np.asarray(db.read_descriptors(ims[n].image_id).data) for n in order}
-        k = config.retrieval_num_images if config.retrieval_num_images > 0 else 10
+        k = k if k > 0 else 10
         pairs |= set(retrieval_pairs(desc, k, seed=config.seed))
     return sorted(pairs)
 

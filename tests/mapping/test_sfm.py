@@ -20,6 +20,7 @@ from mapping.sfm import (
     choose_matcher,
     colmap_params,
     exhaustive_pairs,
+    retrieval_neighbours,
     retrieval_pairs,
     run_sfm,
     sequential_pairs,
@@ -188,6 +189,16 @@ def test_retrieval_pairs_find_visual_neighbours():
     same = [a.split("_")[0] == b.split("_")[0] for a, b in pairs]
     assert all(same)
     assert {a.split("_")[0] for a, _ in pairs} == {"g0", "g1", "g2", "g3"}
+
+
+def test_retrieval_only_links_sessions_unless_asked():
+    """One walk: sequential pairs only (retrieval linked product copies across aisles); several sessions: 8."""
+    one = [D.ImageRecord(f"{i}.jpg", "day0", float(i), "c", "map", None) for i in range(5)]
+    two = one + [D.ImageRecord("x.jpg", "day1", 9e4, "c", "map", None)]
+    assert retrieval_neighbours(one, SfMConfig()) == 0
+    assert retrieval_neighbours(two, SfMConfig()) == 8
+    assert retrieval_neighbours(one, SfMConfig(retrieval_num_images=3)) == 3
+    assert retrieval_neighbours(two, SfMConfig(retrieval_num_images=0)) == 0
 
 
 # ----------------------------------------------------------------------------- Sim3
