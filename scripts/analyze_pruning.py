@@ -73,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         kp, qd = loc.features(ds, im.name)
         m = loc.matcher.match(_descriptors_float(qd))
         X = pmap.xyz[m.map_idx]
-        P = im.cam_from_world  # maps are in the dataset frame (known poses or Sim3 ~ identity)
+        if pmap.sim3 is not None:  # SfM maps: into the ground-truth frame of the query poses
+            X = pmap.sim3.apply(X)
+        P = im.cam_from_world
         Xc = X @ P[:, :3].T + P[:, 3]
         uv = Xc[:, :2] / Xc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
         inlier = (Xc[:, 2] > 0) & (np.linalg.norm(uv - kp[m.query_idx], axis=1) < a.max_error)
