@@ -30,6 +30,7 @@ demo: setup
 bench: setup
 	$(PY) scripts/bench_filter.py
 	$(PY) scripts/bench_ransac.py
+	$(PY) scripts/bench_synth.py
 
 clean:
 	rm -rf $(VENV) demo_out
