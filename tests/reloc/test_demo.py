@@ -64,3 +64,25 @@ def test_demo_refuses_a_different_preset_in_the_same_dir(demo):
     out, *_ = demo
     with pytest.raises(DemoError, match="preset"):
         run_demo(out, preset="default", seed=0)
+
+
+def test_analyze_pruning_labels_every_correspondence(demo, capsys):
+    """scripts/analyze_pruning.py on the finished tiny demo: shares add up, transient points are pruned."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "analyze_pruning.py"
+    spec = importlib.util.spec_from_file_location("analyze_pruning", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, *_ = demo
+    capsys.readouterr()
+    assert mod.main([str(out)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "%" in line]
+    assert lines
+    rows = {c[0]: c[1:] for c in ([x.strip() for x in line.strip("|").split("|")] for line in lines)}
+    assert sum(float(v[0].rstrip(" %")) for v in rows.values()) == pytest.approx(100.0, abs=0.5)
+    # The true prior never prunes structure or fixtures, which never leave.
+    for ctx in ("structure", "fixture"):
+        if ctx in rows:
+            assert float(rows[ctx][5].rstrip(" %")) == 0.0
