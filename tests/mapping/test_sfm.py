@@ -5,6 +5,7 @@ The fox/lund helpers here are shared with test_build.py (imported from this modu
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -27,7 +28,9 @@ from mapping.sfm import (
 )
 from mapping.sim3 import Sim3, fit_sim3_to_poses, pose_errors, umeyama
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+# The read-only photo collection beside the checkout (../shared/data); PRESIST_SHARED_DATA points
+# elsewhere (e.g. from a clone in /tmp). Tests that need it skip, saying where they looked.
+SHARED = Path(os.environ.get("PRESIST_SHARED_DATA") or Path(__file__).resolve().parents[2].parent / "shared" / "data")
 FOX = SHARED / "fox"
 LUND = SHARED / "lund" / "images"
 
@@ -44,7 +47,7 @@ def fox_dataset(out: Path, n: int = 12, width: int = 540) -> Path:
     c2w_cv = c2w_gl @ diag(1, -1, -1, 1), cam_from_world = inv(c2w_cv)[:3].
     """
     if not (FOX / "transforms.json").is_file():
-        pytest.skip(f"fox photos not found at {FOX}")
+        pytest.skip(f"fox photos not found at {FOX} (set PRESIST_SHARED_DATA to the shared data folder)")
     doc = json.loads((FOX / "transforms.json").read_text())
     W, H = int(doc["w"]), int(doc["h"])
     s = width / W
@@ -74,7 +77,7 @@ def lund_dataset(out: Path, n: int = 10) -> Path:
 
     src = sorted(LUND.glob("*.jpg"))[:n]
     if len(src) < n:
-        pytest.skip(f"lund photos not found at {LUND}")
+        pytest.skip(f"lund photos not found at {LUND} (set PRESIST_SHARED_DATA to the shared data folder)")
     (out / "images").mkdir(parents=True, exist_ok=True)
     recs = []
     for i, p in enumerate(src):
