@@ -7,7 +7,7 @@ OUT/
   priors_table.jsonl     class-only table prior        priors_oracle.jsonl  true per-track prior
   sfm_work/              ONE COLMAP reconstruction, shared by both maps (only the priors differ)
   map_table/ map_oracle/ persistence-aware maps
-  query_features/         query SIFT, extracted once for the three localization runs
+  query_features/        query SIFT, extracted once before the three (timed) localization runs
   results/{none,table,oracle}.jsonl   localization of every query image
   report/                report.json, report.md, PNG plots
 ```
@@ -103,6 +103,21 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
         _stage(state, f"map_{src}", [maps[src] / "map.json"],
                lambda src=src: build_map(ds_dir, maps[src], priors[src], map_conf, work=work, verbose=verbose,
                                          log=lambda s: log(f"  {s}")), log)
+    def extract_query_features() -> None:
+        # Before any timed run, so that no method's matching shares the CPU with SIFT threads
+        # (the first method's query time was ~30 % higher when it extracted as it went).
+        from tqdm import tqdm
+
+        from mapping import PersistentMap
+        from mapping.dataset import load
+        from reloc.localize import Localizer, select_queries
+
+        ds = load(ds_dir)
+        loc = Localizer(PersistentMap.load(maps["table"]), LocalizeConfig(seed=seed), feature_cache=out / "query_features")
+        for im in tqdm(select_queries(ds), desc="query SIFT", unit="img"):
+            loc.features(ds, im.name)
+
+    _stage(state, "query_features", [out / "query_features"], extract_query_features, log)
     plans = {
         "none": (maps["table"], PruneConfig(enabled=False)),
         "table": (maps["table"], PruneConfig(threshold=0.25)),

@@ -54,7 +54,7 @@ def test_demo_rerun_reuses_every_stage(demo):
     logs: list[str] = []
     rep2 = run_demo(out, preset="tiny", seed=0, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == 8  # synth, 2 priors, 2 maps, 3 localizations
+    assert len(reused) == 9  # synth, 2 priors, 2 maps, query features, 3 localizations
     after = {m: (out / "results" / f"{m}.jsonl").read_text() for m in before}
     assert after == before
     assert rep2["methods"] == rep["methods"]
