@@ -330,10 +330,14 @@ def localize(
     on_result: Callable[[dict[str, Any]], None] | None = None,
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
+    verbose: bool = False,
 ) -> list[dict[str, Any]]:
     """Localize the dataset's query images (or ``images``) against the map; one dict per query."""
     from tqdm import tqdm
 
+    from mapping.sfm import quiet_colmap
+
+    quiet_colmap(verbose)  # COLMAP's SIFT logs at INFO
     loc = Localizer(pmap, conf, feature_cache)
     queries = [im for im in select_queries(dataset, images) if not skip or im.name not in skip]
     out = []
@@ -416,6 +420,7 @@ def localize_to_file(
     images: Iterable[str] | None = None,
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
+    verbose: bool = False,
 ) -> list[dict[str, Any]]:
     """Localize into ``out`` (resuming); returns the lines of this configuration, in query order."""
     from mapping.dataset import Dataset, load
@@ -427,7 +432,7 @@ def localize_to_file(
     writer = ResultsWriter(Path(out), cid, conf.method)
     try:
         localize(pmap, ds, conf, images, skip=writer.done, on_result=writer.add, progress=progress,
-                 feature_cache=feature_cache)
+                 feature_cache=feature_cache, verbose=verbose)
     finally:
         writer.flush()
     wanted = [im.name for im in select_queries(ds, images)]
@@ -499,7 +504,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         conf = config_from_args(args)
         rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
-                                feature_cache=args.feature_cache)
+                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise
