@@ -18,7 +18,6 @@ from mapping.features import extract_sift
 from mapping.persistent_map import MapError
 from persistence.priors_file import PriorRecord, write_priors
 from reloc.cli import main
-from tests.mapping.test_sfm import fox_sfm  # noqa: F401  (session fixture: fox reconstructed once)
 
 OBJECT_Q = (600.0, 7200.0)
 
@@ -47,7 +46,7 @@ def _sphere_outline(cam: D.Camera, P: np.ndarray, center: np.ndarray, r: float) 
 
 
 @pytest.fixture(scope="module")
-def fox_masked(fox_sfm, tmp_path_factory):  # noqa: F811
+def fox_masked(fox_sfm, tmp_path_factory):
     """The fox dataset again, with mask id 1 = a sphere around the fox (prior OBJECT_Q) and
     id 2 = a corner square that has no prior line; built into a map reusing the SfM work dir."""
     ds0, work, _ = fox_sfm
@@ -204,7 +203,7 @@ def test_rebuild_reuses_work_and_replaces_the_map(fox_masked):
     build_map(ds, pmap.root, pmap.meta["priors"]["path"], work=work, log=lambda s: None)
 
 
-def test_cli_map_without_masks_says_so_once(fox_sfm, tmp_path, capsys):  # noqa: F811
+def test_cli_map_without_masks_says_so_once(fox_sfm, tmp_path, capsys):
     ds, work, _ = fox_sfm
     out = tmp_path / "m"
     assert main(["map", str(ds.root), "--out", str(out), "--work", str(work)]) == 0
