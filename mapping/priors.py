@@ -166,9 +166,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reloc.cli import stage_main
+    from mapping.stage_cli import stage_main
 
-    return stage_main("priors", argv)
+    return stage_main(sys.modules[__name__], "priors", argv)
 
 
 if __name__ == "__main__":

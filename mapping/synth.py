@@ -343,9 +343,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reloc.cli import stage_main
+    from mapping.stage_cli import stage_main
 
-    return stage_main("synth", argv)
+    return stage_main(sys.modules[__name__], "synth", argv)
 
 
 if __name__ == "__main__":
