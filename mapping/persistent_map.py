@@ -61,8 +61,7 @@ class PersistentMap:
         A point last seen by the map after ``t`` is evaluated at that last sighting
         (it was seen then, so it was there at ``t``) instead of raising.
         """
-        tt = np.maximum(float(t), self.bank.last_time)
-        return self.bank.predict(tt)
+        return self.bank.predict_clamped(t)
 
     def camera_ids(self) -> dict[str, int]:
         """Dataset camera id -> COLMAP camera id of the map's cameras."""

@@ -495,6 +495,12 @@ class FilterBank:
         return out.reshape(()) if sel0.scalar else out
 
     # ------------------------------------------------------------------ update
+    def predict_clamped(self, t: float, index: IndexLike = None) -> NDArray[np.float64]:
+        """``predict`` at max(t, last_time) per filter: a filter last observed after ``t`` gives its
+        posterior at that observation instead of raising (a map queried before its own last sightings)."""
+        last = self._last_time if index is None else self._last_time[np.asarray(index, dtype=np.intp)]
+        return self.predict(np.maximum(float(t), last), index)
+
     def update(self, index: IndexLike, detected: ArrayLike, t: ArrayLike, p_miss: ArrayLike, p_false: ArrayLike) -> None:
         """Fold one observation into each selected filter (see the class docstring).
 

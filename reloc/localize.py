@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from mapping.features import descriptors_to_float
+
 from .config import DictConfig
 from .evaluate import query_errors
 from .matching import DescriptorMatcher, MatchConfig
@@ -74,40 +76,23 @@ class LocalizeConfig(DictConfig):
 # ----------------------------------------------------------------------------- map helpers
 
 
-def _deep_get(d: Any, *paths: tuple[str, ...]) -> Any:
-    for path in paths:
-        cur = d
-        for key in path:
-            if not isinstance(cur, dict) or key not in cur:
-                cur = None
-                break
-            cur = cur[key]
-        if cur is not None:
-            return cur
-    return None
-
-
 def map_sift_conf(pmap: Any) -> dict[str, Any] | None:
-    meta = getattr(pmap, "meta", {}) or {}
-    conf = _deep_get(meta, ("sift",), ("sfm", "sift"), ("config", "sift"), ("features", "sift"),
-                     ("config", "sfm", "sift"), ("sfm_config", "sift"))
+    """The SIFT options the map was built with (map.json ``sift``), so queries get the same features."""
+    conf = pmap.meta.get("sift")
     return dict(conf) if isinstance(conf, dict) else None
 
 
 def map_st_time(pmap: Any) -> float | None:
-    meta = getattr(pmap, "meta", {}) or {}
-    v = _deep_get(meta, ("timings", "S_T_s"), ("timings", "st_time_s"), ("timings", "st_s"),
-                  ("st_time_s",), ("timings", "persistence_s"))
+    v = pmap.meta.get("timings", {}).get("S_T_s")
     return float(v) if isinstance(v, (int, float)) else None
 
 
 def map_time(pmap: Any) -> float:
     """Reference time for ``days_since_map``: the map's recorded map time, else the earliest t0."""
-    meta = getattr(pmap, "meta", {}) or {}
-    v = _deep_get(meta, ("map_time",), ("map_time_s",), ("time", "map"), ("times", "map_end"))
+    v = pmap.meta.get("map_time")
     if isinstance(v, (int, float)):
         return float(v)
-    t0 = np.asarray(getattr(pmap, "t0", []), dtype=np.float64)
+    t0 = np.asarray(pmap.t0, dtype=np.float64)
     return float(t0.min()) if t0.size else 0.0
 
 
@@ -129,37 +114,13 @@ def query_intrinsics(pmap: Any, ds: Any, im: Any) -> tuple[np.ndarray, np.ndarra
     cam = ds.cameras[im.camera]
     if cam.params is not None:
         return cam.K(), cam.dist_coeffs(), (cam.width, cam.height)
-    if hasattr(pmap, "opencv_intrinsics"):
-        got = pmap.opencv_intrinsics(im.camera)
-        if got is not None:
-            return got[0], got[1], (cam.width, cam.height)
-    from mapping.dataset import Camera
-
-    rec = getattr(pmap, "reconstruction", None)
-    if rec is not None:
-        # A map image taken with the same dataset camera carries SfM's estimate of it.
-        map_names = {m.name for m in ds.by_role("map") if m.camera == im.camera}
-        for image in rec.images.values():
-            if image.name in map_names:
-                c = rec.cameras[image.camera_id]
-                model = c.model.name if hasattr(c.model, "name") else str(c.model)
-                params = [float(v) for v in c.params]
-                # COLMAP principal points are in COLMAP pixels (+0.5): shift to OpenCV.
-                pc = Camera(im.camera, model, cam.width, cam.height, params)
-                K = pc.K()
-                K[0, 2] -= 0.5
-                K[1, 2] -= 0.5
-                return K, pc.dist_coeffs(), (cam.width, cam.height)
+    got = pmap.opencv_intrinsics(im.camera)  # SfM's estimate of that camera
+    if got is not None:
+        return got[0], got[1], (cam.width, cam.height)
     raise LocalizeError(
         f"camera {im.camera!r} of query {im.name} has unknown intrinsics (params: null in cameras.json) "
-        "and no map image with that camera was reconstructed; give its params in cameras.json"
+        "and the map has no camera with that id; give its params in cameras.json"
     )
-
-
-def _descriptors_float(d: np.ndarray) -> np.ndarray:
-    f = np.asarray(d, dtype=np.float32)
-    n = np.linalg.norm(f, axis=1, keepdims=True)
-    return f / np.maximum(n, 1e-12)
 
 
 def query_seed(seed: int, image: str) -> int:
@@ -184,7 +145,7 @@ class Localizer:
         self.feature_cache = Path(feature_cache) if feature_cache is not None else None
         self.conf = LocalizeConfig.from_dict(conf)
         self.xyz = np.asarray(pmap.xyz, dtype=np.float64)
-        self.desc = _descriptors_float(pmap.descriptors)
+        self.desc = descriptors_to_float(pmap.descriptors)
         if len(self.desc) != len(self.xyz):
             raise LocalizeError(f"map {getattr(pmap, 'root', '')}: {len(self.desc)} descriptors for {len(self.xyz)} points")
         self.sift = self.conf.sift if self.conf.sift is not None else map_sift_conf(pmap)
@@ -243,7 +204,7 @@ class Localizer:
         conf = self.conf
         t_prune = 0.0
         t0 = time.perf_counter()
-        qdesc = _descriptors_float(qdesc)  # same unit-L2 float rows as the map's
+        qdesc = descriptors_to_float(qdesc)  # same unit-L2 float rows as the map's
         if conf.prune.enabled and conf.prune.before_matching:
             pr = prune(self.pmap.bank, im.time, np.arange(len(self.xyz)), conf.prune)
             t_prune += pr.time_s
@@ -441,10 +402,8 @@ def localize_to_file(
 
 
 def _load_map(path: str | os.PathLike) -> Any:
-    try:
-        from mapping import PersistentMap
-    except ImportError:
-        from mapping.persistent_map import PersistentMap
+    from mapping import PersistentMap
+
     return PersistentMap.load(Path(path))
 
 

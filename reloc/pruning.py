@@ -9,19 +9,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
+
+from persistence.filter import FilterBank
 
 from .config import DictConfig
 
 
 class PruneConfigError(ValueError):
     pass
-
-
-class _Bank(Protocol):
-    def predict(self, t: float, index: np.ndarray | None = None) -> np.ndarray: ...
 
 
 @dataclass
@@ -49,29 +47,14 @@ class PruneResult:
         return int(self.keep.sum())
 
 
-def survival_at(bank: _Bank, t: float, index: np.ndarray | None = None) -> np.ndarray:
-    """Survival probability of the bank's points (all, or rows ``index``) at time ``t``."""
-    if index is not None:
-        index = np.asarray(index, dtype=np.int64)
-        if index.size == 0:
-            return np.zeros(0)
-    # The bank predicts only forward from each point's last observation; a query older than that
-    # observation is evaluated at the observation (the point was seen then, so it existed at t).
-    last = getattr(bank, "last_time", None)
-    if last is not None:
-        last = np.asarray(last, dtype=np.float64)
-        tt = np.maximum(float(t), last if index is None else last[index])
-        s = np.asarray(bank.predict(tt, index), dtype=np.float64).reshape(-1)
-    else:
-        s = np.asarray(bank.predict(float(t), index), dtype=np.float64).reshape(-1)
-    expected = None if index is None else len(index)
-    if expected is not None and len(s) != expected:
-        raise ValueError(f"filter bank returned {len(s)} survival values for {expected} points")
-    return s
+def survival_at(bank: FilterBank, t: float, index: np.ndarray | None = None) -> np.ndarray:
+    """Survival probability of the bank's points (all, or rows ``index``) at time ``t``; a point the
+    map saw after ``t`` is evaluated at that sighting (it existed then)."""
+    return bank.predict_clamped(t, None if index is None else np.asarray(index, dtype=np.int64))
 
 
 def prune(
-    bank: _Bank, t: float, map_idx: np.ndarray | None, conf: PruneConfig | dict[str, Any] | None = None
+    bank: FilterBank, t: float, map_idx: np.ndarray | None, conf: PruneConfig | dict[str, Any] | None = None
 ) -> PruneResult:
     """Keep-mask over ``map_idx`` (rows of the map; None: every point) at query time ``t``."""
     conf = PruneConfig.from_dict(conf)

@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from mapping import PersistentMap
     from mapping.dataset import load
-    from reloc.localize import Localizer, _descriptors_float
+    from mapping.features import descriptors_to_float
+    from reloc.localize import Localizer
 
     ds = load(a.demo / "dataset")
     maps = {s: PersistentMap.load(a.demo / f"map_{s}") for s in ("table", "oracle")}
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     n_queries = 0
     for im in ds.by_role("query"):
         kp, qd = loc.features(ds, im.name)
-        m = loc.matcher.match(_descriptors_float(qd))
+        m = loc.matcher.match(descriptors_to_float(qd))
         X = pmap.xyz[m.map_idx]
         if pmap.sim3 is not None:  # SfM maps: into the ground-truth frame of the query poses
             X = pmap.sim3.apply(X)

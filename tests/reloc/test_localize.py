@@ -54,7 +54,7 @@ def scene():
     pmap = PersistentMap(
         root=None, reconstruction=pycolmap.Reconstruction(), point_ids=np.arange(n, dtype=np.int64),
         xyz=X_map, q25=q25, q75=q75, k=bank.k, lam=bank.lam, t0=bank.t0, votes=np.ones(n, np.int32),
-        bank=bank, descriptors=desc, sim3=sim3, meta={"timings": {"st_time_s": 0.25}},
+        bank=bank, descriptors=desc, sim3=sim3, meta={"timings": {"S_T_s": 0.25}},
     )
     kp = Xc[:, :2] / Xc[:, 2:] * F + K[:2, 2] + rng.normal(0, 0.7, (n, 2))
     kp[n_static:] = rng.uniform([0, 0], [640, 480], (n_moved, 2))  # moved objects
