@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from mapping.dataset import Dataset, DatasetError, load
 from mapping.persistent_map import PersistentMap
 from mapping.sfm import MATCHERS, SfMConfig, SfMError, config_dict, run_sfm
 from mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
+from persistence.config import DictConfig
 
 
 class BuildError(ValueError):
@@ -37,25 +38,15 @@ class BuildError(ValueError):
 
 
 @dataclass
-class MapConfig:
+class MapConfig(DictConfig):
+    _error: ClassVar[type[Exception]] = BuildError
+    _what: ClassVar[str] = "map option"
+
     background_q25: float = BACKGROUND_Q25
     background_q75: float = BACKGROUND_Q75
     p_miss: float = 0.2  # filter init: one detection per distinct map observation time
     p_false: float = 0.05
     sfm: SfMConfig = field(default_factory=SfMConfig)
-
-    @classmethod
-    def from_any(cls, value: MapConfig | Mapping[str, Any] | None) -> MapConfig:
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        d = dict(value)
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise BuildError(f"map option(s) {sorted(unknown)} unknown; valid: {', '.join(cls.__dataclass_fields__)}")
-        d["sfm"] = SfMConfig.from_any(d.get("sfm"))
-        return cls(**d)
 
     def __post_init__(self) -> None:
         if not 0 < self.background_q25 < self.background_q75:

@@ -20,7 +20,8 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from mapping.dataset import Dataset, DatasetError, atomic_write_text, load
+from mapping.dataset import Dataset, DatasetError, load
+from persistence.atomic import atomic_write_text
 from persistence.lang import PROMPT_VERSION
 from persistence.lang.cache import ResponseCache, default_cache_dir
 from persistence.lang.client import ClientConfig, LangError, api_key_from_env

@@ -21,12 +21,14 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pycolmap
 
-from mapping.dataset import Camera, Dataset, ImageRecord, atomic_write_text, opencv_to_colmap_px
+from mapping.dataset import Camera, Dataset, ImageRecord, opencv_to_colmap_px
+from persistence.atomic import atomic_write_text
+from persistence.config import DictConfig
 from mapping.features import resolve_conf, sift_options
 
 MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
@@ -38,7 +40,9 @@ class SfMError(RuntimeError):
 
 
 @dataclass
-class SfMConfig:
+class SfMConfig(DictConfig):
+    _what: ClassVar[str] = "SfM option"
+
     matcher: str = "auto"  # auto: exhaustive up to exhaustive_max_images, else sequential (spatial with known poses)
     # sfm: poses from incremental mapping. known: the dataset's map poses are kept fixed and
     # only points are triangulated (for scenes SfM cannot disambiguate, e.g. repeated shelves).
@@ -68,16 +72,7 @@ class SfMConfig:
     retry_below_fraction: float = 0.5
     sift: dict[str, Any] = field(default_factory=dict)
 
-    @classmethod
-    def from_any(cls, value: SfMConfig | Mapping[str, Any] | None) -> SfMConfig:
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        unknown = set(value) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"SfM option(s) {sorted(unknown)} unknown; valid: {', '.join(cls.__dataclass_fields__)}")
-        return cls(**dict(value))
+
 
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -49,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from persistence.atomic import atomic_open
 from persistence.weibull import check_weibull_params, weibull_from_quantiles
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "FilterBank", "PersistenceFilter"]
@@ -701,18 +701,9 @@ class FilterBank:
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the bank to a .npz (plain arrays, no pickle), atomically."""
         path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
-                         **{name: getattr(self, "_" + name) for name in _FIELDS})
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_open(path, "wb") as f:
+            np.savez(f, format=np.array(FORMAT_NAME), version=np.array(FORMAT_VERSION),
+                     **{name: getattr(self, "_" + name) for name in _FIELDS})
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> FilterBank:

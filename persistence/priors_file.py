@@ -19,13 +19,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from persistence.atomic import atomic_open
 
 __all__ = ["PriorRecord", "PriorsFileError", "priors_table", "read_priors", "write_priors"]
 
@@ -222,18 +223,9 @@ def write_priors(path: str | os.PathLike[str], records: Iterable[PriorRecord]) -
         lines = [json.dumps(obj, allow_nan=False, ensure_ascii=False) for obj in objs]
     except (TypeError, ValueError) as exc:
         raise PriorsFileError([f"extra: not JSON-serializable: {exc}"], header="cannot write priors") from exc
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            for line in lines:
-                f.write(line + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "w", encoding="utf-8") as f:
+        for line in lines:
+            f.write(line + "\n")
 
 
 def priors_table(records: Iterable[PriorRecord]) -> dict[tuple[str, int], tuple[float, float]]:

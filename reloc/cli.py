@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
+
+from mapping.stage_cli import run_stage
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("mapping.synth", "generate the synthetic multi-day grocery store dataset"),
+    "synth": ("mapping.synth.generate", "generate the synthetic multi-day grocery store dataset"),
     "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
@@ -37,12 +38,6 @@ def _top_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbose = "--verbose" in argv
-    if verbose:
-        argv.remove("--verbose")
-    else:
-        # COLMAP logs every image at INFO; keep the console for progress bars.
-        os.environ.setdefault("GLOG_minloglevel", "2")
     cmd = next((a for a in argv if not a.startswith("-")), None)
     if cmd not in COMMANDS:
         parser = _top_parser()
@@ -53,21 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if ("-h" in argv or "--help" in argv) else 2
     argv.remove(cmd)
     module_name, help_ = COMMANDS[cmd]
-    module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"presist {cmd}", description=help_)
-    module.add_arguments(parser)
-    args = parser.parse_args(argv)
-    args.verbose = verbose
-    try:
-        return int(module.run(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted; finished work is kept and a rerun resumes", file=sys.stderr)
-        return 130
-
-
-def stage_main(command: str, argv: list[str] | None = None) -> int:
-    """``python -m <stage module> ARGS`` runs as ``presist <command> ARGS``."""
-    return main([command, *(sys.argv[1:] if argv is None else argv)])
+    return run_stage(importlib.import_module(module_name), cmd, argv, help_)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mapping.dataset import atomic_write_text
+from persistence.atomic import atomic_write_text
 
 METHODS = ("none", "table", "oracle")
 
@@ -161,9 +161,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reloc.cli import stage_main
+    from mapping.stage_cli import stage_main
 
-    return stage_main("demo", argv)
+    return stage_main(sys.modules[__name__], "demo", argv)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import numpy as np
 
 from mapping.features import descriptors_to_float
 
-from .config import DictConfig
+from persistence.config import DictConfig
 from .evaluate import query_errors
 from .matching import DescriptorMatcher, MatchConfig
 from .pruning import PruneConfig, prune
@@ -175,7 +175,7 @@ class Localizer:
         if cache is not None:
             import io
 
-            from mapping.dataset import atomic_write_bytes
+            from persistence.atomic import atomic_write_bytes
 
             buf = io.BytesIO()
             np.savez(buf, keypoints=kp, descriptors=desc)
@@ -323,7 +323,7 @@ class ResultsWriter:
     """results.jsonl kept in memory and rewritten atomically (every few lines and at close)."""
 
     def __init__(self, path: Path, cid: str, method: str, every_n: int = 10, every_s: float = 5.0):
-        from mapping.dataset import atomic_write_text
+        from persistence.atomic import atomic_write_text
 
         self._write = atomic_write_text
         self.path = Path(path)
@@ -483,9 +483,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reloc.cli import stage_main
+    from mapping.stage_cli import stage_main
 
-    return stage_main("localize", argv)
+    return stage_main(sys.modules[__name__], "localize", argv)
 
 
 if __name__ == "__main__":

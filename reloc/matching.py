@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import DictConfig
+from persistence.config import DictConfig
 
 METHODS = ("auto", "brute", "flann")
 

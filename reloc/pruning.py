@@ -15,7 +15,7 @@ import numpy as np
 
 from persistence.filter import FilterBank
 
-from .config import DictConfig
+from persistence.config import DictConfig
 
 
 class PruneConfigError(ValueError):

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import DictConfig
+from persistence.config import DictConfig
 from .refine import refine_gtsam, refine_lm, rodrigues_batch, rotation_to_rvec
 
 ESTIMATORS = ("ours", "pycolmap", "opencv")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mapping.dataset import atomic_write_bytes, atomic_write_text
+from persistence.atomic import atomic_write_bytes, atomic_write_text
 
 REQUIRED = ("image", "method", "success")
 
@@ -230,9 +230,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reloc.cli import stage_main
+    from mapping.stage_cli import stage_main
 
-    return stage_main("report", argv)
+    return stage_main(sys.modules[__name__], "report", argv)
 
 
 if __name__ == "__main__":

@@ -28,9 +28,11 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
+
+from persistence.config import DictConfig
 
 from . import PROMPT_VERSION, render_prompt
 from .cache import ResponseCache, cache_key
@@ -90,7 +92,9 @@ class MaskItem:
 
 
 @dataclass
-class LangConfig:
+class LangConfig(DictConfig):
+    _what: ClassVar[str] = "LangConfig key"
+
     model: str
     concurrency: int = 8  # chat requests in flight at once
     temperature: float = 0.0
@@ -117,16 +121,6 @@ class LangConfig:
             raise ValueError(
                 f"LangConfig.horizons_s: need >= 2 strictly increasing positive seconds, got {list(self.horizons_s)}"
             )
-
-    @classmethod
-    def from_any(cls, value: "LangConfig | dict[str, Any]") -> "LangConfig":
-        if isinstance(value, cls):
-            return value
-        unknown = set(value) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"LangConfig: unknown keys {sorted(unknown)}")
-        return cls(**value)
-
 
 @dataclass
 class LangPrediction:

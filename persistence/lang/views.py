@@ -11,10 +11,12 @@ photo's resolution. Images are BGR uint8 (OpenCV); grey or BGRA input is convert
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
+
+from persistence.config import DictConfig
 
 __all__ = [
     "ViewOptions",
@@ -28,7 +30,9 @@ __all__ = [
 
 
 @dataclass
-class ViewOptions:
+class ViewOptions(DictConfig):
+    _what: ClassVar[str] = "view option"
+
     full_max_side: int = 768  # scene and context views
     crop_max_side: int = 512
     crop_margin: float = 0.35  # margin on each side, as a fraction of the bbox's long side
@@ -39,17 +43,6 @@ class ViewOptions:
     outline_bgr: tuple[int, int, int] = (0, 255, 0)  # the prompts say "green"
     outline_px: int = 2
     jpeg_quality: int = 85
-
-    @classmethod
-    def from_any(cls, value: "ViewOptions | dict[str, Any] | None") -> "ViewOptions":
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        unknown = set(value) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"view options: unknown keys {sorted(unknown)}; known: {sorted(cls.__dataclass_fields__)}")
-        return cls(**value)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)

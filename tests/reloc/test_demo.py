@@ -10,7 +10,7 @@ from reloc.demo import DemoError, run_demo
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    pytest.importorskip("mapping.synth", reason="mapping/synth.py (synthetic store) not available")
+    pytest.importorskip("mapping.synth", reason="mapping/synth/ (synthetic store) not available")
     pytest.importorskip("mapping.build", reason="mapping/build.py (map stage) not available")
     from mapping.sfm import quiet_colmap
 

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .synth_events import Placement, World
-from .synth_scene import MeshBuilder, MeshPart, product_mesh
+from .events import Placement, World
+from .scene import MeshBuilder, MeshPart, product_mesh
 
 LIGHT = np.array([0.25, 0.35, 1.0]) / np.linalg.norm([0.25, 0.35, 1.0])
 

@@ -22,19 +22,19 @@ Sessions (``time`` is seconds since the mapping session start, day 0 at 10:00):
 turns, with 8 map images and two query sessions (day 1 am, day 3 pm) of 3 images at
 320x240, for tests.
 
-Scene (:mod:`mapping.synth_scene`): gondola shelving with price-tagged boards, endcaps,
+Scene (:mod:`mapping.synth.scene`): gondola shelving with price-tagged boards, endcaps,
 aisle signs, wall posters, murals and price boards, tiled floor, lit ceiling; products
 are boxes and cylinders textured with patches of the photos bundled in scikit-image plus
-printed brand names, weights and barcode stripes (:mod:`mapping.synth_textures`). A
+printed brand names, weights and barcode stripes (:mod:`mapping.synth.textures`). A
 planogram deals every catalogue item (20 per product kind) to blocks of 1-2 facings, so
 each item has several copies in the store (about 3 on average) besides restocked and
 moved ones. Printed surfaces never share a photo patch and tiled surfaces are low
 contrast, so the only repeated appearance is the one a store really has (copies of a
-product, identical carts). Rendering (:mod:`mapping.synth_render`) casts one ray per
+product, identical carts). Rendering (:mod:`mapping.synth.render`) casts one ray per
 pixel centre with open3d's RaycastingScene; masks are the hit object. Per session the
 camera has its own exposure, white balance, blur and noise.
 
-Change over time (:mod:`mapping.synth_events`): fixtures (shelf units, aisle signs,
+Change over time (:mod:`mapping.synth.events`): fixtures (shelf units, aisle signs,
 price signs) never leave; every other object is a placement with a lifetime drawn from
 the Weibull of its context (shelf_stock: days, display: weeks, promo: hours, parked
 carts: hours, carts/baskets and their contents: minutes, shoppers and items in their
@@ -74,10 +74,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .dataset import Camera, ImageRecord, Instance, Track, atomic_write_bytes, write_dataset, write_mask
-from .synth_events import CONTEXTS, DAY, HOUR, EventConfig, World, simulate
-from .synth_render import Look, Renderer, cast, make_scene
-from .synth_scene import LayoutConfig, Store, mapping_keys, pose_matrix, sample_path
+from mapping.dataset import Camera, ImageRecord, Instance, Track, write_dataset, write_mask
+from persistence.atomic import atomic_write_bytes
+from .events import CONTEXTS, DAY, HOUR, EventConfig, World, simulate
+from .render import Look, Renderer, cast, make_scene
+from .scene import LayoutConfig, Store, mapping_keys, pose_matrix, sample_path
 
 
 @dataclass(frozen=True)

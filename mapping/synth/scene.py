@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import synth_textures as tx
+from . import textures as tx
 
 PRODUCT_DENSITY = 520.0  # texels per metre on product artwork
 BOARD_TOPS = (0.10, 0.45, 0.80, 1.15, 1.50)
