@@ -55,6 +55,33 @@ class PersistentMap:
         return int(len(self.point_ids))
 
     # ------------------------------------------------------------------ queries
+    def rows_of(self, point3D_ids: np.ndarray | list[int]) -> np.ndarray:
+        """Rows of the per-point arrays (and the bank) for COLMAP ``point3D_ids``: the one checked
+        id → row lookup. An id that is not in the map is a :class:`MapError` naming it, never a
+        neighbour's row."""
+        ids = np.asarray(point3D_ids, dtype=np.int64).reshape(-1)
+        order = self._id_order()
+        pos = np.searchsorted(self.point_ids, ids, sorter=order)
+        pos = np.minimum(pos, max(len(order) - 1, 0))
+        rows = order[pos] if len(order) else np.zeros(0, dtype=np.int64)
+        bad = (self.point_ids[rows] != ids) if len(order) else np.ones(len(ids), dtype=bool)
+        if np.any(bad):
+            missing = np.unique(ids[bad])
+            raise MapError(f"{self.root}: {missing.size} point3D id(s) not in the map, e.g. {missing[:5].tolist()}")
+        return rows.astype(np.int64)
+
+    def _id_order(self) -> np.ndarray:
+        # point_ids are kept in whatever order the map was built in; sort once, cached.
+        cached = getattr(self, "_order_cache", None)
+        if cached is None or cached[0] is not self.point_ids:
+            cached = (self.point_ids, np.argsort(self.point_ids, kind="stable"))
+            object.__setattr__(self, "_order_cache", cached)
+        return cached[1]
+
+    def survival_of(self, point3D_ids: np.ndarray | list[int], t: float) -> np.ndarray:
+        """Posterior P(still there at ``t``) of the given point3D ids (unknown ids: MapError)."""
+        return self.bank.predict_clamped(t, self.rows_of(point3D_ids))
+
     def survival(self, t: float) -> np.ndarray:
         """Posterior P(point still there) at absolute time ``t`` for every point (bank.predict).
 

@@ -498,7 +498,12 @@ class FilterBank:
     def predict_clamped(self, t: float, index: IndexLike = None) -> NDArray[np.float64]:
         """``predict`` at max(t, last_time) per filter: a filter last observed after ``t`` gives its
         posterior at that observation instead of raising (a map queried before its own last sightings)."""
-        last = self._last_time if index is None else self._last_time[np.asarray(index, dtype=np.intp)]
+        if index is None or isinstance(index, slice):
+            last = self._last_time if index is None else self._last_time[index]
+        else:
+            idx = np.asarray(index)
+            # boolean masks select rows; anything else is integer rows (validated by predict)
+            last = self._last_time[idx] if idx.dtype == bool else self._last_time[idx.astype(np.intp)]
         return self.predict(np.maximum(float(t), last), index)
 
     def update(self, index: IndexLike, detected: ArrayLike, t: ArrayLike, p_miss: ArrayLike, p_false: ArrayLike) -> None:

@@ -13,9 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from persistence.filter import FilterBank
-
 from persistence.config import DictConfig
+from persistence.filter import FilterBank
 
 
 class PruneConfigError(ValueError):
@@ -60,7 +59,7 @@ def prune(
     conf = PruneConfig.from_dict(conf)
     t0 = time.perf_counter()
     if not conf.enabled:
-        n = len(map_idx) if map_idx is not None else 0
+        n = len(map_idx) if map_idx is not None else len(bank)
         return PruneResult(np.ones(n, dtype=bool), np.full(n, np.nan), time.perf_counter() - t0)
     s = survival_at(bank, t, map_idx)
     keep = s >= conf.threshold

@@ -128,7 +128,7 @@ def test_points_on_the_object_carry_its_prior_and_others_the_background(fox_mask
     for im in rec.images.values():
         G = ds.image(im.name).cam_from_world
         ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
-        rows = np.searchsorted(pmap.point_ids, ids)
+        rows = pmap.rows_of(ids)
         rvec, _ = cv2.Rodrigues(G[:, :3])
         px, _ = cv2.projectPoints(pts_gt[rows], rvec, G[:, 3], cam.K(), cam.dist_coeffs())
         hull = hulls[im.name]
@@ -175,7 +175,7 @@ def test_query_descriptors_match_their_own_points(fox_masked):
     kp, desc = extract_sift(ds.load_image(im.name))
     obs = [(p.xy, p.point3D_id) for p in im.points2D if p.has_point3D()]
     xy = D.colmap_to_opencv_px(np.array([o[0] for o in obs]))
-    want = np.searchsorted(pmap.point_ids, [o[1] for o in obs])
+    want = pmap.rows_of([o[1] for o in obs])
     # The keypoint at each observation (exact: same image, same extractor).
     d2 = ((kp[None, :, :] - xy[:, None, :]) ** 2).sum(-1)
     j = d2.argmin(1)
@@ -282,3 +282,15 @@ def test_tiny_store_points_carry_their_objects_prior(tiny_map):
             q = np.array([t.true_q25 for t in on])
             assert q.min() <= pmap.q25[i] <= q.max()
         assert pmap.votes[i] == len(on)
+
+
+def test_rows_of_finds_each_id_and_rejects_unknown_ones(tiny_map):
+    _, pmap = tiny_map
+    rng = np.random.default_rng(0)
+    pick = rng.permutation(len(pmap))[:7]
+    rows = pmap.rows_of(pmap.point_ids[pick])
+    np.testing.assert_array_equal(rows, pick)
+    np.testing.assert_array_equal(pmap.survival_of(pmap.point_ids[pick], 86400.0), pmap.survival(86400.0)[pick])
+    absent = int(pmap.point_ids.max()) + 1
+    with pytest.raises(MapError, match=str(absent)):
+        pmap.rows_of([int(pmap.point_ids[0]), absent])

@@ -427,3 +427,13 @@ def test_shape_index_and_input_errors() -> None:
     np.testing.assert_array_equal(bank.n_obs, [1, 0, 1, 0, 0])
     bank.update(np.array([], dtype=int), True, 0.0, 0.1, 0.1)  # empty selection: no-op
     assert bank.predict(2.0, np.array([], dtype=int)).shape == (0,)
+
+
+def test_predict_clamped_accepts_slices_and_boolean_masks() -> None:
+    bank = FilterBank.from_quantiles(np.array([60.0, 600.0, 6000.0]), np.array([600.0, 6000.0, 60000.0]), t0=np.zeros(3))
+    bank.update(np.array([2]), np.array([True]), np.array([5000.0]), 0.1, 0.05)
+    full = bank.predict_clamped(100.0)
+    np.testing.assert_array_equal(bank.predict_clamped(100.0, slice(1, 3)), full[1:3])
+    np.testing.assert_array_equal(bank.predict_clamped(100.0, np.array([True, False, True])), full[[0, 2]])
+    # row 2 was seen at 5000 s, so asking at 100 s gives its posterior at 5000 s, not an error
+    assert full[2] == bank.predict(5000.0, np.array([2]))[0]

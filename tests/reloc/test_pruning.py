@@ -63,3 +63,9 @@ def test_disabled_pruning_keeps_everything():
 def test_bad_threshold():
     with pytest.raises(PruneConfigError, match="threshold"):
         PruneConfig(threshold=1.5)
+
+
+def test_prune_disabled_without_index_keeps_every_point() -> None:
+    bank = FilterBank.from_quantiles(np.full(5, 60.0), np.full(5, 600.0), t0=np.zeros(5))
+    res = prune(bank, 1e6, None, {"enabled": False})
+    assert res.keep.shape == (5,) and res.keep.all()
