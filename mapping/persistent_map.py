@@ -6,7 +6,8 @@ MAPDIR/
   sparse/           COLMAP model (Reconstruction.write; opens in COLMAP)
   persistence.npz   per point: point_ids, xyz, q25, q75, votes + the FilterBank arrays
                     (k, lam, t0, log_lik, log_surv_last, log_post_last, last_time, n_obs)
-  descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids
+  descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids; optional
+                    for maps made by `presist attach` without --database/--hloc-features
 ```
 Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees
 a half-written map.
@@ -47,7 +48,7 @@ class PersistentMap:
     t0: np.ndarray  # first observation time of each point
     votes: np.ndarray  # (N,) int32 mask observations that voted for the prior (0: background)
     bank: FilterBank
-    descriptors: np.ndarray  # (N, 128) uint8, as mapping.features.extract_sift returns
+    descriptors: np.ndarray | None  # (N, 128) uint8, as mapping.features.extract_sift returns; None: none
     sim3: Sim3 | None = None  # gt_from_map
     meta: dict[str, Any] = field(default_factory=dict)
 
@@ -150,7 +151,8 @@ class PersistentMap:
                 votes=np.asarray(self.votes, dtype=np.int32),
                 **arrays,
             )
-            np.save(tmp / "descriptors.npy", np.ascontiguousarray(self.descriptors))
+            if self.descriptors is not None:  # attached maps may have none (pruning API only)
+                np.save(tmp / "descriptors.npy", np.ascontiguousarray(self.descriptors))
             meta = dict(self.meta)
             meta.update(format=FORMAT, version=VERSION, num_points=len(self))
             meta["sim3"] = None if self.sim3 is None else self.sim3.to_json()
@@ -187,7 +189,7 @@ class PersistentMap:
             raise MapError(f"{mj}: format {meta.get('format')!r}, expected {FORMAT!r}")
         if meta.get("version") != VERSION:
             raise MapError(f"{mj}: map version {meta.get('version')!r}; this code reads version {VERSION} (rebuild the map)")
-        for f in ("persistence.npz", "descriptors.npy", "sparse"):
+        for f in ("persistence.npz", "sparse"):
             if not (root / f).exists():
                 raise MapError(f"{root}: missing {f} (incomplete map; rebuild with `presist map`)")
         with np.load(root / "persistence.npz", allow_pickle=False) as z:
@@ -198,10 +200,10 @@ class PersistentMap:
             raise MapError(f"{root / 'persistence.npz'}: missing arrays {missing}")
         bank = FilterBank.from_arrays(data, source=str(root / "persistence.npz"))
         n = len(data["point_ids"])
-        desc = np.load(root / "descriptors.npy", allow_pickle=False)
+        desc = _load_descriptors(root, meta)
         for name, a in [("xyz", data["xyz"]), ("q25", data["q25"]), ("q75", data["q75"]),
                         ("votes", data["votes"]), ("descriptors.npy", desc)]:
-            if len(a) != n:
+            if a is not None and len(a) != n:
                 raise MapError(f"{root}: {name} has {len(a)} rows, point_ids has {n}")
         if len(bank) != n:
             raise MapError(f"{root}: filter bank has {len(bank)} filters, point_ids has {n}")
@@ -224,6 +226,16 @@ class PersistentMap:
             sim3=sim3,
             meta=meta,
         )
+
+
+def _load_descriptors(root: Path, meta: dict[str, Any]) -> np.ndarray | None:
+    """descriptors.npy, or None for a map that says it has none (``presist attach`` without descriptors)."""
+    p = root / "descriptors.npy"
+    if p.exists():
+        return np.load(p, allow_pickle=False)
+    if (meta.get("descriptors") or {}).get("kind") == "none":
+        return None
+    raise MapError(f"{root}: missing descriptors.npy (incomplete map; rebuild with `presist map`)")
 
 
 def _json_default(o: Any) -> Any:

@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("mapping.synth.generate", "generate the synthetic multi-day grocery store dataset"),
     "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
+    "attach": ("mapping.attach", "persistence for an existing COLMAP / hloc model (no SfM) -> MAPDIR"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),

@@ -145,8 +145,9 @@ class Localizer:
         self.feature_cache = Path(feature_cache) if feature_cache is not None else None
         self.conf = LocalizeConfig.from_dict(conf)
         self.xyz = np.asarray(pmap.xyz, dtype=np.float64)
-        self.desc = descriptors_to_float(pmap.descriptors)
-        if len(self.desc) != len(self.xyz):
+        # An attached map may have no descriptors: it still localizes external correspondences.
+        self.desc = None if pmap.descriptors is None else descriptors_to_float(pmap.descriptors)
+        if self.desc is not None and len(self.desc) != len(self.xyz):
             raise LocalizeError(f"map {getattr(pmap, 'root', '')}: {len(self.desc)} descriptors for {len(self.xyz)} points")
         self.sift = self.conf.sift if self.conf.sift is not None else map_sift_conf(pmap)
         self.t_map = map_time(pmap)
@@ -156,8 +157,16 @@ class Localizer:
     @property
     def matcher(self) -> DescriptorMatcher:
         if self._matcher is None:
+            self.require_descriptors()
             self._matcher = DescriptorMatcher(self.desc, self.conf.match)
         return self._matcher
+
+    def require_descriptors(self) -> None:
+        """SIFT matching needs the map's 128-D descriptors; say what to do when it has none."""
+        if self.desc is None or self.desc.shape[1] != 128:
+            from .correspondences import no_descriptors_error
+
+            raise no_descriptors_error(self.pmap)
 
     def features(self, ds: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
         from mapping.features import extract_sift, load_gray, resolve_conf
@@ -300,6 +309,7 @@ def localize(
 
     quiet_colmap(verbose)  # COLMAP's SIFT logs at INFO
     loc = Localizer(pmap, conf, feature_cache)
+    loc.require_descriptors()  # before any SIFT work
     queries = [im for im in select_queries(dataset, images) if not skip or im.name not in skip]
     out = []
     disable = None if progress is None else not progress
