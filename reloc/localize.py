@@ -444,6 +444,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iterations", type=int, default=10000)
     parser.add_argument("--sample-size", type=int, default=4, help="EPnP minimal sample size (4)")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
+    from .correspondences import add_correspondence_arguments
+
+    add_correspondence_arguments(parser)  # --correspondences FILE, --hloc FEATURES MATCHES PAIRS
 
 
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
@@ -472,8 +475,14 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         conf = config_from_args(args)
-        rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
-                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
+        from .correspondences import run_correspondences
+
+        got = run_correspondences(args, conf)  # --correspondences / --hloc: another matcher's matches
+        if got is not None:
+            rows, conf = got
+        else:
+            rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
+                                    feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise
