@@ -40,6 +40,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -339,7 +340,9 @@ def read_coco(path: str | os.PathLike, names: Sequence[str]) -> dict[str, tuple[
                         rle["counts"] = rle["counts"].encode()
                 else:
                     raise ValueError("expected polygons (list) or RLE {size, counts}")
-                m = mask_utils.decode(rle)
+                with warnings.catch_warnings():  # pycocotools' numpy-2 copy= deprecation, not ours
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    m = mask_utils.decode(rle)
             except Exception as e:  # pycocotools raises bare Exceptions on malformed input
                 raise AttachError(f"{p}: annotations[{j}] (id {a['id']}): segmentation: {e}") from None
             if m.shape[:2] != (h, w):
