@@ -378,7 +378,9 @@ def export_matches(
     """The localizer's own SIFT 2D–3D matches (before pruning) of the query images, as a
     correspondences file: fed back with ``--correspondences`` it gives ``presist localize``'s results."""
     from mapping.features import descriptors_to_float
+    from mapping.sfm import quiet_colmap
 
+    quiet_colmap(False)  # COLMAP's SIFT logs at INFO, as presist localize keeps them quiet
     loc = Localizer(pmap, conf)
     qs = []
     for im in select_queries(dataset, images):
