@@ -38,6 +38,7 @@ import csv
 import datetime as dt
 import json
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -399,8 +400,6 @@ def make_dataset(
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("images", "masks"):
         if (out / sub).exists():
-            import shutil
-
             shutil.rmtree(out / sub)  # a rerun rebuilds the view from the inputs
     for n in names:
         link = out / "images" / n

@@ -69,8 +69,9 @@ def test_attach_gives_presist_maps_priors_and_filters(tiny, tmp_path, capsys):
 
 
 def test_coco_masks_give_the_same_priors(tiny, tmp_path):
-    """presist masks rewritten as COCO instances (RLE for some, polygons of the RLE's contours would be
-    lossy, so RLE both compressed and uncompressed), ids = the presist ids."""
+    """presist masks rewritten as COCO instances, ids = the presist ids: compressed RLE (str counts) for odd
+    ids, uncompressed RLE (run lengths) for even ones. (Polygons: test_coco_polygons_and_overlaps and
+    scripts/check_attach.py.)"""
     from pycocotools import mask as mask_utils
 
     ds_dir, priors, mapdir = tiny

@@ -163,6 +163,43 @@ def test_persistence_query_localizer_prunes_and_scatters_the_inlier_mask(hloc_fi
         loc.localize(kpq, idxs, ids, camera)
 
 
+def _pose_from_cluster(localizer, qname, query_camera, db_ids, features_path, matches_path, **kwargs):
+    """The body of hloc's pose_from_cluster (current hloc), over the h5 reader: kwargs go to localize."""
+    with HlocFeatures(features_path) as f, HlocMatches(matches_path) as mf:
+        kpq = f.keypoints(qname) + 0.5  # COLMAP coordinates
+        kp_idx_to_3D: dict[int, list[int]] = {}
+        for db_id in db_ids:
+            image = localizer.reconstruction.images[db_id]
+            points3D_ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D])
+            if not mf.has(qname, image.name):
+                continue
+            matches = mf.matches(qname, image.name)
+            matches = matches[points3D_ids[matches[:, 1]] != -1]
+            for idx, m in matches.tolist():
+                kp_idx_to_3D.setdefault(idx, [])
+                if points3D_ids[m] not in kp_idx_to_3D[idx]:
+                    kp_idx_to_3D[idx].append(int(points3D_ids[m]))
+    mkp_idxs = [i for i in kp_idx_to_3D for _ in kp_idx_to_3D[i]]
+    mp3d_ids = [j for i in kp_idx_to_3D for j in kp_idx_to_3D[i]]
+    ret = localizer.localize(kpq, mkp_idxs, mp3d_ids, query_camera, **kwargs)
+    return ret, {"keypoints_query": kpq[mkp_idxs], "points3D_ids": mp3d_ids}
+
+
+def test_persistence_query_localizer_in_hlocs_loop(hloc_files):
+    """Through pose_from_cluster's kwargs: the inlier mask lines up with hloc's log of the query."""
+    _, mapdir, corr, (feats, mats, _), _ = hloc_files
+    pm = PersistentMap.load(mapdir)
+    loc = make_persistence_localizer(StandInQueryLocalizer)(pm.reconstruction, persistent_map=pm)
+    t = float(pm.meta["map_time"]) + 3 * 86400.0
+    camera = next(iter(pm.reconstruction.cameras.values()))
+    q = max(corr, key=lambda n: len(corr[n].point3D_ids))
+    ret, log = _pose_from_cluster(loc, q, camera, list(pm.reconstruction.images), feats, mats, query_time=t)
+    keep = filter_correspondences(pm, log["keypoints_query"], np.array(log["points3D_ids"]), t).keep
+    assert len(log["points3D_ids"]) == len(corr[q].point3D_ids) and 0 < keep.sum() < len(keep)
+    assert ret["inlier_mask"].shape == (len(log["points3D_ids"]),) and not ret["inlier_mask"][~keep].any()
+    assert ret["num_inliers"] >= 12 and ret["inlier_mask"].sum() == ret["num_inliers"]
+
+
 def test_placeholder_without_hloc():
     import reloc.hloc as H
 
