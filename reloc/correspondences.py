@@ -374,14 +374,16 @@ def export_matches(
     out: str | os.PathLike,
     conf: LocalizeConfig | dict[str, Any] | None = None,
     images: Iterable[str] | None = None,
+    feature_cache: str | os.PathLike | None = None,
 ) -> Path:
     """The localizer's own SIFT 2D–3D matches (before pruning) of the query images, as a
-    correspondences file: fed back with ``--correspondences`` it gives ``presist localize``'s results."""
+    correspondences file: fed back with ``--correspondences`` it gives ``presist localize``'s results.
+    ``feature_cache``: the query SIFT cache of a localize run (same features, no re-extraction)."""
     from mapping.features import descriptors_to_float
     from mapping.sfm import quiet_colmap
 
     quiet_colmap(False)  # COLMAP's SIFT logs at INFO, as presist localize keeps them quiet
-    loc = Localizer(pmap, conf)
+    loc = Localizer(pmap, conf, feature_cache)
     qs = []
     for im in select_queries(dataset, images):
         kp, desc = loc.features(dataset, im.name)
