@@ -217,6 +217,7 @@ class Localizer:
             else:
                 q_idx, map_idx = m.query_idx, rows[m.map_idx]
             n_matches = len(q_idx)
+            matched = (q_idx, map_idx)  # for reloc.viz: every match, before pruning
             t_match = time.perf_counter() - t0
             n_kept = n_matches
         else:
@@ -224,6 +225,7 @@ class Localizer:
             t_match = time.perf_counter() - t0
             q_idx, map_idx = m.query_idx, m.map_idx
             n_matches = len(q_idx)
+            matched = (q_idx, map_idx)  # for reloc.viz: every match, before pruning
             if conf.prune.enabled:
                 pr = prune(self.pmap.bank, im.time, map_idx, conf.prune)
                 t_prune += pr.time_s
@@ -234,6 +236,8 @@ class Localizer:
         res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
                             seed=query_seed(conf.seed, im.name))
         t_ransac = res.time_s
+        # The fate of every match (pruned / RANSAC outlier / inlier), read by reloc.viz drawings.
+        self.last_match = {"kp": kp, "matched": matched, "kept": (q_idx, map_idx), "result": res}
         ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)
         t_err, r_err = (None, None)
         if res.success:
@@ -434,6 +438,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iterations", type=int, default=10000)
     parser.add_argument("--sample-size", type=int, default=4, help="EPnP minimal sample size (4)")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
+    parser.add_argument("--viz", type=int, default=0, metavar="N",
+                        help="draw the correspondences (pruned / outlier / inlier) of the N worst and N best "
+                             "queries into <out>.viz/ (default 0: none)")
 
 
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
@@ -464,6 +471,10 @@ def run(args: argparse.Namespace) -> int:
         conf = config_from_args(args)
         rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
                                 feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
+        if getattr(args, "viz", 0):
+            from .viz import draw_extremes
+
+            draw_extremes(args.map, args.dataset, args.out, conf, rows, args.viz, feature_cache=args.feature_cache)
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise
