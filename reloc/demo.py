@@ -9,7 +9,8 @@ OUT/
   map_table/ map_oracle/ persistence-aware maps
   query_features/        query SIFT, extracted once before the three (timed) localization runs
   results/{none,table,oracle}.jsonl   localization of every query image
-  report/                report.json, report.md, PNG plots
+  results/{none,table,oracle}.viz/   correspondence drawings of the 2 worst and 2 best queries
+  report/                report.html (self-contained), report.json, report.md, PNG plots, heat-maps
 ```
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
 both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
@@ -132,13 +133,21 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
             localize_to_file(map_dir, ds_dir, results[method], conf, feature_cache=out / "query_features")
 
         _stage(state, f"localize_{method}", [results[method]], go, log)
+    from reloc.viz import draw_extremes
+
+    for method, (map_dir, prune) in plans.items():  # cheap (4 queries each); redraws only what changed
+        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed))
+        rows = [r for r in map(json.loads, filter(str.strip, results[method].read_text().splitlines()))
+                if r.get("method") == method]
+        draw_extremes(map_dir, ds_dir, results[method], conf, rows, 2, feature_cache=out / "query_features",
+                      log=lambda s: log(f"  {s}"))
     rep_dir = out / "report"
-    rep = write_report([results[m] for m in METHODS], rep_dir)
+    rep = write_report([results[m] for m in METHODS], rep_dir, maps=[maps["table"], maps["oracle"]])
     state.mark("report", 0.0)
     log("")
     log(text_table(rep["methods"]))
     log("")
-    log(f"report: {rep_dir / 'report.md'}  (report.json, "
+    log(f"report: {rep_dir / 'report.html'}  (report.md, report.json, "
         f"{', '.join(rep['plots'].values()) or 'no plots'} beside it)")
     log(f"results: {results['none'].parent}/  maps: {maps['table']}, {maps['oracle']}  dataset: {ds_dir}")
     return rep

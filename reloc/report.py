@@ -180,7 +180,8 @@ def plot_vs_days(rows: list[dict[str, Any]], key: str, ylabel: str, path: Path, 
     return True
 
 
-def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike) -> dict[str, Any]:
+def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
+                 maps: list[str | os.PathLike] | None = None, heatmaps: int = 2) -> dict[str, Any]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = read_results(results)
@@ -209,22 +210,30 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike) -
     ]
     md += [f"![{k}]({v})" for k, v in plots.items()]
     atomic_write_text(out / "report.md", "\n".join(md) + "\n")
+    # report.html: everything above plus map quality, heat-maps (maps) and --viz drawings, self-contained.
+    from .html_report import write_html
+    from .viz import viz_dir_for
+
+    write_html(out, rep, rows, maps, [viz_dir_for(p) for p in results], heatmaps)
     return rep
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("results", nargs="+", help="results.jsonl files from presist localize")
-    parser.add_argument("--out", required=True, help="report directory (report.json, report.md, PNG plots)")
+    parser.add_argument("--out", required=True, help="report directory (report.json, report.md, report.html, PNG plots)")
+    parser.add_argument("--map", nargs="+", default=[], metavar="MAPDIR",
+                        help="maps to show in report.html: map quality and survival heat-maps")
+    parser.add_argument("--heatmaps", type=int, default=2, metavar="N", help="heat-maps of N map images per --map (2)")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        rep = write_report(args.results, args.out)
-    except ResultsFileError as e:
+        rep = write_report(args.results, args.out, args.map, args.heatmaps)
+    except (ResultsFileError, ValueError) as e:  # MapError / ShowError too: a bad --map
         print(f"presist report: {e}", file=sys.stderr)
         return 2
     print(text_table(rep["methods"]))
-    print(f"report: {Path(args.out) / 'report.md'} ({len(rep['per_query'])} query lines, "
+    print(f"report: {Path(args.out) / 'report.html'}, report.md ({len(rep['per_query'])} query lines, "
           f"{len(rep['methods'])} method(s), plots: {', '.join(rep['plots'].values()) or 'none'})")
     return 0
 
