@@ -21,7 +21,12 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q -e ".[dev]"
 	touch $(STAMP)
 
+# chromium: the report.html test renders the page in a real (headless) browser; it skips,
+# saying why, when the package cannot be installed.
 test: setup
+	@if ! command -v chromium >/dev/null 2>&1; then \
+		(apt-get install -y chromium || (apt-get update && apt-get install -y chromium)) || \
+		echo "chromium could not be installed: the report.html browser test will skip"; fi
 	HF_HUB_OFFLINE=1 $(PY) -m pytest -q
 
 demo: setup

@@ -62,7 +62,7 @@ def fates_of(loc: Any) -> Fates:
 
 
 def draw_fates(image_bgr: np.ndarray | None, size: tuple[int, int], fates: Fates, K: np.ndarray,
-               dist: np.ndarray | None, title: str, out_png: str | Path, dpi: int = 110) -> Path:
+               dist: np.ndarray | None, title: str, out_png: str | Path, dpi: int = 90) -> Path:
     """One PNG: the query image (grey, dimmed) with every match drawn by fate."""
     import cv2
     import matplotlib
