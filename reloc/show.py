@@ -429,7 +429,8 @@ def run(args: argparse.Namespace) -> int:
             print(line)
             return 0
         hz = parse_horizons(args.at or DEFAULT_AT)
-        ds = map_dataset(pmap, args.dataset, need="") if (args.dense or args.dataset) else None
+        need = " (--dense needs the map's instance masks)" if args.dense else ""
+        ds = map_dataset(pmap, args.dataset, need=need) if (args.dense or args.dataset) else None
         if ds is None:
             try:
                 ds = map_dataset(pmap)

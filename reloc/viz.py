@@ -92,10 +92,11 @@ def draw_fates(image_bgr: np.ndarray | None, size: tuple[int, int], fates: Fates
         ok = (depth > 0) & np.all(np.isfinite(proj), axis=1)
         from matplotlib.collections import LineCollection
 
-        for fate in ("pruned", "outlier", "inlier"):
+        # Outlier lines thin and faint (hundreds of them on a bad query), pruned ones on top.
+        for fate, lw, alpha in (("outlier", 0.5, 0.45), ("inlier", 0.6, 0.8), ("pruned", 0.9, 0.95)):
             sel = ok & (fates.fate == fate)
             segs = np.stack([fates.kp[sel], proj[sel]], axis=1)
-            ax.add_collection(LineCollection(segs, colors=FATE_COLORS[fate], linewidths=0.7, alpha=0.8))
+            ax.add_collection(LineCollection(segs, colors=FATE_COLORS[fate], linewidths=lw, alpha=alpha))
     for fate in ("pruned", "outlier", "inlier"):  # inliers on top
         sel = fates.fate == fate
         ax.scatter(fates.kp[sel, 0], fates.kp[sel, 1], s=10 if fate == "pruned" else 8, c=FATE_COLORS[fate],
