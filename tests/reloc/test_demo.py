@@ -86,3 +86,17 @@ def test_analyze_pruning_labels_every_correspondence(demo, capsys):
     for ctx in ("structure", "fixture"):
         if ctx in rows:
             assert float(rows[ctx][5].rstrip(" %")) == 0.0
+
+
+def test_demo_links_a_report_html_that_loads_in_chromium(demo):
+    """The demo's last lines point at report.html; every image in it decodes in headless Chromium."""
+    from tests.reloc.test_html_report import _chromium, _loaded_images
+
+    out, _, logs = demo
+    page = out / "report" / "report.html"
+    assert any(str(page) in line for line in logs[-3:])
+    doc = page.read_text()
+    # 2 plots + 2 maps x 2 map images x (points, dense) heat-maps + 3 methods x (2 worst + 2 best) drawings
+    assert doc.count("<img ") == 2 + 2 * 2 * 2 + 3 * 4
+    imgs, _ = _loaded_images(_chromium(), page)
+    assert len(imgs) == 22 and all(i["w"] > 0 for i in imgs), [i["alt"] for i in imgs if i["w"] == 0]
