@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "attach": ("mapping.attach", "persistence for an existing COLMAP / hloc model (no SfM) -> MAPDIR"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
+    "show": ("reloc.show", "draw a map's survival S(t): heat-maps of map images, or a PLY point cloud"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }

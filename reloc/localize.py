@@ -226,6 +226,7 @@ class Localizer:
             else:
                 q_idx, map_idx = m.query_idx, rows[m.map_idx]
             n_matches = len(q_idx)
+            matched = (q_idx, map_idx)  # for reloc.viz: every match, before pruning
             t_match = time.perf_counter() - t0
             n_kept = n_matches
         else:
@@ -233,6 +234,7 @@ class Localizer:
             t_match = time.perf_counter() - t0
             q_idx, map_idx = m.query_idx, m.map_idx
             n_matches = len(q_idx)
+            matched = (q_idx, map_idx)  # for reloc.viz: every match, before pruning
             if conf.prune.enabled:
                 pr = prune(self.pmap.bank, im.time, map_idx, conf.prune)
                 t_prune += pr.time_s
@@ -243,6 +245,8 @@ class Localizer:
         res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
                             seed=query_seed(conf.seed, im.name))
         t_ransac = res.time_s
+        # The fate of every match (pruned / RANSAC outlier / inlier), read by reloc.viz drawings.
+        self.last_match = {"kp": kp, "matched": matched, "kept": (q_idx, map_idx), "result": res}
         ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)
         t_err, r_err = (None, None)
         if res.success:
@@ -447,6 +451,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .correspondences import add_correspondence_arguments
 
     add_correspondence_arguments(parser)  # --correspondences FILE, --hloc FEATURES MATCHES PAIRS
+    parser.add_argument("--viz", type=int, default=0, metavar="N",
+                        help="draw the correspondences (pruned / outlier / inlier) of the N worst and N best "
+                             "queries into <out>.viz/ (default 0: none)")
 
 
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
@@ -483,6 +490,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
                                     feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
+            if getattr(args, "viz", 0):
+                from .viz import draw_extremes
+
+                draw_extremes(args.map, args.dataset, args.out, conf, rows, args.viz,
+                              feature_cache=args.feature_cache)
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise
