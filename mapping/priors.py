@@ -1,7 +1,9 @@
 """``presist priors SOURCE DATASET --out priors.jsonl``: one survival prior per instance mask.
 
 Sources here: ``table`` (class-only baseline from a JSON table), ``constant`` (one
-q25/q75 for all) and ``oracle`` (the dataset's true quantiles, synthetic data). The
+q25/q75 for all), ``oracle`` (each object's true remaining life at its image's time,
+synthetic data) and ``oracle-context`` (its context's true lifetime quantiles, counted
+from placement). The
 learned sources (``lang``, ``lang-single``, ``lang-per-horizon``, ``vis``) live in
 modules imported only when used; a build without them says so.
 """
@@ -23,7 +25,7 @@ LAZY_SOURCES: dict[str, str] = {
     "lang-per-horizon": "mapping.priors_lang",
     "vis": "mapping.priors_vis",
 }
-BUILTIN = ("table", "constant", "oracle")
+BUILTIN = ("table", "constant", "oracle", "oracle-context")
 ROLES = ("map", "query", "all")
 
 
@@ -76,8 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--q25", type=_duration, required=True, metavar="DURATION",
                    help="seconds, or with a unit: 600, '10 min', '2 days'")
     c.add_argument("--q75", type=_duration, required=True, metavar="DURATION")
-    o = sub.add_parser("oracle", help="the dataset's true_q25/true_q75 per track (upper bound, synthetic data)")
+    o = sub.add_parser("oracle", help="each object's true remaining-life quantiles at its image's time "
+                       "(from tracks.jsonl placed + weibull_k/weibull_lambda; upper bound, synthetic data)")
     _common(o)
+    oc = sub.add_parser("oracle-context", help="the dataset's true_q25/true_q75 per track: its context's lifetime "
+                        "counted from placement, not from the sighting")
+    _common(oc)
     for source in LAZY_SOURCES:
         mod, why = _lazy_module(source)
         if mod is None:
@@ -104,6 +110,28 @@ def _masks(ds: Dataset, role: str):
     return out
 
 
+def track_lives(ds: Dataset):
+    """track id -> TrackLife from tracks.jsonl's optional placed / weibull_k / weibull_lambda.
+
+    A track without ``placed`` or without the ``weibull_k`` key is left out (the oracle then
+    names it); ``weibull_k: null`` means it never leaves and keeps its true_q25/true_q75.
+    """
+    from persistence.prior_sources import TrackLife
+
+    out = {}
+    for tid, t in ds.tracks.items():
+        placed = t.extra.get("placed")
+        if not isinstance(placed, (int, float)) or "weibull_k" not in t.extra:
+            continue
+        k, lam = t.extra.get("weibull_k"), t.extra.get("weibull_lambda")
+        static = (t.true_q25, t.true_q75) if t.true_q25 is not None and t.true_q75 is not None else None
+        if k is None or lam is None:
+            out[tid] = TrackLife(float(placed), None, None, static)
+        else:
+            out[tid] = TrackLife(float(placed), float(k), float(lam), static)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     source = args.source
     prog = f"presist priors {source}"
@@ -123,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
         constant_priors,
         load_class_table,
         oracle_priors,
+        residual_oracle_priors,
         table_priors,
     )
     from persistence.priors_file import write_priors
@@ -148,9 +177,13 @@ def run(args: argparse.Namespace) -> int:
             records = constant_priors(masks, args.q25, args.q75)
             detail = f"q25={args.q25:g} s, q75={args.q75:g} s"
         elif source == "oracle":
+            times = {im.name: im.time for im in ds.images}
+            records = residual_oracle_priors(masks, track_lives(ds), times)
+            detail = f"{len({r.extra['track'] for r in records})} tracks, remaining life at each image's time"
+        elif source == "oracle-context":
             truth = {tid: (t.true_q25, t.true_q75) for tid, t in ds.tracks.items()}
-            records = oracle_priors(masks, truth)
-            detail = f"{len({r.extra['track'] for r in records})} tracks"
+            records = oracle_priors(masks, truth, source="oracle-context")
+            detail = f"{len({r.extra['track'] for r in records})} tracks, per-context quantiles from placement"
         else:  # argparse only lets known sources through
             raise AssertionError(source)
     except (DatasetError, ClassTableError, OracleError, ValueError) as e:

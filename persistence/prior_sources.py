@@ -1,4 +1,4 @@
-"""Context-free prior sources on plain mask records: class table, constant, oracle.
+"""Context-free prior sources on plain mask records: class table, constant, oracles.
 
 Pure functions (no image I/O, no dataset types): a caller turns its masks into
 ``MaskInfo`` records and writes the returned ``PriorRecord`` list with
@@ -20,6 +20,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from persistence.priors_file import PriorRecord
 
 __all__ = [
@@ -32,7 +34,10 @@ __all__ = [
     "load_class_table",
     "normalize_label",
     "oracle_priors",
+    "residual_oracle_priors",
+    "residual_quantile",
     "table_priors",
+    "TrackLife",
 ]
 
 TABLE_VERSION = 1
@@ -174,5 +179,82 @@ def oracle_priors(
             f"oracle: {len(missing)} mask(s) have no ground-truth quantiles; first: "
             f"{first.image} mask {first.mask_id} ({first.label}) {why}. The oracle needs tracks.jsonl "
             "with true_q25/true_q75 for every masked track (synthetic data)"
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class TrackLife:
+    """What the residual oracle needs of a track: when it was placed and its lifetime law.
+
+    ``k``/``lam`` None: the object never leaves (fixtures); the oracle then writes the
+    track's ``static`` (q25, q75) (the synthetic store's 1 / 10 years).
+    """
+
+    placed: float
+    k: float | None
+    lam: float | None
+    static: tuple[float, float] | None = None
+
+
+def residual_quantile(q: float | np.ndarray, age: float | np.ndarray, k: float | np.ndarray,
+                      lam: float | np.ndarray) -> np.ndarray:
+    """tau_q of the remaining life of a Weibull(k, lam) object seen at age ``age``.
+
+    Remaining-life survival S(a + tau) / S(a) = 1 - q solved for tau:
+    tau_q = lam ((a/lam)^k - ln(1-q))^(1/k) - a. Written as
+    lam x^(1/k) expm1(log1p(c/x)/k) with x = (a/lam)^k, c = -ln(1-q) so that an old object
+    (x >> c, e.g. shelf stock aged days) does not lose tau to cancellation.
+    """
+    q, a, k, lam = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (q, age, k, lam)))
+    c = -np.log1p(-q)
+    x = (np.maximum(a, 0.0) / lam) ** k
+    with np.errstate(divide="ignore", invalid="ignore"):
+        old = lam * x ** (1.0 / k) * np.expm1(np.log1p(c / x) / k)
+    new = lam * c ** (1.0 / k)
+    return np.where(x > 0, old, new)
+
+
+def residual_oracle_priors(
+    masks: Iterable[MaskInfo],
+    lives: Mapping[str, TrackLife],
+    image_time: Mapping[str, float],
+    source: str = "oracle",
+) -> list[PriorRecord]:
+    """The true remaining-life quantiles of each mask's object at its image's time.
+
+    An object placed at ``placed`` and seen at time t has age a = t - placed; its remaining
+    life has survival S(a + tau) / S(a) for its track's Weibull, and (q25, q75) are
+    :func:`residual_quantile` at 0.25 / 0.75. Raises OracleError naming how many masks have no
+    such truth and the first of them.
+    """
+    out = []
+    missing: list[tuple[MaskInfo, str]] = []
+    for m in masks:
+        life = lives.get(m.track) if m.track is not None else None
+        if life is None:
+            missing.append((m, "has no track" if m.track is None else f"track {m.track!r} has no placed/weibull_k/weibull_lambda"))
+            continue
+        t = float(image_time[m.image])
+        age = t - life.placed
+        if age < 0:
+            missing.append((m, f"track {m.track!r} is placed at {life.placed} s, after the image time {t} s"))
+            continue
+        if life.k is None or life.lam is None:
+            if life.static is None:
+                missing.append((m, f"track {m.track!r} never leaves but has no true_q25/true_q75"))
+                continue
+            q25, q75 = life.static
+        else:
+            q25, q75 = (float(v) for v in residual_quantile(np.array([0.25, 0.75]), age, life.k, life.lam))
+        out.append(PriorRecord(m.image, int(m.mask_id), q25, q75, source, None,
+                               {"track": m.track, "age_s": round(age, 3)}))
+    if missing:
+        first, why = missing[0]
+        raise OracleError(
+            f"oracle: {len(missing)} mask(s) have no true remaining life; first: "
+            f"{first.image} mask {first.mask_id} ({first.label}) {why}. The residual oracle needs "
+            "tracks.jsonl with placed, weibull_k, weibull_lambda per masked track (presist synth writes them); "
+            "use `presist priors oracle-context` for the per-context true_q25/true_q75 instead"
         )
     return out

@@ -12,7 +12,7 @@ OUT/
   report/                report.json, report.md, PNG plots
 ```
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
-both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
+both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true remaining-life prior (`priors oracle`).
 """
 from __future__ import annotations
 
