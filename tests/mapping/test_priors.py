@@ -84,15 +84,15 @@ def test_constant_source_accepts_units(tmp_path):
     assert main(["priors", "constant", str(ds), "--out", str(out), "--q25", "2h", "--q75", "1h"]) == 2
 
 
-def test_oracle_source_and_missing_truth(tmp_path, capsys):
+def test_oracle_context_source_and_missing_truth(tmp_path, capsys):
     ds = small_dataset(tmp_path / "ds")
     out = tmp_path / "o.jsonl"
-    assert main(["priors", "oracle", str(ds), "--out", str(out)]) == 0
+    assert main(["priors", "oracle-context", str(ds), "--out", str(out)]) == 0
     got = {(r.image, r.mask_id): (r.q25, r.q75) for r in read_priors(out)}
     assert got[("map/a.png", 2)] == (300.0, 1800.0) and got[("map/b.png", 1)] == (1e5, 4e5)
     ds2 = small_dataset(tmp_path / "ds2", with_truth=False)
     capsys.readouterr()
-    assert main(["priors", "oracle", str(ds2), "--out", str(tmp_path / "o2.jsonl")]) == 2
+    assert main(["priors", "oracle-context", str(ds2), "--out", str(tmp_path / "o2.jsonl")]) == 2
     err = capsys.readouterr().err
     assert "2 mask(s)" in err and "map/a.png mask 1" in err
     assert not (tmp_path / "o2.jsonl").exists()
