@@ -25,7 +25,7 @@ import numpy as np
 from mapping.dataset import Dataset, DatasetError, load
 from persistence.atomic import atomic_write_bytes, atomic_write_text
 from persistence.config import DictConfig
-from persistence.evaluation import balanced_sample, filter_predictions, log_horizons, presence_labels, score, score_groups
+from persistence.evaluation import balanced_sample, bootstrap_sd, filter_predictions, log_horizons, presence_labels, score, score_groups
 from persistence.priors_file import PriorRecord, PriorsFileError, read_priors
 
 DAY = 86400.0
@@ -146,24 +146,6 @@ def _predictor_seconds(rec: PriorRecord) -> float | None:
     return None
 
 
-def _bootstrap(p: np.ndarray, y: np.ndarray, n: int, seed: int) -> tuple[float, float]:
-    """Std of overall MAE and B-Acc over resamples of the queries (rows)."""
-    if n <= 0 or len(p) < 2:
-        return float("nan"), float("nan")
-    known = y >= 0
-    err = np.where(known, np.abs(p - y), 0.0)
-    s_err, s_n = err.sum(1), known.sum(1)
-    pos, neg = y == 1, y == 0
-    tp, n_pos = (pos & (p >= 0.5)).sum(1), pos.sum(1)
-    tn, n_neg = (neg & (p < 0.5)).sum(1), neg.sum(1)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(p), size=(n, len(p)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mae = s_err[idx].sum(1) / s_n[idx].sum(1)
-        bacc = 0.5 * (tp[idx].sum(1) / n_pos[idx].sum(1) + tn[idx].sum(1) / n_neg[idx].sum(1))
-    return float(np.nanstd(mae)), float(np.nanstd(bacc))
-
-
 def evaluate(dataset: str | Path, priors: list[str | Path], out: str | Path, config: Any = None,
              names: list[str] | None = None, log=print) -> dict[str, Any]:
     """Score every priors file on the same sampled queries; write DIR/eval.json, eval.md, PNGs."""
@@ -234,7 +216,7 @@ def evaluate(dataset: str | Path, priors: list[str | Path], out: str | Path, con
         filt_s = (time.perf_counter() - t0) / len(keys)
         secs = [s for s in (_predictor_seconds(r) for r in recs) if s is not None]
         sc = score(p, y)
-        sd_mae, sd_bacc = _bootstrap(p, y, cfg.bootstrap, cfg.seed)
+        sd_mae, sd_bacc = bootstrap_sd(p, y, cfg.bootstrap, cfg.seed)
         preds[lab] = p
         results[lab] = {
             **sc.to_json(),

@@ -36,6 +36,7 @@ from persistence.filter import FilterBank
 __all__ = [
     "Scores",
     "balanced_sample",
+    "bootstrap_sd",
     "filter_predictions",
     "log_horizons",
     "presence_labels",
@@ -216,3 +217,22 @@ def score_groups(p: ArrayLike, y: ArrayLike, groups: Sequence[str]) -> dict[str,
     y = np.asarray(y)
     g = np.asarray(groups)
     return {str(name): score(p[g == name], y[g == name]) for name in sorted(set(g.tolist()))}
+
+
+def bootstrap_sd(p: ArrayLike, y: ArrayLike, n: int = 200, seed: int = 0) -> tuple[float, float]:
+    """Std of the overall MAE and balanced accuracy over ``n`` resamples of the queries (rows)."""
+    p = np.asarray(p, np.float64)
+    y = np.asarray(y)
+    if n <= 0 or len(p) < 2:
+        return float("nan"), float("nan")
+    known = y != UNKNOWN
+    err = np.where(known, np.abs(p - y), 0.0)
+    s_err, s_n = err.sum(1), known.sum(1)
+    pos, neg = y == 1, y == 0
+    tp, n_pos = (pos & (p >= 0.5)).sum(1), pos.sum(1)
+    tn, n_neg = (neg & (p < 0.5)).sum(1), neg.sum(1)
+    idx = np.random.default_rng(seed).integers(0, len(p), size=(n, len(p)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mae = s_err[idx].sum(1) / s_n[idx].sum(1)
+        bacc = 0.5 * (tp[idx].sum(1) / n_pos[idx].sum(1) + tn[idx].sum(1) / n_neg[idx].sum(1))
+    return float(np.nanstd(mae)), float(np.nanstd(bacc))

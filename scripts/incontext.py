@@ -1,0 +1,247 @@
+"""In-context baselines vs zero-shot priors on a render-free store history (the paper's PKLot figure).
+
+    presist synth /tmp/tracks40 --tracks-only --days 40 --seed 1
+    python scripts/incontext.py /tmp/tracks40 --out /tmp/incontext
+
+Training: the first N days of the history (N = 0.5 .. 35). Each object first seen in them gives
+one interval-censored remaining life from its first sighting (last seen present / first seen
+gone within the N days; still there at day N: censored). Exponential and log-normal laws, single
+and K-component mixtures (EM, persistence.incontext), fitted per label (the class a detector
+reports; ``--group context`` uses the true context instead), with one pooled fit for labels
+with fewer than ``--min-obs`` objects.
+
+Evaluation: objects first seen from day ``--eval-from`` on (after every training window), one
+query each at its first sighting (``--sampling first``; ``track`` spreads queries over all
+sightings, balanced across objects, as ``presist eval``), ``--n-queries`` of them. The in-context
+models also get the looks up to ``--obs-window`` (30 min) after the sighting (gone by then:
+predicted 0; still there at d: S(tau) / S(d)); horizons start ``--gap`` after that window.
+Zero-shot priors (constant 1 h / 1 day, class table, oracle-context, oracle) get only the
+sighting, through a fresh persistence filter, as in ``presist eval``; they are the horizontal
+lines. Labels from the look times (present up to the last look present, absent from the first
+look gone; between, and after the last look, excluded). Writes incontext.json, incontext.md,
+incontext_mae.png, incontext_brier.png.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from mapping.synth.tracks_only import read_tracks_only  # noqa: E402
+from persistence.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402
+from persistence.evaluation import (  # noqa: E402
+    balanced_sample, bootstrap_sd, filter_predictions, log_horizons, presence_labels, score)
+from persistence.incontext import fit_mixture  # noqa: E402
+from persistence.prior_sources import load_class_table, residual_quantile  # noqa: E402
+
+DAY, HOUR, MINUTE = 86400.0, 3600.0, 60.0
+MODELS = (("exp", "exponential", 1), ("exp-mix", "exponential", None),
+          ("lognormal", "lognormal", 1), ("lognormal-mix", "lognormal", None))
+
+
+def _arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    def num(key: str) -> np.ndarray:
+        return np.array([np.nan if r.get(key) is None else float(r[key]) for r in rows])
+
+    return {
+        "track": np.array([r["track"] for r in rows]), "label": np.array([r["label"] for r in rows]),
+        "context": np.array([r.get("context") or "(none)" for r in rows]),
+        "first": num("first_seen"), "last": num("last_seen_present"), "gone": num("first_seen_absent"),
+        "q25": num("true_q25"), "q75": num("true_q75"), "placed": num("placed"),
+        "k": num("weibull_k"), "lam": num("weibull_lambda"),
+    }
+
+
+def training_intervals(a: dict[str, np.ndarray], looks: np.ndarray, n_days: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, lo, hi): objects first seen by day N, remaining life from that sighting, censored at N."""
+    t_n = n_days * DAY
+    rows = np.flatnonzero(a["first"] <= t_n)
+    last_look = looks[looks <= t_n].max()
+    t = a["first"][rows]
+    lo = np.minimum(a["last"][rows], last_look) - t
+    gone = a["gone"][rows]
+    hi = np.where(np.isfinite(gone) & (gone <= t_n), gone - t, np.inf)
+    return rows, lo, hi
+
+
+def fit_groups(groups: np.ndarray, lo: np.ndarray, hi: np.ndarray, family: str, k: int, min_obs: int):
+    """{group: model} for groups with >= min_obs objects, plus a pooled model under None."""
+    models = {None: fit_mixture(lo, hi, family, k)}
+    for g in np.unique(groups):
+        m = groups == g
+        if m.sum() >= min_obs:
+            models[str(g)] = fit_mixture(lo[m], hi[m], family, k)
+    return models
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("tracks", help="a `presist synth --tracks-only` folder (tracks.jsonl + tracks.json)")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--days", type=float, nargs="+", default=[0.5, 1, 2, 3, 5, 7, 10, 14, 20, 28, 35],
+                    help="training windows N (days)")
+    ap.add_argument("--eval-from", type=float, default=35.0, help="queries are objects first seen from this day on")
+    ap.add_argument("--n-queries", type=int, default=1000)
+    ap.add_argument("--sampling", choices=("first", "track"), default="first")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--group", choices=("label", "context"), default="label", help="fit one law per label (default) or per true context")
+    ap.add_argument("--k", type=int, default=2, help="mixture components (default 2)")
+    ap.add_argument("--min-obs", type=int, default=20, help="groups with fewer objects use the pooled fit")
+    ap.add_argument("--obs-window", type=float, default=30 * MINUTE, help="seconds of looks the in-context models get after the sighting")
+    ap.add_argument("--gap", type=float, default=30 * MINUTE, help="seconds between that window and the first horizon")
+    ap.add_argument("--horizons", type=int, default=20)
+    ap.add_argument("--horizon-max", type=float, default=5 * DAY, help="seconds (default 5 days)")
+    ap.add_argument("--constant", type=float, nargs=2, default=[3600.0, 86400.0], metavar=("Q25", "Q75"),
+                    help="the constant prior in seconds (default: 1 h / 1 day, as in README's presist eval table)")
+    args = ap.parse_args(argv)
+
+    t_start = time.perf_counter()
+    rows, meta = read_tracks_only(args.tracks)
+    looks = np.array(meta["look_times_s"], np.float64)
+    a = _arrays(rows)
+    if max(args.days) > args.eval_from:
+        ap.error(f"--days {max(args.days)} reaches into the evaluation (from day {args.eval_from})")
+    t_end = float(looks.max())
+
+    # --- queries: sightings from day eval_from on
+    if args.sampling == "first":
+        cand = np.flatnonzero(a["first"] >= args.eval_from * DAY)
+        q_row, q_t = cand, a["first"][cand]
+    else:
+        q_row, q_t = [], []
+        for i in np.flatnonzero(np.isfinite(a["last"]) & (a["last"] >= args.eval_from * DAY)):
+            s = looks[(looks >= max(a["first"][i], args.eval_from * DAY)) & (looks <= a["last"][i])]
+            q_row.append(np.full(len(s), i))
+            q_t.append(s)
+        q_row, q_t = np.concatenate(q_row), np.concatenate(q_t)
+    pick = balanced_sample(a["track"][q_row], q_t, args.n_queries, args.seed)
+    qi, t = q_row[pick], q_t[pick]
+    h = log_horizons(args.obs_window + args.gap, args.horizon_max, args.horizons)
+    y = presence_labels(t, a["last"][qi], a["gone"][qi], h, t_end)
+    # what the in-context filters see: the looks up to obs_window after the sighting
+    in_win = [(looks > ti) & (looks <= ti + args.obs_window) for ti in t]
+    seen_gone = np.array([bool(np.any(looks[w] > a["last"][i])) for w, i in zip(in_win, qi)])
+    d = np.array([max(0.0, float(looks[w & (looks <= a["last"][i])].max(initial=ti)) - ti) for w, i, ti in zip(in_win, qi, t)])
+
+    # --- zero-shot priors: one sighting, a fresh filter
+    table = load_class_table()
+    const = tuple(args.constant)
+    age = t - a["placed"][qi]
+    res = residual_quantile(np.array([0.25, 0.75])[None, :], age[:, None], a["k"][qi][:, None], a["lam"][qi][:, None])
+    static = ~np.isfinite(a["k"][qi])
+    res[static] = np.stack([a["q25"][qi], a["q75"][qi]], axis=1)[static]
+    zero = {
+        "constant": (np.full(len(qi), const[0]), np.full(len(qi), const[1])),
+        "table": tuple(np.array(v) for v in zip(*[table.lookup(lab)[:2] for lab in a["label"][qi]])),
+        "oracle-context": (a["q25"][qi], a["q75"][qi]),
+        "oracle": (res[:, 0], res[:, 1]),
+    }
+    doc: dict[str, Any] = {
+        "tracks": str(args.tracks), "meta": {k: v for k, v in meta.items() if k != "look_times_s"},
+        "config": {k: v for k, v in vars(args).items()}, "horizons_s": h.tolist(),
+        "queries": {"n": len(qi), "sampling": args.sampling, "seen_gone_in_window": int(seen_gone.sum()),
+                    "by_context": {c: int(n) for c, n in zip(*np.unique(a["context"][qi], return_counts=True))},
+                    "known_pairs": int((y >= 0).sum())},
+        "zero_shot": {}, "incontext": {},
+    }
+    for name, (q25, q75) in zero.items():
+        p = filter_predictions(q25, q75, t, h)
+        s = score(p, y)
+        sd = bootstrap_sd(p, y, 200, args.seed)
+        doc["zero_shot"][name] = {"mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0], "bacc_sd": sd[1]}
+
+    # --- in-context: fit on the first N days, predict the queries
+    groups_all = a[args.group]
+    for label, family, k in MODELS:
+        k = args.k if k is None else k
+        per_n = []
+        for n_days in args.days:
+            t0 = time.perf_counter()
+            rows_n, lo, hi = training_intervals(a, looks, n_days)
+            models = fit_groups(groups_all[rows_n], lo, hi, family, k, args.min_obs)
+            fit_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            p = np.zeros((len(qi), len(h)))
+            g = groups_all[qi]
+            for key in set(g.tolist()):
+                m = g == key
+                model = models.get(key, models[None])
+                p[m] = model.conditional(h[None, :], d[m][:, None])
+            p[seen_gone] = 0.0
+            pred_s = (time.perf_counter() - t0) / len(qi)
+            s = score(p, y)
+            sd = bootstrap_sd(p, y, 200, args.seed)
+            per_n.append({"days": n_days, "mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0],
+                          "bacc_sd": sd[1], "n_train": int(len(lo)), "censored": int(np.isinf(hi).sum()),
+                          "groups_fitted": len(models) - 1, "fit_s": fit_s, "predict_s_per_query": pred_s})
+            print(f"{label:14s} N={n_days:5.1f} d: MAE {s.mae:.3f}  B-Acc {s.bacc:.3f}  Brier {s.brier:.4f}  "
+                  f"({len(lo)} objects, {len(models) - 1} {args.group}s fitted, {fit_s:.1f} s)", flush=True)
+        doc["incontext"][f"{label}" + (f" (K={k})" if k > 1 else "")] = per_n
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "incontext.json", json.dumps(doc, indent=1, default=float) + "\n")
+    md = markdown(doc)
+    atomic_write_text(out / "incontext.md", md)
+    for key, ylabel in (("mae", "MAE of P(present)"), ("brier", "Brier score"), ("bacc", "balanced accuracy at 0.5")):
+        plot(doc, key, ylabel, out / f"incontext_{key}.png")
+    print(md)
+    print(f"incontext: {len(qi)} queries, {len(args.days)} training windows × {len(MODELS)} models → {out} "
+          f"({time.perf_counter() - t_start:.0f} s)")
+    return 0
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    days = [r["days"] for r in next(iter(doc["incontext"].values()))]
+    q = doc["queries"]
+    lines = [f"{q['n']} queries (objects first seen from day {doc['config']['eval_from']:g}, {q['sampling']} sighting), "
+             f"{len(doc['horizons_s'])} horizons {doc['horizons_s'][0] / 3600:.1f} h .. {doc['horizons_s'][-1] / DAY:.1f} days, "
+             f"{q['known_pairs']} known pairs; fitted per {doc['config']['group']}.", ""]
+    for key, name in (("mae", "MAE ↓"), ("bacc", "B-Acc ↑"), ("brier", "Brier ↓")):
+        lines += [f"{name} by training days N:", "", "| model | " + " | ".join(f"{d:g}" for d in days) + " |",
+                  "|---|" + "---|" * len(days)]
+        for model, per in doc["incontext"].items():
+            lines.append(f"| {model} | " + " | ".join(f"{r[key]:.3f}" for r in per) + " |")
+        for model, r in doc["zero_shot"].items():
+            lines.append(f"| {model} (zero-shot) | " + " | ".join([f"{r[key]:.3f}"] * len(days)) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(doc: dict[str, Any], key: str, ylabel: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for model, per in doc["incontext"].items():
+        ax.errorbar([r["days"] for r in per], [r[key] for r in per],
+                    yerr=[r.get(f"{key}_sd", 0.0) or 0.0 for r in per], marker="o", ms=3, capsize=2, label=model)
+    styles = ["--", ":", "-.", (0, (5, 1))]
+    for (model, r), ls in zip(doc["zero_shot"].items(), styles):
+        ax.axhline(r[key], color="k", ls=ls, lw=1, label=f"{model} (zero-shot)")
+    ax.set_xscale("log")
+    ax.set_xlabel("in-context training days N")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
