@@ -43,8 +43,10 @@ from persistence.evaluation import (  # noqa: E402
     balanced_sample, bootstrap_sd, filter_predictions, log_horizons, presence_labels, score)
 from persistence.incontext import fit_mixture  # noqa: E402
 from persistence.prior_sources import load_class_table, residual_quantile  # noqa: E402
+from persistence.weibull import survival, weibull_from_quantiles  # noqa: E402
 
 DAY, HOUR, MINUTE = 86400.0, 3600.0, 60.0
+PLOT_LABELS = {"mae": "MAE of P(present)", "brier": "Brier score", "bacc": "balanced accuracy at 0.5"}
 MODELS = (("exp", "exponential", 1), ("exp-mix", "exponential", None),
           ("lognormal", "lognormal", 1), ("lognormal-mix", "lognormal", None))
 
@@ -74,13 +76,14 @@ def training_intervals(a: dict[str, np.ndarray], looks: np.ndarray, n_days: floa
     return rows, lo, hi
 
 
-def fit_groups(groups: np.ndarray, lo: np.ndarray, hi: np.ndarray, family: str, k: int, min_obs: int):
+def fit_groups(groups: np.ndarray, lo: np.ndarray, hi: np.ndarray, family: str, k: int, min_obs: int,
+               max_iter: int = 500):
     """{group: model} for groups with >= min_obs objects, plus a pooled model under None."""
-    models = {None: fit_mixture(lo, hi, family, k)}
+    models = {None: fit_mixture(lo, hi, family, k, n_iter=max_iter)}
     for g in np.unique(groups):
         m = groups == g
         if m.sum() >= min_obs:
-            models[str(g)] = fit_mixture(lo[m], hi[m], family, k)
+            models[str(g)] = fit_mixture(lo[m], hi[m], family, k, n_iter=max_iter)
     return models
 
 
@@ -94,8 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-queries", type=int, default=1000)
     ap.add_argument("--sampling", choices=("first", "track"), default="first")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--group", choices=("label", "context"), default="label", help="fit one law per label (default) or per true context")
+    ap.add_argument("--group", choices=("label", "context"), nargs="+", default=["label", "context"],
+                    help="fit one law per label (what a detector reports) and/or per true context (default: both, one panel each)")
     ap.add_argument("--k", type=int, default=2, help="mixture components (default 2)")
+    ap.add_argument("--plots", nargs="*", choices=tuple(PLOT_LABELS), default=list(PLOT_LABELS),
+                    help="metrics to plot, one incontext_<metric>.png each (default: all)")
+    ap.add_argument("--max-iter", type=int, default=500, help="EM iterations at most per fit (default 500)")
     ap.add_argument("--min-obs", type=int, default=20, help="groups with fewer objects use the pooled fit")
     ap.add_argument("--obs-window", type=float, default=30 * MINUTE, help="seconds of looks the in-context models get after the sighting")
     ap.add_argument("--gap", type=float, default=30 * MINUTE, help="seconds between that window and the first horizon")
@@ -159,16 +166,42 @@ def main(argv: list[str] | None = None) -> int:
         s = score(p, y)
         sd = bootstrap_sd(p, y, 200, args.seed)
         doc["zero_shot"][name] = {"mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0], "bacc_sd": sd[1]}
+    # the oracle given the same looks as the in-context models: how much of their edge is the window
+    kk, ll = weibull_from_quantiles(res[:, 0], res[:, 1])
+    p = survival(h[None, :], kk[:, None], ll[:, None]) / survival(d, kk, ll)[:, None]
+    p[seen_gone] = 0.0
+    s = score(p, y)
+    sd = bootstrap_sd(p, y, 200, args.seed)
+    doc["oracle_with_looks"] = {"mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0], "bacc_sd": sd[1]}
 
     # --- in-context: fit on the first N days, predict the queries
-    groups_all = a[args.group]
+    for group in args.group:
+        doc["incontext"][group] = incontext_rows(a, looks, args, group, qi, h, d, seen_gone, y)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "incontext.json", json.dumps(doc, indent=1, default=float) + "\n")
+    md = markdown(doc)
+    atomic_write_text(out / "incontext.md", md)
+    for key in args.plots:
+        plot(doc, key, PLOT_LABELS[key], out / f"incontext_{key}.png")
+    print(md)
+    print(f"incontext: {len(qi)} queries, {len(args.days)} training windows × {len(MODELS)} models × "
+          f"{len(args.group)} groupings → {out} ({time.perf_counter() - t_start:.0f} s)")
+    return 0
+
+
+def incontext_rows(a, looks, args, group, qi, h, d, seen_gone, y) -> dict[str, list[dict[str, Any]]]:
+    """Per model, one row per training window N: fit per ``group``, predict the queries, score."""
+    groups_all = a[group]
+    res: dict[str, list[dict[str, Any]]] = {}
     for label, family, k in MODELS:
         k = args.k if k is None else k
         per_n = []
         for n_days in args.days:
             t0 = time.perf_counter()
             rows_n, lo, hi = training_intervals(a, looks, n_days)
-            models = fit_groups(groups_all[rows_n], lo, hi, family, k, args.min_obs)
+            models = fit_groups(groups_all[rows_n], lo, hi, family, k, args.min_obs, args.max_iter)
             fit_s = time.perf_counter() - t0
             t0 = time.perf_counter()
             p = np.zeros((len(qi), len(h)))
@@ -185,35 +218,29 @@ def main(argv: list[str] | None = None) -> int:
                           "bacc_sd": sd[1], "n_train": int(len(lo)), "censored": int(np.isinf(hi).sum()),
                           "groups_fitted": len(models) - 1, "fit_s": fit_s, "predict_s_per_query": pred_s})
             print(f"{label:14s} N={n_days:5.1f} d: MAE {s.mae:.3f}  B-Acc {s.bacc:.3f}  Brier {s.brier:.4f}  "
-                  f"({len(lo)} objects, {len(models) - 1} {args.group}s fitted, {fit_s:.1f} s)", flush=True)
-        doc["incontext"][f"{label}" + (f" (K={k})" if k > 1 else "")] = per_n
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "incontext.json", json.dumps(doc, indent=1, default=float) + "\n")
-    md = markdown(doc)
-    atomic_write_text(out / "incontext.md", md)
-    for key, ylabel in (("mae", "MAE of P(present)"), ("brier", "Brier score"), ("bacc", "balanced accuracy at 0.5")):
-        plot(doc, key, ylabel, out / f"incontext_{key}.png")
-    print(md)
-    print(f"incontext: {len(qi)} queries, {len(args.days)} training windows × {len(MODELS)} models → {out} "
-          f"({time.perf_counter() - t_start:.0f} s)")
-    return 0
+                  f"({len(lo)} objects, {len(models) - 1} {group}s fitted, {fit_s:.1f} s)", flush=True)
+        res[f"{label}" + (f" (K={k})" if k > 1 else "")] = per_n
+    return res
 
 
 def markdown(doc: dict[str, Any]) -> str:
-    days = [r["days"] for r in next(iter(doc["incontext"].values()))]
+    first_group = next(iter(doc["incontext"].values()))
+    days = [r["days"] for r in next(iter(first_group.values()))]
     q = doc["queries"]
-    lines = [f"{q['n']} queries (objects first seen from day {doc['config']['eval_from']:g}, {q['sampling']} sighting), "
+    lines = [f"{q['n']} queries (objects first seen from day {doc['config']['eval_from']:g}, {q['sampling']} sighting; "
+             f"{q['seen_gone_in_window']} gone within the in-context window), "
              f"{len(doc['horizons_s'])} horizons {doc['horizons_s'][0] / 3600:.1f} h .. {doc['horizons_s'][-1] / DAY:.1f} days, "
-             f"{q['known_pairs']} known pairs; fitted per {doc['config']['group']}.", ""]
+             f"{q['known_pairs']} known pairs. Zero-shot rows get the sighting only; `oracle + looks` gets the "
+             "in-context window too.", ""]
     for key, name in (("mae", "MAE ↓"), ("bacc", "B-Acc ↑"), ("brier", "Brier ↓")):
         lines += [f"{name} by training days N:", "", "| model | " + " | ".join(f"{d:g}" for d in days) + " |",
                   "|---|" + "---|" * len(days)]
-        for model, per in doc["incontext"].items():
-            lines.append(f"| {model} | " + " | ".join(f"{r[key]:.3f}" for r in per) + " |")
-        for model, r in doc["zero_shot"].items():
-            lines.append(f"| {model} (zero-shot) | " + " | ".join([f"{r[key]:.3f}"] * len(days)) + " |")
+        for group, models in doc["incontext"].items():
+            for model, per in models.items():
+                lines.append(f"| {model}, per {group} | " + " | ".join(f"{r[key]:.3f}" for r in per) + " |")
+        for model, r in list(doc["zero_shot"].items()) + [("oracle + looks", doc["oracle_with_looks"])]:
+            suffix = "" if model == "oracle + looks" else " (zero-shot)"
+            lines.append(f"| {model}{suffix} | " + " | ".join([f"{r[key]:.3f}"] * len(days)) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -224,18 +251,23 @@ def plot(doc: dict[str, Any], key: str, ylabel: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for model, per in doc["incontext"].items():
-        ax.errorbar([r["days"] for r in per], [r[key] for r in per],
-                    yerr=[r.get(f"{key}_sd", 0.0) or 0.0 for r in per], marker="o", ms=3, capsize=2, label=model)
-    styles = ["--", ":", "-.", (0, (5, 1))]
-    for (model, r), ls in zip(doc["zero_shot"].items(), styles):
-        ax.axhline(r[key], color="k", ls=ls, lw=1, label=f"{model} (zero-shot)")
-    ax.set_xscale("log")
-    ax.set_xlabel("in-context training days N")
-    ax.set_ylabel(ylabel)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    groups = list(doc["incontext"])
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.0), sharey=True, squeeze=False)
+    lines = list(doc["zero_shot"].items()) + [("oracle + looks", doc["oracle_with_looks"])]
+    styles = ["--", ":", "-.", (0, (5, 1)), (0, (1, 1))]
+    colors = ["k", "k", "0.45", "k", "tab:red"]
+    for ax, group in zip(axes[0], groups):
+        for model, per in doc["incontext"][group].items():
+            ax.errorbar([r["days"] for r in per], [r[key] for r in per],
+                        yerr=[r.get(f"{key}_sd", 0.0) or 0.0 for r in per], marker="o", ms=3, capsize=2, label=model)
+        for (model, r), ls, c in zip(lines, styles, colors):
+            ax.axhline(r[key], color=c, ls=ls, lw=1, label=model if model == "oracle + looks" else f"{model} (zero-shot)")
+        ax.set_xscale("log")
+        ax.set_xlabel("in-context training days N")
+        ax.set_title(f"in-context fitted per {group}", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel(ylabel)
+    axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
