@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
-    "eval": ("mapping.evaluate_priors", "score priors files against tracks.jsonl: MAE / balanced accuracy over horizons"),
+    "eval": ("mapping.evaluate_priors", "score priors files against tracks.jsonl: MAE / balanced accuracy / Brier over horizons"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }
