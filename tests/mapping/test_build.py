@@ -247,7 +247,7 @@ def tiny_map(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
     ds_dir = synth.generate(root / "store", preset="tiny", seed=0)
     out = root / "priors.jsonl"
-    assert main(["priors", "oracle", str(ds_dir), "--out", str(out)]) == 0
+    assert main(["priors", "oracle-context", str(ds_dir), "--out", str(out)]) == 0
     # The default --poses auto: whatever SfM makes of the tiny store's few frames, the map
     # ends up consistent with the true poses (SfM, or triangulation with them).
     pmap = build_map(ds_dir, root / "map", out, log=lambda s: None)
