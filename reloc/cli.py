@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attach": ("mapping.attach", "persistence for an existing COLMAP / hloc model (no SfM) -> MAPDIR"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
     "show": ("reloc.show", "draw a map's survival S(t): heat-maps of map images, or a PLY point cloud"),
+    "eval": ("mapping.evaluate_priors", "score priors files against tracks.jsonl: MAE / balanced accuracy / Brier over horizons"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }

@@ -13,7 +13,7 @@ OUT/
   report/                report.html (self-contained), report.json, report.md, PNG plots, heat-maps
 ```
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
-both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
+both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true remaining-life prior (`priors oracle`).
 """
 from __future__ import annotations
 
