@@ -59,14 +59,14 @@ class MapConfig(DictConfig):
                 raise BuildError(f"{name}: must be in (0, 1), got {v}")
 
 
-def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str, int], tuple[float, float]], dict[str, Any]]:
-    """(image, mask_id) -> (q25, q75) from a priors file, validated against the dataset's masks."""
+def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str, int], tuple[float, float, float | None]], dict[str, Any]]:
+    """(image, mask_id) -> (q25, q75, confidence) from a priors file, validated against the dataset's masks."""
     from persistence.priors_file import read_priors
 
     # Every mask of the dataset is "known": a file written with --role all is fine here,
     # its query lines are simply not used by the map.
     records = read_priors(path, known=set(ds.mask_keys(None)))
-    table = {(r.image, int(r.mask_id)): (float(r.q25), float(r.q75)) for r in records}
+    table = {(r.image, int(r.mask_id)): (float(r.q25), float(r.q75), r.confidence) for r in records}
     info = {
         "path": str(Path(path).resolve()),
         "lines": len(records),
@@ -159,7 +159,7 @@ def build_map(
     names = [im.name for im in images]
     timings: dict[str, float] = {}
 
-    prior_table: dict[tuple[str, int], tuple[float, float]] = {}
+    prior_table: dict[tuple[str, int], tuple[float, float, float | None]] = {}
     prior_info: dict[str, Any] = {"path": None, "lines": 0, "sources": {}}
     has_masks = ds.has_masks("map")
     if priors is not None:

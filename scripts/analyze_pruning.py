@@ -6,8 +6,10 @@ Needs a finished ``presist demo`` directory (dataset with ground truth, ``map_ta
 ``map_oracle``, cached query features). For every query it matches like ``presist localize``,
 then labels each correspondence with ground truth:
 
-* the point's object: the track that most of its map observations fall on (masks), or
-  ``structure`` (no mask: floor, walls, ceiling) — its context from ``tracks.jsonl``;
+* the point's object: the track whose vote set the point's prior in the oracle map, by the
+  map's own rule (``mapping.association``: weighted log-median over the observations, background
+  observations voting the background prior), or ``structure`` (floor, walls, ceiling: the
+  background prior won) — its context from ``tracks.jsonl``;
 * whether that object is still in the store at the query time (``tracks.jsonl``);
 * whether the correspondence is a true inlier: reprojection error under the query's
   ground-truth pose below ``--max-error`` pixels.
@@ -25,23 +27,36 @@ import numpy as np
 
 
 def point_tracks(pmap, ds) -> list[str | None]:
-    """Majority track of each map point's observations (None: no mask under most of them)."""
-    rec = pmap.reconstruction
-    names = {int(i): im.name for i, im in rec.images.items()}
-    masks: dict[str, tuple[np.ndarray, dict]] = {}
+    """Each map point's object under the map's own association rule (None: structure).
+
+    Re-runs ``mapping.association.associate`` with ``pmap``'s priors file and background prior
+    (the oracle map: the true per-track priors) and takes the object of the observation whose
+    vote set the point's prior (``Association.owner_obs``); refuses a map whose stored priors
+    this does not reproduce (built by another rule or from another priors file).
+    """
+    from mapping.association import associate, observations_from_reconstruction
+    from mapping.build import read_prior_map
+
+    names = [im.name for im in ds.by_role("map")]
+    obs = observations_from_reconstruction(pmap.reconstruction, None, names)
+    if not np.array_equal(obs.point_ids, pmap.point_ids):
+        raise SystemExit(f"{pmap.root}: the reconstruction's points are not the map's points")
+    priors, _ = read_prior_map(pmap.meta["priors"]["path"], ds)
+    bg = pmap.meta["background_prior"]
+    has_masks = ds.has_masks("map")
+    masks = [ds.load_mask(n) if has_masks else None for n in names]
+    res = associate(obs, masks, priors, (bg["q25"], bg["q75"]))
+    if not (np.allclose(res.q25, pmap.q25, rtol=1e-9) and np.allclose(res.q75, pmap.q75, rtol=1e-9)):
+        raise SystemExit(f"{pmap.root}: re-running the association does not give the map's priors "
+                         "(a map built by another rule?); rebuild it")
     out: list[str | None] = []
-    for pid in pmap.point_ids:
-        votes: dict[str | None, int] = defaultdict(int)
-        for el in rec.points3D[int(pid)].track.elements:
-            name = names[int(el.image_id)]
-            if name not in masks:
-                masks[name] = (ds.load_mask(name), ds.instances(name))
-            m, inst = masks[name]
-            xy = rec.images[int(el.image_id)].points2D[int(el.point2D_idx)].xy - 0.5  # COLMAP -> OpenCV px
-            u, v = int(round(xy[0])), int(round(xy[1]))
-            i = int(m[min(max(v, 0), m.shape[0] - 1), min(max(u, 0), m.shape[1] - 1)]) if m is not None else 0
-            votes[inst[i].track if i in inst else None] += 1
-        out.append(max(votes.items(), key=lambda kv: kv[1])[0])
+    for j in res.owner_obs.tolist():
+        mid = int(res.mask_ids[j]) if j >= 0 else 0
+        if mid == 0:
+            out.append(None)
+            continue
+        inst = ds.instances(names[int(obs.image_idx[j])])
+        out.append(inst[mid].track if mid in inst else None)
     return out
 
 
@@ -63,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("map_table and map_oracle have different points (not one shared reconstruction)")
     pmap = maps["table"]
     tracks = ds.tracks
-    owner = point_tracks(pmap, ds)
+    owner = point_tracks(maps["oracle"], ds)
     ctx = np.array(["structure" if t is None else tracks[t].context for t in owner])
     loc = Localizer(pmap, {"prune": {"enabled": False}}, feature_cache=a.demo / "query_features")
     K = ds.cameras[ds.by_role("query")[0].camera].K()

@@ -143,7 +143,10 @@ def test_points_on_the_object_carry_its_prior_and_others_the_background(fox_mask
     assert (pmap.votes[outside_all] == 0).all()
     c = pmap.meta["counts"]
     assert c["masks_without_prior"] == len(ds.images)  # every corner square
-    assert c["points_with_prior"] == int((pmap.votes > 0).sum())
+    # Inside the hull every observation votes the object, outside it the background.
+    assert c["points_with_object_votes"] == int((pmap.votes > 0).sum())
+    assert c["points_with_prior"] + c["points_background"] == c["points"]
+    assert int(inside_all.sum()) <= c["points_with_prior"] <= c["points_with_object_votes"]
 
 
 def test_filters_start_at_the_first_observation(fox_masked):
@@ -159,7 +162,10 @@ def test_filters_start_at_the_first_observation(fox_masked):
     t = max(times.values()) + 3 * 86400.0
     s = pmap.survival(t)
     np.testing.assert_array_equal(s, pmap.bank.predict(t))
-    obj, bg = pmap.votes > 0, pmap.votes == 0
+    # (A point with a few object votes among more background ones carries the background prior.)
+    obj = (pmap.q25 == OBJECT_Q[0]) & (pmap.q75 == OBJECT_Q[1])
+    bg = (pmap.q25 == BACKGROUND_Q25) & (pmap.q75 == BACKGROUND_Q75)
+    assert obj.sum() >= 30 and bg.sum() >= 30
     # After three days an object with q75 = 2 h has probably left; structure has not.
     assert s[obj].max() < 0.25 < 0.9 < s[bg].min()
     # Before a point's last sighting it is evaluated at that sighting instead of raising.
@@ -261,27 +267,40 @@ def test_tiny_store_points_carry_their_objects_prior(tiny_map):
     if pmap.meta["poses"] == "known":
         assert pmap.meta["sfm_check"]["fallback_reason"] and al["center_error_max"] < 1e-9
     assert len(pmap) >= 10
-    # Points whose every observation lies on one track carry exactly that track's true prior;
-    # points seen only on unmasked structure (floor, walls) the background prior; points on
-    # several tracks a median within the range of theirs.
+    # Every observation votes: on a track's mask with that track's true prior (oracle priors, no
+    # confidence: unit weights), on the background with the background prior. A point's prior is
+    # the median of the votes' logarithms (a tie: the mean of the two middle logs).
     rec = pmap.reconstruction
     masks = {im.name: ds.load_mask(im.name) for im in ds.by_role("map")}
+    kinds = {"one track": 0, "background only": 0, "mixed": 0}
     for i, pid in enumerate(pmap.point_ids.tolist()):
-        tracks = []
+        votes, n_obj, tracks = [], 0, set()
         for e in rec.points3D[pid].track.elements:
             im = rec.images[e.image_id]
             x, y = np.floor(np.asarray(im.points2D[e.point2D_idx].xy)).astype(int)
             mid = int(masks[im.name][y, x])
-            tracks.append(ds.instances(im.name)[mid].track if mid else None)
-        on = [ds.tracks[t] for t in tracks if t is not None]
-        if not on:
+            if mid:
+                t = ds.tracks[ds.instances(im.name)[mid].track]
+                votes.append((t.true_q25, t.true_q75))
+                tracks.add(t.track)
+                n_obj += 1
+            else:
+                votes.append((BACKGROUND_Q25, BACKGROUND_Q75))
+        lv = np.sort(np.log(np.array(votes)), axis=0)
+        m = len(lv)
+        expected = np.exp(0.5 * (lv[(m - 1) // 2] + lv[m // 2]))
+        np.testing.assert_allclose([pmap.q25[i], pmap.q75[i]], expected, rtol=1e-12)
+        assert pmap.votes[i] == n_obj
+        if n_obj == m and len(tracks) == 1:  # all on one object: its prior exactly
+            t = ds.tracks[tracks.pop()]
+            assert (pmap.q25[i], pmap.q75[i]) == (t.true_q25, t.true_q75)
+            kinds["one track"] += 1
+        elif n_obj == 0:
             assert (pmap.q25[i], pmap.q75[i]) == (BACKGROUND_Q25, BACKGROUND_Q75)
-        elif len({t.track for t in on}) == 1:
-            assert (pmap.q25[i], pmap.q75[i]) == (on[0].true_q25, on[0].true_q75)
+            kinds["background only"] += 1
         else:
-            q = np.array([t.true_q25 for t in on])
-            assert q.min() <= pmap.q25[i] <= q.max()
-        assert pmap.votes[i] == len(on)
+            kinds["mixed"] += 1
+    assert kinds["one track"] > 0 and kinds["background only"] > 0, kinds
 
 
 def test_rows_of_finds_each_id_and_rejects_unknown_ones(tiny_map):

@@ -10,8 +10,6 @@ from reloc.demo import DemoError, run_demo
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    pytest.importorskip("mapping.synth", reason="mapping/synth/ (synthetic store) not available")
-    pytest.importorskip("mapping.build", reason="mapping/build.py (map stage) not available")
     from mapping.sfm import quiet_colmap
 
     quiet_colmap(False)
@@ -82,7 +80,17 @@ def test_analyze_pruning_labels_every_correspondence(demo, capsys):
     assert lines
     rows = {c[0]: c[1:] for c in ([x.strip() for x in line.strip("|").split("|")] for line in lines)}
     assert sum(float(v[0].rstrip(" %")) for v in rows.values()) == pytest.approx(100.0, abs=0.5)
-    # The true prior never prunes structure or fixtures, which never leave.
+    # Columns: share, true inliers, on departed objects, share of outliers, pruned (table),
+    # pruned (oracle), outliers pruned (oracle).
+    pct = {c: [float(x.rstrip(" %")) for x in v] for c, v in rows.items()}
+    # The true prior never prunes structure or fixtures, which never leave (both are in the
+    # tiny store's views).
+    assert {"structure", "fixture"} <= pct.keys()
     for ctx in ("structure", "fixture"):
-        if ctx in rows:
-            assert float(rows[ctx][5].rstrip(" %")) == 0.0
+        assert pct[ctx][2] == 0.0 and pct[ctx][5] == 0.0, ctx
+    # Objects that have all left by the query times (shoppers, carts) are mostly pruned by it.
+    departed = [c for c, v in pct.items() if v[2] == 100.0]
+    assert departed
+    for ctx in departed:
+        assert pct[ctx][5] >= 50.0, (ctx, pct[ctx])
+
