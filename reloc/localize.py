@@ -430,9 +430,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-error", type=float, default=8.0, help="inlier reprojection threshold in pixels (8)")
     parser.add_argument("--min-inliers", type=int, default=12, help="inliers needed to call a query localized (12)")
     parser.add_argument("--confidence", type=float, default=0.99, help="RANSAC confidence p (0.99)")
-    parser.add_argument("--min-iterations", type=int, default=50)
-    parser.add_argument("--max-iterations", type=int, default=10000)
-    parser.add_argument("--sample-size", type=int, default=4, help="EPnP minimal sample size (4)")
+    parser.add_argument("--min-iterations", type=int, default=RansacConfig.min_iterations,
+                        help=f"RANSAC iteration floor ({RansacConfig.min_iterations})")
+    parser.add_argument("--max-iterations", type=int, default=RansacConfig.max_iterations)
+    parser.add_argument("--sample-size", type=int, default=RansacConfig.sample_size,
+                        help=f"EPnP minimal sample size ({RansacConfig.sample_size})")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
 
 

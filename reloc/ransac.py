@@ -15,7 +15,16 @@ iterations is what survival pruning is supposed to cut.
   re-drawn, samples reusing one 3D point are skipped, and hypotheses that put a sample point behind
   the camera (cheirality) are discarded before scoring.
 - The final pose is refined from the best hypothesis (``cv2.solvePnPRefineLM`` or GTSAM with a Huber
-  loss), then the inliers are re-scored.
+  loss), then the inliers are re-scored. A refinement round is kept only if its pose has at least as
+  many inliers as the pose it started from; otherwise the earlier pose stays (so the returned pose
+  never has fewer inliers than the RANSAC winner: a refinement that trades inliers for a lower
+  least-squares cost on the old set has diverged from what RANSAC found).
+- Everything runs on the 3D points minus their centroid (the pose is moved back at the end): the
+  batched scorer works in float32, which on georeferenced coordinates (~1e6 m) resolves only
+  ~6 cm and would miscount inliers; centred, its error is far below the threshold.
+- Iteration floor ``min_iterations = 5``: the adaptive rule alone decides unless w > 0.88 (s = 4,
+  p = 0.99), so the reported count shows the differences pruning makes (a floor of 50 held 57 of the
+  80 demo queries at exactly 50).
 """
 from __future__ import annotations
 
@@ -42,10 +51,12 @@ class RansacConfig(DictConfig):
     _error = RansacConfigError
     _what = "RANSAC option"
 
-    sample_size: int = 4  # EPnP needs >= 4 points
+    sample_size: int = 4  # EPnP needs >= 4 points; 4 vs 5 measured in README (scripts/bench_ransac.py)
     max_error_px: float = 8.0  # inlier threshold on the reprojection error (OpenCV's default)
     confidence: float = 0.99
-    min_iterations: int = 50
+    # A small floor: at p = 0.99, s = 4 the adaptive bound N(w) is below 5 only for w > 0.88, so
+    # the count reflects the inlier ratio instead of sitting at the floor.
+    min_iterations: int = 5
     max_iterations: int = 10000
     batch_size: int = 32  # hypotheses solved and scored together (does not change the result semantics)
     local_optimization: bool = True
@@ -239,6 +250,9 @@ def epnp_ransac(
         return PoseResult(False, None, empty, n, 0, time_s=time.perf_counter() - t_start,
                           extra={"reason": f"{n} correspondences < sample size {s}"})
     thr = conf.max_error_px / focal_px
+    # Centred 3D points (see the module docstring); the pose is moved back before returning.
+    centre = X.mean(axis=0)
+    X = X - centre
     scorer = _Scorer(xn, X, thr)
     rng = np.random.default_rng(conf.seed if seed is None else seed)
     # Pre-test: a hypothesis is scored on all n points only if its inlier count on a fixed random
@@ -336,15 +350,16 @@ def epnp_ransac(
         for _ in range(conf.refine_rounds):
             R2, t2 = _refine(conf, X[mask], xn[mask], R, t, focal_px)
             m2 = scorer.mask(R2, t2)
-            # Keep the refined pose unless it lost inliers badly (a diverged refinement).
-            if m2.sum() < 0.9 * mask.sum():
+            # Keep the refined pose only if it lost no inliers (the module docstring's rule).
+            if m2.sum() < mask.sum():
                 break
             changed = not np.array_equal(m2, mask)
             R, t, mask = R2, t2, m2
             if not changed:
                 break
     n_in = int(mask.sum())
-    pose = np.hstack([R, t.reshape(3, 1)])
+    # Back from centred coordinates: R (X - c) + t = R X + (t - R c).
+    pose = np.hstack([R, (t.reshape(3) - R @ centre).reshape(3, 1)])
     return PoseResult(
         success=n_in >= conf.min_inliers,
         cam_from_world=pose,

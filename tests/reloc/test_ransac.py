@@ -50,22 +50,49 @@ def test_recovers_pose_with_outliers(outliers):
     assert res.inlier_ratio == pytest.approx(res.n_inliers / len(x))
 
 
-def test_iterations_follow_adaptive_formula():
-    x, X, _, inlier = make_scene(800, 0.6, seed=2)
-    conf = RansacConfig(seed=5, min_iterations=20, confidence=0.99)
+def exact_scene(n: int, n_inliers: int, seed: int):
+    """Noise-free inliers and outliers moved >= 100 px off their projection: the best pose has
+    exactly ``n_inliers`` inliers, so w = n_inliers / n is known without running RANSAC."""
+    x, X, gt, _ = make_scene(n, 0.0, seed, noise_px=0.0)
+    rng = np.random.default_rng(seed + 100)
+    m = n - n_inliers
+    ang = rng.uniform(0, 2 * np.pi, m)
+    x[:m] += np.c_[np.cos(ang), np.sin(ang)] * rng.uniform(100, 300, (m, 1))
+    return x, X, gt
+
+
+def test_num_trials_hand_computed():
+    # N = ceil(log(1 - p) / log(1 - w^s)), p = 0.99: log(0.01) = -4.60517
+    assert num_trials(50, 100, 4, 0.99) == 72  # w^4 = 0.0625: -4.60517 / -0.0645385 = 71.36
+    assert num_trials(50, 100, 5, 0.99) == 146  # w^5 = 0.03125: -4.60517 / -0.0317487 = 145.05
+    assert num_trials(30, 100, 4, 0.99) == 567  # w^4 = 0.0081: 566.23
+    assert num_trials(30, 100, 5, 0.99) == 1893  # w^5 = 0.00243: 1892.83
+    assert num_trials(90, 100, 4, 0.99) == 5  # w^4 = 0.6561: 4.31
+    assert num_trials(100, 100, 4, 0.99) == 1 and num_trials(0, 100, 4, 0.99) == math.inf
+    # The clip to [min, max] iterations.
+    assert stop_after(50, 100, RansacConfig(min_iterations=100)) == 100
+    assert stop_after(50, 100, RansacConfig(max_iterations=60)) == 60
+    assert stop_after(50, 100, RansacConfig()) == 72
+
+
+@pytest.mark.parametrize("sample_size,expected", [(4, 72), (5, 146)])
+def test_iterations_follow_adaptive_formula(sample_size, expected):
+    # w = 200 / 400 = 0.5 exactly: N = 72 (s = 4) or 146 (s = 5), hand-computed above.
+    x, X, _ = exact_scene(400, 200, seed=2)
+    conf = RansacConfig(seed=5, sample_size=sample_size)
     res = estimate_pose(x, X, K, None, conf)
-    assert res.success
-    n = len(x)
-    N = num_trials(res.ransac_inliers, n, conf.sample_size, conf.confidence)
-    expected_N = math.ceil(math.log(1 - 0.99) / math.log(1 - (res.ransac_inliers / n) ** 4))
-    assert N == expected_N
-    # The loop stops at the first iteration k with k >= clip(N(w_best)), and never before the last
-    # improvement of the best hypothesis.
-    expected = max(stop_after(res.ransac_inliers, n, conf), res.last_improvement)
-    assert res.iterations == expected
-    assert res.iterations >= conf.min_iterations
-    # With ~40 % inliers N is in the hundreds: above the minimum cap, so the formula decided.
-    assert res.iterations > conf.min_iterations
+    assert res.success and res.ransac_inliers == 200 and res.n_inliers == 200
+    # The loop stops at the first iteration k >= N(w_best), never before the last improvement.
+    assert res.last_improvement <= res.iterations
+    assert res.iterations == max(expected, res.last_improvement)
+
+
+def test_default_iteration_floor_is_small():
+    # Clean data: N(w = 1) = 1, so the floor (5) decides; it was 50, which hid the differences.
+    x, X, _ = exact_scene(300, 300, seed=3)
+    assert RansacConfig().min_iterations == 5
+    res = estimate_pose(x, X, K, None, {"seed": 0})
+    assert res.success and res.iterations == 5
 
 
 def test_min_iterations_cap_applies_on_clean_data():
@@ -73,6 +100,48 @@ def test_min_iterations_cap_applies_on_clean_data():
     conf = RansacConfig(seed=0, min_iterations=75)
     res = estimate_pose(x, X, K, None, conf)
     assert res.success and res.iterations == 75  # N(w ~ 1) is 1-2, so the minimum cap decides
+
+
+def test_georeferenced_coordinates_score_like_local_ones():
+    """A +1e6 m offset (UTM-like) must not change the inliers: float32 resolves only ~6 cm there."""
+    x, X, gt, inlier = make_scene(600, 0.4, seed=14, noise_px=0.5)
+    off = np.array([4.5e5, 5.4e6, 120.0])
+    R, t = gt[:, :3], gt[:, 3]
+    gt_geo = np.hstack([R, (t - R @ off)[:, None]])  # cam = R (X_geo - off) + t
+    local = estimate_pose(x, X, K, None, {"seed": 1})
+    geo = estimate_pose(x, X + off, K, None, {"seed": 1})
+    assert geo.success
+    np.testing.assert_array_equal(geo.inlier_mask, local.inlier_mask)
+    assert geo.iterations == local.iterations
+    assert geo.inlier_mask[inlier].mean() > 0.97 and not (geo.inlier_mask & ~inlier).any()
+    t_err, r_err = pose_errors(geo.cam_from_world, gt_geo)
+    assert t_err < 0.05 and r_err < 0.3
+
+
+def test_refinement_that_loses_inliers_is_not_kept(monkeypatch):
+    """A refiner that costs a few % of the inliers: the RANSAC pose is returned instead."""
+    import reloc.ransac as ransac
+
+    x, X, _, _ = make_scene(600, 0.3, seed=15)
+    plain = estimate_pose(x, X, K, None, {"seed": 2, "refine": "none"})
+    losses = []
+
+    def lossy(conf, Xi, xi, R, t, focal):
+        # Shift the image along x by the first amount that drops a few inliers (1-10 %).
+        for px in np.arange(3.0, 8.0, 0.25):
+            t2 = t + np.array([px / F, 0.0, 0.0]) * np.median(Xi @ R[2] + t[2])
+            P = Xi @ R.T + t2
+            loss = float((np.linalg.norm(P[:, :2] / P[:, 2:] - xi, axis=1) * F >= 8.0).mean())
+            if loss >= 0.01:
+                break
+        losses.append(loss)
+        return R, t2
+
+    monkeypatch.setattr(ransac, "_refine", lossy)
+    res = estimate_pose(x, X, K, None, {"seed": 2, "refine": "lm"})
+    assert losses and 0.0 < losses[0] < 0.1  # a loss the old 10 % tolerance accepted
+    assert res.n_inliers == plain.n_inliers >= res.ransac_inliers
+    np.testing.assert_array_equal(res.cam_from_world, plain.cam_from_world)
 
 
 def test_max_iterations_cap_and_pure_outliers_fail_without_raising():
@@ -106,24 +175,26 @@ def test_deterministic_per_seed():
 
 
 def test_batch_size_does_not_change_the_sequential_semantics():
-    x, X, _, _ = make_scene(500, 0.5, seed=7)
+    x, X, _ = exact_scene(500, 250, seed=7)  # w = 0.5: N = 72
     for bs in (1, 7, 64):
         conf = RansacConfig(seed=2, batch_size=bs)
         res = estimate_pose(x, X, K, None, conf)
-        assert res.success
-        assert res.iterations == max(stop_after(res.ransac_inliers, len(x), conf), res.last_improvement)
+        assert res.success and res.ransac_inliers == 250
+        assert res.iterations == max(72, res.last_improvement)
 
 
 def test_cheirality_rejects_mirror_solutions():
-    # All 3D points behind the camera: every hypothesis consistent with them is degenerate.
+    # All 3D points mirrored behind the camera (z -> -z in camera coordinates): the pose rotated
+    # 180 degrees about the optical axis explains every observation with every point behind the
+    # camera. Cheirality must discard it; what is left explains a small fraction at best.
     x, X, gt, _ = make_scene(200, 0.0, seed=8)
     R, t = gt[:, :3], gt[:, 3]
     Xc = X @ R.T + t
     X_behind = (np.c_[Xc[:, :2], -Xc[:, 2]] - t) @ R
     res = estimate_pose(x, X_behind, K, None, {"seed": 0, "max_iterations": 200})
-    if res.cam_from_world is not None:
-        P = X_behind[res.inlier_mask] @ res.cam_from_world[:, :3].T + res.cam_from_world[:, 3]
-        assert (P[:, 2] > 0).all()
+    assert res.n_inliers < 0.25 * len(x) and res.ransac_inliers < 0.25 * len(x)
+    # The same points in front are found: the failure is the mirror's, not the scene's.
+    assert estimate_pose(x, X, K, None, {"seed": 0, "max_iterations": 200}).n_inliers > 190
 
 
 def test_distortion_is_undone_once():
