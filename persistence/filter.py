@@ -33,8 +33,9 @@ special case and no ``-inf - -inf`` can arise. ``u`` is clipped to [-700, 0]: be
 one log per observation instead of two logaddexp (numpy's logaddexp runs ~20x slower than exp).
 
 ``FilterBank`` holds N filters as flat arrays and updates/predicts any subset in one vectorized
-call, processed in cache-sized blocks (no Python loop over filters). ``PersistenceFilter`` is a
-scalar view on a bank of one. Times are float seconds on the dataset clock.
+call, processed in cache-sized blocks (no Python loop over filters; the block machinery is in
+``persistence.filter_blocks``). ``PersistenceFilter`` is a scalar view on a bank of one. Times are
+float seconds on the dataset clock.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from persistence.atomic import atomic_open
+from persistence.filter_blocks import LOG_MIN, RATE_MIN, Selection, block_of, hazard, permuted, read_only
 from persistence.weibull import check_weibull_params, weibull_from_quantiles
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "FilterBank", "PersistenceFilter"]
@@ -56,96 +58,15 @@ __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "FilterBank", "PersistenceFilter"]
 FORMAT_NAME = "presist.FilterBank"
 FORMAT_VERSION = 1
 
-# Elements per block: the dozen block-sized float64 arrays an update touches stay near L2, and
-# Python's per-call overhead stays small next to the arithmetic.
-_BLOCK = 1 << 15
-# Arguments of exp stay in [_LOG_MIN, _LOG_MAX], numpy's fast (SIMD) range.
-_LOG_MIN = -700.0
-_LOG_MAX = 690.0
-# Smallest accepted detector error rate: 1/p must stay finite.
-_RATE_MIN = 1e-300
 _PRIOR_FIELDS = ("k", "lam", "t0")
 _STATE_FIELDS = ("log_lik", "log_ratio", "last_time", "n_obs")
 _FIELDS = _PRIOR_FIELDS + _STATE_FIELDS
 
 IndexLike = int | slice | ArrayLike | None
 
-
-class _Selection:
-    """Which filters a call touches: a contiguous range (views) or an int array (gather/scatter)."""
-
-    __slots__ = ("idx", "m", "scalar", "start")
-
-    def __init__(self, m: int, start: int = 0, idx: NDArray[np.intp] | None = None, scalar: bool = False):
-        self.m = m
-        self.start = start
-        self.idx = idx
-        self.scalar = scalar
-
-    def filter_of(self, pos: int) -> int:
-        return int(self.idx[pos]) if self.idx is not None else self.start + pos
-
-    def take(self, arr: NDArray[Any]) -> NDArray[Any]:
-        """arr at the selected filters: a view for a range, a copy for an index array."""
-        if self.idx is None:
-            return arr[self.start : self.start + self.m]
-        return arr[self.idx]
-
-    def block(self, s: int, e: int) -> slice | NDArray[np.intp]:
-        if self.idx is None:
-            return slice(self.start + s, self.start + e)
-        return self.idx[s:e]
-
-    def ordered(self) -> tuple[_Selection, NDArray[np.intp] | None]:
-        """The same filters in increasing order, as a range when they form one.
-
-        Returns (selection, order); order (None when unchanged) permutes per-filter inputs into
-        the new order. Random gathers over a large bank thrash the TLB and sorted ones do not,
-        so large unsorted index arrays are sorted first.
-        """
-        idx = self.idx
-        if idx is None or self.m <= 1:
-            return self, None
-        order = None
-        increasing = bool((idx[1:] > idx[:-1]).all())
-        if not increasing and self.m > _BLOCK:
-            order = np.argsort(idx)
-            idx = idx[order]
-            increasing = bool((idx[1:] > idx[:-1]).all())
-        if increasing and int(idx[-1]) - int(idx[0]) == self.m - 1:
-            return _Selection(self.m, start=int(idx[0])), order
-        return _Selection(self.m, idx=idx), order
-
-
-def _hazard(t: Any, t0: NDArray[np.float64], log_lam: NDArray[np.float64], k: NDArray[np.float64],
-            out: NDArray[np.float64]) -> NDArray[np.float64]:
-    """x(t) = ((t - t0) / lam) ** k into `out`, as exp(k (log(t - t0) - log lam)), the exponent
-    clipped to [-700, 690].
-
-    np.power takes a ~20x slower path wherever its result overflows or is subnormal, which sharp
-    priors (large k) hit both early and late; log and exp in their normal range stay fast. The
-    clip changes nothing that matters: x < 1e-304 is 0 and x > 1e299 means S(t) = 0.
-    """
-    np.subtract(t, t0, out=out)
-    np.log(out, out=out)  # -inf at t == t0, clipped below
-    np.subtract(out, log_lam, out=out)
-    np.multiply(out, k, out=out)
-    np.clip(out, _LOG_MIN, _LOG_MAX, out=out)
-    return np.exp(out, out=out)
-
-
-def _block_of(value: Any, s: int, e: int) -> Any:
-    return value[s:e] if isinstance(value, np.ndarray) else value
-
-
-def _permuted(value: Any, order: NDArray[np.intp] | None) -> Any:
-    return value[order] if order is not None and isinstance(value, np.ndarray) else value
-
-
-def _read_only(a: NDArray[Any]) -> NDArray[Any]:
-    v = a.view()
-    v.flags.writeable = False
-    return v
+# Elements per block: the dozen block-sized float64 arrays an update touches stay near L2, and
+# Python's per-call overhead stays small next to the arithmetic.
+_BLOCK = 1 << 15
 
 
 class FilterBank:
@@ -209,37 +130,37 @@ class FilterBank:
     @property
     def k(self) -> NDArray[np.float64]:
         """Weibull shape per filter."""
-        return _read_only(self._k)
+        return read_only(self._k)
 
     @property
     def lam(self) -> NDArray[np.float64]:
         """Weibull scale per filter (seconds)."""
-        return _read_only(self._lam)
+        return read_only(self._lam)
 
     @property
     def t0(self) -> NDArray[np.float64]:
         """Time each filter's feature was first seen (seconds); the prior runs from here."""
-        return _read_only(self._t0)
+        return read_only(self._t0)
 
     @property
     def log_lik(self) -> NDArray[np.float64]:
         """log L_N = sum_j log p(y_j | present)."""
-        return _read_only(self._log_lik)
+        return read_only(self._log_lik)
 
     @property
     def log_ratio(self) -> NDArray[np.float64]:
         """log L_N - log p(Y), so that p(X_t = 1 | Y) = exp(log_ratio - x(t)) for t >= last_time."""
-        return _read_only(self._log_ratio)
+        return read_only(self._log_ratio)
 
     @property
     def last_time(self) -> NDArray[np.float64]:
         """Time of the last observation (t0 before any)."""
-        return _read_only(self._last_time)
+        return read_only(self._last_time)
 
     @property
     def n_obs(self) -> NDArray[np.int64]:
         """Number of observations folded in."""
-        return _read_only(self._n_obs)
+        return read_only(self._n_obs)
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
@@ -279,7 +200,7 @@ class FilterBank:
     # ------------------------------------------------------------------ derived state
     def _x_last(self) -> NDArray[np.float64]:
         with np.errstate(divide="ignore"):
-            return _hazard(self._last_time, self._t0, self._log_lam, self._k, np.empty(len(self)))
+            return hazard(self._last_time, self._t0, self._log_lam, self._k, np.empty(len(self)))
 
     @property
     def log_evidence(self) -> NDArray[np.float64]:
@@ -315,35 +236,35 @@ class FilterBank:
             raise ValueError(f"FilterBank.prior_survival: t must be finite and >= t0: first bad at filter "
                              f"{sel.filter_of(pos)} (t={tv!r}, t0={float(t0[pos])!r})")
         with np.errstate(divide="ignore"):
-            x = _hazard(tt, t0, sel.take(self._log_lam), sel.take(self._k), np.empty(sel.m))
+            x = hazard(tt, t0, sel.take(self._log_lam), sel.take(self._k), np.empty(sel.m))
         out = np.exp(np.negative(x, out=x), out=x)
         return out.reshape(()) if sel.scalar else out
 
     # ------------------------------------------------------------------ index / argument checks
-    def _select(self, index: IndexLike) -> _Selection:
+    def _select(self, index: IndexLike) -> Selection:
         n = len(self)
         if index is None:
-            return _Selection(n)
+            return Selection(n)
         if isinstance(index, slice):
             start, stop, step = index.indices(n)
             if step == 1:
-                return _Selection(max(stop - start, 0), start=start)
-            return _Selection(len(range(start, stop, step)), idx=np.arange(start, stop, step, dtype=np.intp))
+                return Selection(max(stop - start, 0), start=start)
+            return Selection(len(range(start, stop, step)), idx=np.arange(start, stop, step, dtype=np.intp))
         if isinstance(index, (int, np.integer)) and not isinstance(index, (bool, np.bool_)):
             i = int(index)
             if not 0 <= i < n:
                 raise ValueError(f"FilterBank: index {i} out of range for a bank of {n} filters (valid: 0..{n - 1})")
-            return _Selection(1, start=i, scalar=True)
+            return Selection(1, start=i, scalar=True)
         arr = np.asarray(index)
         if arr.dtype == np.bool_:
             if arr.shape != (n,):
                 raise ValueError(f"FilterBank: a boolean index must have shape ({n},), got {arr.shape}")
             idx = np.flatnonzero(arr)
-            return _Selection(idx.size, idx=idx)
+            return Selection(idx.size, idx=idx)
         if arr.ndim != 1:
             raise ValueError(f"FilterBank: an index array must be 1-D, got shape {arr.shape}")
         if arr.size == 0:
-            return _Selection(0, idx=np.zeros(0, dtype=np.intp))
+            return Selection(0, idx=np.zeros(0, dtype=np.intp))
         if not np.issubdtype(arr.dtype, np.integer):
             raise ValueError(f"FilterBank: index must be None, a slice, an int or an int array, got dtype {arr.dtype}")
         bad = (arr < 0) | (arr >= n)
@@ -353,10 +274,10 @@ class FilterBank:
                 f"FilterBank: index out of range for a bank of {n} filters (valid: 0..{n - 1}): "
                 f"{pos.size} bad, first at position {int(pos[0])} (index {int(arr[pos[0]])})"
             )
-        return _Selection(arr.size, idx=arr.astype(np.intp, copy=False))
+        return Selection(arr.size, idx=arr.astype(np.intp, copy=False))
 
     @staticmethod
-    def _param(name: str, value: ArrayLike, sel: _Selection) -> Any:
+    def _param(name: str, value: ArrayLike, sel: Selection) -> Any:
         """A python float, or a float64 array of length sel.m."""
         if isinstance(value, (float, int)) and not isinstance(value, bool):
             return float(value)
@@ -374,7 +295,7 @@ class FilterBank:
         return a
 
     @staticmethod
-    def _detected(value: ArrayLike, sel: _Selection) -> Any:
+    def _detected(value: ArrayLike, sel: Selection) -> Any:
         """A python bool, or a bool array of length sel.m."""
         if isinstance(value, (bool, np.bool_)):
             return bool(value)
@@ -394,14 +315,14 @@ class FilterBank:
         return a
 
     @staticmethod
-    def _check_rate(name: str, p: Any, sel: _Selection) -> None:
+    def _check_rate(name: str, p: Any, sel: Selection) -> None:
         rule = "must be in (0, 1) and finite (a detector error rate; at least 1e-300)"
         if isinstance(p, float):
-            if not _RATE_MIN <= p < 1.0:
+            if not RATE_MIN <= p < 1.0:
                 raise ValueError(f"FilterBank: {name}={p!r} {rule}")
             return
         with np.errstate(invalid="ignore"):
-            bad = ~((p >= _RATE_MIN) & (p < 1.0))
+            bad = ~((p >= RATE_MIN) & (p < 1.0))
         if bad.any():
             pos = np.flatnonzero(bad)
             raise ValueError(
@@ -409,7 +330,7 @@ class FilterBank:
                 f"first at filter {sel.filter_of(int(pos[0]))} ({name}={float(p[pos[0]])!r})"
             )
 
-    def _time_error(self, what: str, t: Any, last: NDArray[np.float64], sel: _Selection,
+    def _time_error(self, what: str, t: Any, last: NDArray[np.float64], sel: Selection,
                     prev_label: str | None = None) -> ValueError:
         tt = np.broadcast_to(np.asarray(t, dtype=np.float64), last.shape)
         with np.errstate(invalid="ignore"):
@@ -432,7 +353,7 @@ class FilterBank:
             f"t={tv!r} {why}"
         )
 
-    def _check_times(self, what: str, t: Any, sel: _Selection) -> float:
+    def _check_times(self, what: str, t: Any, sel: Selection) -> float:
         """Raise unless every t is finite and >= its filter's last_time; returns max(t)."""
         if isinstance(t, float):
             if math.isfinite(t) and t >= self._last_max:
@@ -465,8 +386,8 @@ class FilterBank:
         # block by block, on data the block reads anyway (predict changes nothing, so raising
         # midway is fine).
         check = not (isinstance(t_in, float) and math.isfinite(t_in) and t_in >= self._last_max)
-        sel, order = sel0.ordered()
-        tt = _permuted(t_in, order)
+        sel, order = sel0.ordered(_BLOCK)
+        tt = permuted(t_in, order)
         out = np.empty(m)
         contiguous = sel.idx is None
         with np.errstate(divide="ignore"):
@@ -474,7 +395,7 @@ class FilterBank:
                 e = min(m, s + _BLOCK)
                 g = sel.block(s, e)
                 o = out[s:e]
-                tb = _block_of(tt, s, e)
+                tb = block_of(tt, s, e)
                 if contiguous:
                     k, log_lam, t0 = self._k[g], self._log_lam[g], self._t0[g]
                     lr, last = self._log_ratio[g], (self._last_time[g] if check else None)
@@ -483,10 +404,10 @@ class FilterBank:
                     lr, last = self._log_ratio.take(g), (self._last_time.take(g) if check else None)
                 if check and not (np.max(tb) < np.inf and np.greater_equal(tb, last).all()):
                     raise self._time_error("predict", t_in, sel0.take(self._last_time), sel0)
-                _hazard(tb, t0, log_lam, k, o)
+                hazard(tb, t0, log_lam, k, o)
                 np.subtract(lr, o, out=o)
                 # log p <= 0 up to rounding (p(Y) >= L_N S(t_N) >= L_N S(t)).
-                np.clip(o, _LOG_MIN, 0.0, out=o)
+                np.clip(o, LOG_MIN, 0.0, out=o)
                 np.exp(o, out=o)
         if order is not None:
             unsorted = np.empty_like(out)
@@ -535,7 +456,7 @@ class FilterBank:
         s = np.sort(idx)
         return bool((s[1:] == s[:-1]).any())
 
-    def _update_in_rounds(self, sel: _Selection, det: Any, t: Any, pm: Any, pf: Any) -> float:
+    def _update_in_rounds(self, sel: Selection, det: Any, t: Any, pm: Any, pf: Any) -> float:
         """A filter named several times: validate the whole sequence, then apply round by round."""
         idx = sel.idx
         m = sel.m
@@ -557,7 +478,7 @@ class FilterBank:
             j = int(np.flatnonzero(bad_sorted)[0])
             p = int(order[j])
             label = None if first[j] else f"the earlier observation of this filter at position {int(order[j - 1])} of the call"
-            err = self._time_error("update", t_arr[p], prev[j : j + 1], _Selection(1, idx=idx[p : p + 1]), prev_label=label)
+            err = self._time_error("update", t_arr[p], prev[j : j + 1], Selection(1, idx=idx[p : p + 1]), prev_label=label)
             raise ValueError(f"{err} (position {p} of the call; {int(bad_sorted.sum())} bad in all)")
 
         def part(value: Any, pos: NDArray[np.intp]) -> Any:
@@ -568,13 +489,13 @@ class FilterBank:
         bounds = np.cumsum(np.bincount(rank))
         for lo, hi in zip(np.concatenate(([0], bounds[:-1])), bounds):
             pos = by_round[lo:hi]
-            self._apply(_Selection(pos.size, idx=idx[pos]), part(det, pos), part(t, pos), part(pm, pos), part(pf, pos))
+            self._apply(Selection(pos.size, idx=idx[pos]), part(det, pos), part(t, pos), part(pm, pos), part(pf, pos))
         return float(t_arr.max())
 
-    def _apply(self, sel: _Selection, det: Any, t: Any, pm: Any, pf: Any) -> None:
+    def _apply(self, sel: Selection, det: Any, t: Any, pm: Any, pf: Any) -> None:
         """Update the distinct filters of `sel` (inputs already validated)."""
-        sel, order = sel.ordered()
-        det, t, pm, pf = (_permuted(v, order) for v in (det, t, pm, pf))
+        sel, order = sel.ordered(_BLOCK)
+        det, t, pm, pf = (permuted(v, order) for v in (det, t, pm, pf))
         m = sel.m
         scalar_rates = isinstance(pm, float) and isinstance(pf, float)
         if scalar_rates:
@@ -595,7 +516,7 @@ class FilterBank:
                 else:
                     k, log_lam, t0 = self._k.take(g), self._log_lam.take(g), self._t0.take(g)
                     lr, ll = self._log_ratio.take(g), self._log_lik.take(g)
-                tb, db = _block_of(t, s, e), _block_of(det, s, e)
+                tb, db = block_of(t, s, e), block_of(det, s, e)
                 r, lp = r_buf[:nbk], lp_buf[:nbk]
                 if scalar_rates and not isinstance(db, np.ndarray):
                     r, lp = (math.exp(lr_det), lp_det) if db else (math.exp(lr_miss), lp_miss)
@@ -610,14 +531,14 @@ class FilterBank:
                     np.multiply(d, lp_det - lp_miss, out=lp)
                     np.add(lp, lp_miss, out=lp)
                 else:
-                    self._outcome_terms(db, _block_of(pm, s, e), _block_of(pf, s, e), r, lp, d_buf[:nbk])
+                    self._outcome_terms(db, block_of(pm, s, e), block_of(pf, s, e), r, lp, d_buf[:nbk])
                 u, a = u_buf[:nbk], a_buf[:nbk]
-                _hazard(tb, t0, log_lam, k, u)  # x(t_{N+1})
+                hazard(tb, t0, log_lam, k, u)  # x(t_{N+1})
                 # u = log_ratio_N - x(t_{N+1}) = log of the share of p(Y) surviving past
                 # t_{N+1}, <= 0. Below -700, e^u is negligible next to r >= 1e-300 (and
                 # numpy's exp would leave its fast path).
                 np.subtract(lr, u, out=u)
-                np.clip(u, _LOG_MIN, 0.0, out=u)
+                np.clip(u, LOG_MIN, 0.0, out=u)
                 # log_ratio_{N+1} = log_ratio_N - log(e^u - r expm1(u)); both terms >= 0.
                 np.exp(u, out=a)
                 np.expm1(u, out=u)
