@@ -4,8 +4,8 @@
 MAPDIR/
   map.json          {"format": "presist-map", "version": 1, dataset, priors, sim3, timings, counts, config, ...}
   sparse/           COLMAP model (Reconstruction.write; opens in COLMAP)
-  persistence.npz   per point: point_ids, xyz, q25, q75, votes + the FilterBank arrays
-                    (k, lam, t0, log_lik, log_surv_last, log_post_last, last_time, n_obs)
+  persistence.npz   format, version, then per point: point_ids, xyz, q25, q75, votes + the
+                    FilterBank arrays (k, lam, t0, log_lik, log_ratio, last_time, n_obs)
   descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids
 ```
 Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees

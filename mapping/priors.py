@@ -78,19 +78,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--q75", type=_duration, required=True, metavar="DURATION")
     o = sub.add_parser("oracle", help="the dataset's true_q25/true_q75 per track (upper bound, synthetic data)")
     _common(o)
-    for source in LAZY_SOURCES:
-        mod, why = _lazy_module(source)
-        if mod is None:
-            p = sub.add_parser(source, help=f"({why})", add_help=False)
-            p.add_argument("rest", nargs=argparse.REMAINDER)
-            p.set_defaults(source=source, _missing=why)
-            continue
-        # A module may describe each of its sources (priors_lang serves three).
-        doc = getattr(mod, "SOURCE_HELP", {}).get(source) or ((mod.__doc__ or "").strip().splitlines() or [None])[0]
-        p = sub.add_parser(source, help=doc)
-        _common(p, role=False)  # the module adds its own image selection
-        mod.add_arguments(p, source)
+    for source, module in LAZY_SOURCES.items():
+        # A placeholder that takes the rest of the command line as is: the source's module (and
+        # its heavy dependencies: an HTTP client, torch) is imported in run() only when this
+        # source is the one used, which then parses the rest with the module's own options.
+        p = sub.add_parser(source, help=f"see `presist priors {source} --help` ({module}, imported when used)",
+                           add_help=False, prefix_chars="\0")
+        p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(source=source)
+
+
+def _lazy_args(mod, source: str, rest: list[str]) -> argparse.Namespace:
+    """The lazy source's own parser (common options + the module's) applied to ``rest``."""
+    # A module may describe each of its sources (priors_lang serves three) in add_arguments.
+    doc = None if hasattr(mod, "SOURCE_HELP") else ((mod.__doc__ or "").strip().splitlines() or [None])[0]
+    p = argparse.ArgumentParser(prog=f"presist priors {source}", description=doc)
+    _common(p, role=False)  # the module adds its own image selection
+    mod.add_arguments(p, source)
+    return p.parse_args(rest)
 
 
 def _masks(ds: Dataset, role: str):
@@ -107,15 +112,14 @@ def _masks(ds: Dataset, role: str):
 def run(args: argparse.Namespace) -> int:
     source = args.source
     prog = f"presist priors {source}"
-    if getattr(args, "_missing", None):
-        print(f"{prog}: error: {args._missing}", file=sys.stderr)
-        return 2
     if source in LAZY_SOURCES:
         mod, why = _lazy_module(source)
         if mod is None:
             print(f"{prog}: error: {why}", file=sys.stderr)
             return 2
-        return int(mod.run(args) or 0)
+        sargs = _lazy_args(mod, source, args.rest)
+        sargs.source, sargs.verbose = source, getattr(args, "verbose", False)
+        return int(mod.run(sargs) or 0)
 
     from persistence.prior_sources import (
         ClassTableError,

@@ -220,21 +220,23 @@ def test_cli_map_without_masks_says_so_once(fox_sfm, tmp_path, capsys):
     assert (pm.votes == 0).all() and (pm.q25 == BACKGROUND_Q25).all()
 
 
-def test_cli_map_rejects_a_bad_priors_file(fox_masked, tmp_path, capsys):
-    ds, pmap, _, work, _ = fox_masked
+def test_cli_map_rejects_a_bad_priors_file(tiny_map, tmp_path, capsys):
+    ds, _ = tiny_map  # the priors file is checked before any SfM: no photos needed
+    image, mask_id = sorted(ds.mask_keys("map"))[0]
     bad = tmp_path / "bad.jsonl"
-    good = json.dumps({"image": ds.images[0].name, "mask_id": 1, "q25": 1.0, "q75": 2.0, "source": "x"})
+    good = json.dumps({"image": image, "mask_id": mask_id, "q25": 1.0, "q75": 2.0, "source": "x"})
     bad.write_text(good + "\n" + json.dumps({"image": "nope.jpg", "mask_id": 1, "q25": 1.0, "q75": 2.0, "source": "x"}) + "\n")
+    work = tmp_path / "work"
     assert main(["map", str(ds.root), "--priors", str(bad), "--out", str(tmp_path / "m"), "--work", str(work)]) == 2
     err = capsys.readouterr().err
     assert f"{bad}:2" in err and "nope.jpg" in err
-    assert not (tmp_path / "m").exists()
+    assert not (tmp_path / "m").exists() and not work.exists()
 
 
-def test_load_rejects_non_maps(tmp_path, fox_masked):
+def test_load_rejects_non_maps(tmp_path, tiny_map):
     with pytest.raises(MapError, match="no map.json"):
         PersistentMap.load(tmp_path)
-    _, pmap, _, _, _ = fox_masked
+    _, pmap = tiny_map  # any map: the synthetic one needs no photos
     copy = tmp_path / "copy"
     shutil.copytree(pmap.root, copy)
     meta = json.loads((copy / "map.json").read_text())
@@ -249,7 +251,8 @@ def test_load_rejects_non_maps(tmp_path, fox_masked):
 
 @pytest.fixture(scope="module")
 def tiny_map(tmp_path_factory):
-    synth = pytest.importorskip("mapping.synth")
+    import mapping.synth as synth
+
     root = tmp_path_factory.mktemp("tiny")
     ds_dir = synth.generate(root / "store", preset="tiny", seed=0)
     out = root / "priors.jsonl"
@@ -301,6 +304,21 @@ def test_tiny_store_points_carry_their_objects_prior(tiny_map):
         else:
             kinds["mixed"] += 1
     assert kinds["one track"] > 0 and kinds["background only"] > 0, kinds
+
+
+def test_map_docstring_names_the_arrays_on_disk(tiny_map):
+    """persistent_map's docstring lists exactly the arrays persistence.npz holds."""
+    import re
+
+    import mapping.persistent_map as pm
+
+    _, pmap = tiny_map
+    doc = pm.__doc__
+    block = doc[doc.index("persistence.npz") : doc.index("descriptors.npy")]
+    named = set(re.findall(r"\b[a-z][a-z0-9_]*\b", block.split("persistence.npz", 1)[1])) - {
+        "then", "per", "point", "the", "arrays"}
+    with np.load(pmap.root / "persistence.npz") as data:
+        assert named == set(data.files)
 
 
 def test_rows_of_finds_each_id_and_rejects_unknown_ones(tiny_map):

@@ -117,9 +117,36 @@ def test_missing_learned_sources_say_so(tmp_path, capsys, monkeypatch):
 
 
 def test_lang_sources_dispatch_to_their_module(tmp_path):
-    """When mapping.priors_lang exists, `priors lang` parses its options (here: missing --endpoint)."""
-    pytest.importorskip("mapping.priors_lang")
+    """`priors lang` parses its module's options (here: missing --endpoint)."""
+    import mapping.priors_lang  # noqa: F401  (an import error fails here, not as a skip)
     ds = small_dataset(tmp_path / "ds")
     with pytest.raises(SystemExit) as e:
         main(["priors", "lang-single", str(ds), "--out", str(tmp_path / "l.jsonl")])
     assert e.value.code == 2
+
+
+def test_builtin_sources_do_not_import_the_learned_ones(tmp_path):
+    """`presist priors table` (and its --help) never import mapping.priors_lang / persistence.lang
+    (an HTTP client) or a vis module (torch): they are imported only for their own source."""
+    import subprocess
+    import sys
+
+    ds = small_dataset(tmp_path / "ds")
+    out = tmp_path / "p.jsonl"
+    code = (
+        "import sys\n"
+        "from reloc.cli import main\n"
+        f"assert main(['priors', 'table', {str(ds)!r}, '--out', {str(out)!r}]) == 0\n"
+        "try:\n"
+        "    main(['priors', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "bad = sorted(m for m in sys.modules if m.startswith(('mapping.priors_lang', 'mapping.priors_vis',\n"
+        "             'persistence.lang', 'persistence.vis', 'torch', 'timm', 'httpx')))\n"
+        "assert not bad, bad\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                       env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.exists()

@@ -164,8 +164,6 @@ def test_results_writer_resumes_and_keeps_other_lines(tmp_path):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """presist synth (tiny) -> priors oracle -> map, through the CLI as a user runs it."""
-    pytest.importorskip("mapping.synth", reason="mapping/synth/ (synthetic store) not available")
-    pytest.importorskip("mapping.build", reason="mapping/build.py (map stage) not available")
     from reloc import cli
 
     root = tmp_path_factory.mktemp("tiny")
