@@ -1,4 +1,4 @@
-"""DESIGN's layering: persistence never imports mapping or reloc; mapping never imports reloc."""
+"""ARCHITECTURE.md's layering: persistence never imports mapping or reloc; mapping never imports reloc."""
 from __future__ import annotations
 
 import ast
@@ -26,3 +26,10 @@ def test_package_imports_follow_the_layering(package: str) -> None:
     assert files
     bad = {str(f.relative_to(ROOT)): sorted(_imports(f) & FORBIDDEN[package]) for f in files}
     assert {f: b for f, b in bad.items() if b} == {}
+
+
+def test_architecture_md_states_the_rules_this_test_enforces() -> None:
+    text = (ROOT / "ARCHITECTURE.md").read_text()
+    for package, forbidden in FORBIDDEN.items():
+        rule = f"`{package}` never imports " + " or ".join(f"`{p}`" for p in sorted(forbidden)) + "."
+        assert rule in text, rule
