@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from persistence.atomic import atomic_write_bytes, atomic_write_text
+from persistence.jsonl import read_jsonl_objects
 
 FORMAT = "presist-dataset"
 VERSION = 1
@@ -299,23 +300,6 @@ def _finite(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _read_jsonl(path: Path, rel: str, problems: list[str]) -> list[tuple[int, dict]]:
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as e:
-            problems.append(f"{rel}:{lineno}: not valid JSON ({e.msg})")
-            continue
-        if not isinstance(row, dict):
-            problems.append(f"{rel}:{lineno}: expected a JSON object")
-            continue
-        rows.append((lineno, row))
-    return rows
-
-
 def _parse_cameras(doc: Any, problems: list[str]) -> dict[str, Camera]:
     cams: dict[str, Camera] = {}
     if not isinstance(doc, dict) or not doc:
@@ -405,7 +389,7 @@ def load(path: str | os.PathLike, check_files: bool = True) -> Dataset:
 
     images: list[ImageRecord] = []
     seen: dict[str, int] = {}
-    for lineno, row in _read_jsonl(root / "images.jsonl", "images.jsonl", problems):
+    for lineno, row in read_jsonl_objects(root / "images.jsonl", "images.jsonl", problems):
         where = f"images.jsonl:{lineno}"
         bad = False
         name = row.get("name")
@@ -445,7 +429,7 @@ def load(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     tracks: dict[str, Track] = {}
     if (root / "tracks.jsonl").exists():
         known = {f.name for f in Track.__dataclass_fields__.values()} - {"extra"}
-        for lineno, row in _read_jsonl(root / "tracks.jsonl", "tracks.jsonl", problems):
+        for lineno, row in read_jsonl_objects(root / "tracks.jsonl", "tracks.jsonl", problems):
             where = f"tracks.jsonl:{lineno}"
             tid, label = row.get("track"), row.get("label")
             if not isinstance(tid, str) or not isinstance(label, str):

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from persistence.atomic import atomic_open
+from persistence.jsonl import read_jsonl_objects
 
 __all__ = ["PriorRecord", "PriorsFileError", "priors_table", "read_priors", "write_priors"]
 
@@ -134,39 +135,27 @@ def read_priors(path: str | os.PathLike[str], known: Collection[tuple[str, int]]
     records: list[PriorRecord] = []
     problems: list[str] = []
     first_line: dict[tuple[str, int], int] = {}
-    with path.open("r", encoding="utf-8") as f:
-        for lineno, raw in enumerate(f, start=1):
-            text = raw.strip()
-            if not text:
-                continue
-            where = f"{path}:{lineno}"
-            try:
-                obj = json.loads(text)
-            except json.JSONDecodeError as exc:
-                problems.append(f"{where}: json: invalid JSON at column {exc.colno}: {exc.msg} (write one JSON object per line)")
-                continue
-            if not isinstance(obj, dict):
-                problems.append(f"{where}: json: expected a JSON object, got {type(obj).__name__} (write one object per line)")
-                continue
-            line_problems = _check_fields(obj)
-            problems.extend(f"{where}: {name}: {msg}" for name, msg in line_problems)
-            if line_problems:
-                continue
-            rec = _record(obj)
-            if rec.key in first_line:
-                problems.append(
-                    f"{where}: image/mask_id: duplicate of line {first_line[rec.key]} for {rec.key!r} "
-                    "(keep one line per mask)"
-                )
-                continue
-            first_line[rec.key] = lineno
-            if known_set is not None and rec.key not in known_set:
-                problems.append(
-                    f"{where}: image/mask_id: {rec.key!r} is not a mask of the dataset "
-                    "(check the image path and mask id, or regenerate the priors for this dataset)"
-                )
-                continue
-            records.append(rec)
+    for lineno, obj in read_jsonl_objects(path, str(path), problems):
+        where = f"{path}:{lineno}"
+        line_problems = _check_fields(obj)
+        problems.extend(f"{where}: {name}: {msg}" for name, msg in line_problems)
+        if line_problems:
+            continue
+        rec = _record(obj)
+        if rec.key in first_line:
+            problems.append(
+                f"{where}: image/mask_id: duplicate of line {first_line[rec.key]} for {rec.key!r} "
+                "(keep one line per mask)"
+            )
+            continue
+        first_line[rec.key] = lineno
+        if known_set is not None and rec.key not in known_set:
+            problems.append(
+                f"{where}: image/mask_id: {rec.key!r} is not a mask of the dataset "
+                "(check the image path and mask id, or regenerate the priors for this dataset)"
+            )
+            continue
+        records.append(rec)
     if problems:
         raise PriorsFileError(problems, header=f"{path}: priors file has problems")
     return records

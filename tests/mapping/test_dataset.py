@@ -189,7 +189,7 @@ def test_bad_json_line(tmp_path: Path) -> None:
     make_dataset(tmp_path)
     _rewrite_line(tmp_path / "images.jsonl", 2, lambda line: line[:-5])
     probs = _problems(tmp_path)
-    assert len(probs) == 1 and probs[0].startswith("images.jsonl:2: not valid JSON"), probs
+    assert len(probs) == 1 and probs[0].startswith("images.jsonl:2: json: invalid JSON"), probs
 
 
 def test_bad_track_fields(tmp_path: Path) -> None:

@@ -1,0 +1,36 @@
+"""Reading JSON Lines files with every bad line reported: the one home of the per-line checks.
+
+Used by the dataset loader (``images.jsonl``, ``tracks.jsonl``) and the priors file reader, so
+that a broken line reads the same everywhere: ``WHERE:LINE: json: problem (fix)``.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+
+def read_jsonl_objects(path: str | os.PathLike[str], where: str, problems: list[str]) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, object) for every non-blank line of ``path`` that is a JSON object.
+
+    A line that is not valid JSON, or not an object, is skipped and appends one message
+    ``{where}:{line}: json: ...`` to ``problems`` (collect them all, then raise once).
+    """
+    rows: list[tuple[int, dict[str, Any]]] = []
+    with open(path, encoding="utf-8") as f:
+        for lineno, raw in enumerate(f, start=1):
+            text = raw.strip()
+            if not text:
+                continue
+            try:
+                obj = json.loads(text)
+            except json.JSONDecodeError as exc:
+                problems.append(f"{where}:{lineno}: json: invalid JSON at column {exc.colno}: {exc.msg} "
+                                "(write one JSON object per line)")
+                continue
+            if not isinstance(obj, dict):
+                problems.append(f"{where}:{lineno}: json: expected a JSON object, got {type(obj).__name__} "
+                                "(write one object per line)")
+                continue
+            rows.append((lineno, obj))
+    return rows
