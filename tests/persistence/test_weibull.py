@@ -19,14 +19,15 @@ from persistence.weibull import (
 
 
 def test_closed_form_matches_hand_computation() -> None:
-    q25, q75 = 600.0, 7200.0
-    a25, a75 = math.log(-math.log(0.75)), math.log(-math.log(0.25))
-    k_hand = (a75 - a25) / (math.log(q75) - math.log(q25))
-    lam_hand = math.exp(math.log(q25) - a25 / k_hand)
-    k, lam = weibull_from_quantiles(q25, q75)
+    # By hand: a25 = ln(-ln 0.75) = -1.2458993, a75 = ln(-ln 0.25) = 0.3266343,
+    # k = (a75 - a25) / ln(7200 / 600) = 1.5725336 / 2.4849066 = 0.6328341,
+    # lam = 600 exp(-a25 / k) = 600 exp(1.9687615) = 4297.0805 s.
+    k, lam = weibull_from_quantiles(600.0, 7200.0)
     assert type(k) is float and type(lam) is float
-    assert k == pytest.approx(k_hand, rel=1e-14)
-    assert lam == pytest.approx(lam_hand, rel=1e-14)
+    assert k == pytest.approx(0.6328341, rel=1e-6)
+    assert lam == pytest.approx(4297.0805, rel=1e-6)
+    # The README's example: S(1 h) = exp(-(3600 / 4297.08)^0.63283) = 0.409.
+    assert survival(3600.0, k, lam) == pytest.approx(0.4090030, rel=1e-6)
 
 
 def test_scalar_round_trip() -> None:
