@@ -124,24 +124,6 @@ def prior_table(
     return offsets[:-1], q25, q75, weight
 
 
-def grouped_median(group: np.ndarray, values: np.ndarray, n_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Median of ``values`` per group id in [0, n_groups) (NaN for empty groups) and counts."""
-    group = np.asarray(group, dtype=np.int64)
-    values = np.asarray(values, dtype=np.float64)
-    counts = np.bincount(group, minlength=n_groups)
-    med = np.full(n_groups, np.nan)
-    if len(group) == 0:
-        return med, counts
-    order = np.lexsort((values, group))
-    v = values[order]
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    has = counts > 0
-    lo = starts[has] + (counts[has] - 1) // 2
-    hi = starts[has] + counts[has] // 2
-    med[has] = 0.5 * (v[lo] + v[hi])
-    return med, counts
-
-
 def grouped_weighted_median(
     group: np.ndarray, values: np.ndarray, weights: np.ndarray, n_groups: int, log: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:

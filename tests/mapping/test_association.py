@@ -9,7 +9,6 @@ from mapping.association import (
     BACKGROUND_Q75,
     Observations,
     associate,
-    grouped_median,
     grouped_weighted_median,
     sample_masks,
 )
@@ -48,18 +47,20 @@ def test_sample_masks_rounds_colmap_coordinates_to_opencv_pixels():
     assert sample_masks(np.zeros(2, np.int64), xy[:2], [None]).tolist() == [0, 0]
 
 
-def test_grouped_median_matches_numpy():
+def test_unit_weights_give_numpy_medians():
     rng = np.random.default_rng(0)
     g = rng.integers(0, 50, 1000)
-    v = rng.exponential(size=1000)
-    med, cnt = grouped_median(g, v, 60)
+    v = rng.exponential(size=1000) + 1e-3
+    lin, pick = grouped_weighted_median(g, v, np.ones(1000), 60)
+    geo, _ = grouped_weighted_median(g, v, np.ones(1000), 60, log=True)
     for k in range(60):
         sel = v[g == k]
-        assert cnt[k] == len(sel)
         if len(sel):
-            assert med[k] == pytest.approx(np.median(sel))
+            assert lin[k] == pytest.approx(np.median(sel))
+            assert geo[k] == pytest.approx(np.exp(np.median(np.log(sel))))
+            assert g[pick[k]] == k and v[pick[k]] == np.sort(sel)[(len(sel) - 1) // 2]
         else:
-            assert np.isnan(med[k])
+            assert np.isnan(lin[k]) and pick[k] == -1
 
 
 def test_grouped_weighted_median_hand_computed():
