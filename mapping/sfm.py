@@ -475,6 +475,19 @@ def _read_models(dirs: Sequence[Path]) -> list[pycolmap.Reconstruction]:
     return out
 
 
+def _done_record(sparse: Path, key: Mapping[str, Any]) -> tuple[dict[str, Any], list[Path]]:
+    """``sparse/done.json`` (``{}`` if absent or unreadable) and its model folders when the record
+    is for ``key`` and they all exist (else ``[]``): the resume check of both model builders."""
+    done_path = sparse / "done.json"
+    try:
+        done = json.loads(done_path.read_text()) if done_path.exists() else {}
+    except json.JSONDecodeError:
+        done = {}
+    dirs = [sparse / d for d in done.get("models", [])]
+    ok = done.get("key") == key and dirs and all(d.is_dir() for d in dirs)
+    return done, dirs if ok else []
+
+
 def reconstruct(
     ds: Dataset,
     images: Sequence[ImageRecord],
@@ -490,20 +503,15 @@ def reconstruct(
     sparse = work / "sparse"
     done_path = sparse / "done.json"
     key = {**_mapping_key(images, db_path, config), "poses": "sfm"}
-    if done_path.exists():
-        try:
-            done = json.loads(done_path.read_text())
-        except json.JSONDecodeError:
-            done = {}
-        dirs = [sparse / d for d in done.get("models", [])]
-        if done.get("key") == key and done.get("failed"):
-            reused.append(f"mapping already tried ({sparse})")
-            raise SfMError(done["failed"])
-        if done.get("key") == key and dirs and all(d.is_dir() for d in dirs):
-            reused.append(f"model already reconstructed ({sparse})")
-            if notes is not None and done.get("attempt") != "default":
-                notes.append(f"mapping used the {done.get('attempt')} initialization")
-            return _largest(_read_models(dirs))
+    done, dirs = _done_record(sparse, key)
+    if done.get("key") == key and done.get("failed"):
+        reused.append(f"mapping already tried ({sparse})")
+        raise SfMError(done["failed"])
+    if dirs:
+        reused.append(f"model already reconstructed ({sparse})")
+        if notes is not None and done.get("attempt") != "default":
+            notes.append(f"mapping used the {done.get('attempt')} initialization")
+        return _largest(_read_models(dirs))
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir(parents=True)
@@ -563,15 +571,10 @@ def triangulate_known(
     sparse = work / "sparse_known"  # beside an SfM model, so auto can resume either
     done_path = sparse / "done.json"
     key = {**_mapping_key(images, db_path, config), "poses": "known"}
-    if done_path.exists():
-        try:
-            done = json.loads(done_path.read_text())
-        except json.JSONDecodeError:
-            done = {}
-        dirs = [sparse / d for d in done.get("models", [])]
-        if done.get("key") == key and dirs and all(d.is_dir() for d in dirs):
-            reused.append(f"model already triangulated ({sparse})")
-            return _largest(_read_models(dirs))
+    _, dirs = _done_record(sparse, key)
+    if dirs:
+        reused.append(f"model already triangulated ({sparse})")
+        return _largest(_read_models(dirs))
     missing = [im.name for im in images if im.cam_from_world is None]
     if missing:
         raise SfMError(f"--poses known needs cam_from_world for every map image; {len(missing)} have none, "
