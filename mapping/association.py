@@ -154,8 +154,9 @@ def grouped_weighted_median(
     tol = 1e-9 * total[g]
     reached = cum_in >= half - tol
     cand = np.flatnonzero(reached)
-    groups_c, at = np.unique(g[cand], return_index=True)  # first row reaching half, per group
-    lo = cand[at]
+    gc = g[cand]  # sorted: the first row reaching half in each group starts a run of gc
+    lo = cand[np.r_[True, gc[1:] != gc[:-1]]]
+    groups_c = g[lo]
     tie = np.abs(cum_in[lo] - half[lo]) <= tol[lo]
     hi = np.where(tie, lo + 1, lo)  # the group has weight after an exact half, so lo + 1 is in it
     if log:

@@ -24,7 +24,7 @@ iterations is what survival pruning is supposed to cut.
   ~6 cm and would miscount inliers; centred, its error is far below the threshold.
 - Iteration floor ``min_iterations = 5``: the adaptive rule alone decides unless w > 0.88 (s = 4,
   p = 0.99), so the reported count shows the differences pruning makes (a floor of 50 held 57 of the
-  80 demo queries at exactly 50).
+  80 demo queries at exactly 50; this floor holds 6 of them).
 """
 from __future__ import annotations
 

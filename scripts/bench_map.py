@@ -10,7 +10,7 @@ SfM rows: registered fraction, camera-centre error after the Sim3 to the ground 
 of each step. The map is built with oracle priors, so S_T there includes real masks.
 
 The S_T row times ``mapping.association.associate`` alone (mask sampling, prior lookup,
-grouped medians, background) on synthetic observations: N points with 4 observations each
+weighted log-medians, background votes) on synthetic observations: N points with 4 observations each
 over 90 images of 640x480 with 60 instances per mask; best of ``--repeats``. Mask I/O and
 the predictor that wrote the priors are not part of S_T.
 """

@@ -50,17 +50,20 @@ def pycolmap_defaults(x, X, seed):
 
 
 def run_one(kind, x, X, seed):
-    conf = RansacConfig(seed=seed)
+    # The two minimal sample sizes of our EPnP (4: EPnP's minimum, 5: what OpenCV draws).
+    conf = RansacConfig(seed=seed, sample_size=5 if kind == "ours (EPnP s=5, LM)" else 4)
     if kind == "pycolmap (COLMAP defaults)":
         return pycolmap_defaults(x, X, seed)
-    est = {"ours (EPnP, LM)": "ours", "pycolmap (same p, caps)": "pycolmap", "opencv EPnP": "opencv"}[kind]
+    est = {"ours (EPnP s=4, LM)": "ours", "ours (EPnP s=5, LM)": "ours", "pycolmap (same p, caps)": "pycolmap",
+           "opencv EPnP": "opencv"}[kind]
     t0 = time.perf_counter()
     r = estimate_pose(x, X, K, None, conf, est, SIZE, seed=seed)
     dt = time.perf_counter() - t0
     return dt, r.cam_from_world, r.iterations, r.n_inliers
 
 
-KINDS = ("ours (EPnP, LM)", "pycolmap (COLMAP defaults)", "pycolmap (same p, caps)", "opencv EPnP")
+KINDS = ("ours (EPnP s=4, LM)", "ours (EPnP s=5, LM)", "pycolmap (COLMAP defaults)", "pycolmap (same p, caps)",
+         "opencv EPnP")
 
 
 def main() -> None:
@@ -74,13 +77,14 @@ def main() -> None:
     x, X, _ = scene(200, 0.3, 999)
     for k in KINDS:
         run_one(k, x, X, 0)
+    d = RansacConfig()
     lines = [
         f"EPnP RANSAC benchmark: {a.n} matches, 1 px noise, 8 px threshold, {a.scenes} scenes x {a.repeats} repeats; "
-        "ours/OpenCV: p = 0.99, min 50 / max 10000 iterations",
+        f"ours/OpenCV: p = {d.confidence}, min {d.min_iterations} / max {d.max_iterations} iterations",
         "",
         "| outliers | estimator | time (ms, median) | time / pycolmap default | time / pycolmap same-p | "
-        "t err (median) | R err ° (median) | inliers | iterations |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "t err (median) | t err (90th pct) | R err ° (median) | inliers | iterations |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for frac in a.outliers:
         stats = {k: {"t": [], "te": [], "re": [], "inl": [], "it": []} for k in KINDS}
@@ -105,7 +109,8 @@ def main() -> None:
             it = f"{np.mean(st['it']):.0f}" if st["it"] else "—"
             lines.append(
                 f"| {frac:.0%} | {k} | {tm * 1e3:.2f} | {tm / ref_def:.2f}x | {tm / ref_same:.2f}x | "
-                f"{np.median(st['te']):.4f} | {np.median(st['re']):.3f} | {np.mean(st['inl']):.0f} | {it} |"
+                f"{np.median(st['te']):.4f} | {np.percentile(st['te'], 90):.4f} | {np.median(st['re']):.3f} | "
+                f"{np.mean(st['inl']):.0f} | {it} |"
             )
     print("\n".join(lines))
 

@@ -198,7 +198,7 @@ def test_end_to_end_every_query_is_reported(tiny, capsys):
         assert keys <= set(r)
         assert r["method"] == "oracle" and r["n_kept"] <= r["n_matches"]
         if r["success"]:
-            assert r["n_inliers"] >= 12 and r["iterations"] >= 50
+            assert r["n_inliers"] >= 12 and r["iterations"] >= 5  # the documented floor
     extent = json.loads((mapdir / "map.json").read_text())["alignment"].get("gt_extent") or 10.0
     # The tiny map (8 images, a few hundred points) does not cover every query well, and repeated
     # products can make a wrong pose win (pycolmap picks the same one): at least half of the
