@@ -93,4 +93,20 @@ def test_analyze_pruning_labels_every_correspondence(demo, capsys):
     assert departed
     for ctx in departed:
         assert pct[ctx][5] >= 50.0, (ctx, pct[ctx])
+    # The labels follow the map's rule: each point's label is the vote its oracle prior came
+    # from — that track's true q25 (or the background's), exactly, or at a two-way tie the lower
+    # of the two middle votes (the map then holds their geometric mean, which is larger).
+    import numpy as np
+
+    from mapping import PersistentMap
+    from mapping.association import BACKGROUND_Q25
+    from mapping.dataset import load
+
+    ds = load(out / "dataset")
+    pmap = PersistentMap.load(out / "map_oracle")
+    labels = mod.point_tracks(pmap, ds)
+    q = np.array([BACKGROUND_Q25 if t is None else ds.tracks[t].true_q25 for t in labels])
+    same = q == pmap.q25
+    assert same.mean() > 0.9 and (q[~same] < pmap.q25[~same]).all()
+    assert None in labels and len(set(labels)) > 2  # structure and several objects
 
