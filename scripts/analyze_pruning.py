@@ -41,7 +41,10 @@ def point_tracks(pmap, ds) -> list[str | None]:
     obs = observations_from_reconstruction(pmap.reconstruction, None, names)
     if not np.array_equal(obs.point_ids, pmap.point_ids):
         raise SystemExit(f"{pmap.root}: the reconstruction's points are not the map's points")
-    priors, _ = read_prior_map(pmap.meta["priors"]["path"], ds)
+    path = Path(pmap.meta["priors"]["path"])
+    if not path.exists():  # a demo directory moved since: the file of that name beside the map
+        path = Path(pmap.root).parent / path.name
+    priors, _ = read_prior_map(path, ds)
     bg = pmap.meta["background_prior"]
     has_masks = ds.has_masks("map")
     masks = [ds.load_mask(n) if has_masks else None for n in names]
