@@ -5,8 +5,6 @@ import numpy as np
 import pytest
 
 from mapping.association import (
-    BACKGROUND_Q25,
-    BACKGROUND_Q75,
     Observations,
     associate,
     grouped_weighted_median,
