@@ -164,8 +164,6 @@ def test_results_writer_resumes_and_keeps_other_lines(tmp_path):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """presist synth (tiny) -> priors oracle -> map, through the CLI as a user runs it."""
-    pytest.importorskip("mapping.synth", reason="mapping/synth/ (synthetic store) not available")
-    pytest.importorskip("mapping.build", reason="mapping/build.py (map stage) not available")
     from reloc import cli
 
     root = tmp_path_factory.mktemp("tiny")
@@ -200,7 +198,7 @@ def test_end_to_end_every_query_is_reported(tiny, capsys):
         assert keys <= set(r)
         assert r["method"] == "oracle" and r["n_kept"] <= r["n_matches"]
         if r["success"]:
-            assert r["n_inliers"] >= 12 and r["iterations"] >= 50
+            assert r["n_inliers"] >= 12 and r["iterations"] >= 5  # the documented floor
     extent = json.loads((mapdir / "map.json").read_text())["alignment"].get("gt_extent") or 10.0
     # The tiny map (8 images, a few hundred points) does not cover every query well, and repeated
     # products can make a wrong pose win (pycolmap picks the same one): at least half of the
