@@ -179,7 +179,12 @@ def test_source_runs_a_prior_source_on_the_masks(tiny, tmp_path, capsys):
     pm = PersistentMap.load(out)
     voted = pm.votes > 0
     assert voted.sum() > 50
-    assert (pm.q25[voted] == 86400.0).all() and (pm.q75[voted] == 172800.0).all()
+    # Background observations vote too, so a point seen more on the background than on masks
+    # keeps the background prior (or, at a tie, the geometric mean of the two).
+    bg25 = pm.meta["background_prior"]["q25"]
+    allowed = np.array([86400.0, bg25, np.sqrt(86400.0 * bg25)])
+    assert np.isclose(pm.q25[voted][:, None], allowed[None]).any(axis=1).all()
+    assert (pm.q25[voted] == 86400.0).mean() > 0.8 and (pm.q75[pm.q25 == 86400.0] == 172800.0).all()
     assert (tmp_path / "att_src.work" / "priors.jsonl").is_file()
 
 
