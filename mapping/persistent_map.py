@@ -82,6 +82,12 @@ class PersistentMap:
         """Posterior P(still there at ``t``) of the given point3D ids (unknown ids: MapError)."""
         return self.bank.predict_clamped(t, self.rows_of(point3D_ids))
 
+    def observe(self, point3D_ids: np.ndarray | list[int], detected: Any, t: Any, p_miss: Any, p_false: Any) -> None:
+        """Fold detector outputs for COLMAP ``point3D_ids`` into their filters (``FilterBank.update``:
+        arguments broadcast over the ids; t must not precede a point's last observation; unknown
+        ids are a MapError; a call that raises changes nothing)."""
+        self.bank.update(self.rows_of(point3D_ids), detected, t, p_miss, p_false)
+
     def survival(self, t: float) -> np.ndarray:
         """Posterior P(point still there) at absolute time ``t`` for every point (bank.predict).
 

@@ -18,6 +18,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
+    "calibrate": ("reloc.evidence", "calibrate the evidence detection model (P_M, P_F) on ground truth"),
+    "update": ("reloc.update", "bake an evidence log from localize --update into a new map"),
+    "eval-map": ("reloc.eval_map", "map beliefs S(t) vs ground-truth existence, prior vs with evidence"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }

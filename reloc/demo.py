@@ -11,6 +11,9 @@ OUT/
   results/{none,table,oracle}.jsonl   localization of every query image
   report/                report.json, report.md, PNG plots
 ```
+Evidence rows (reloc.gain): ``table+evidence``, ``oracle+evidence`` (localize --update, logs in
+``evidence/``), the ground-truth upper bound ``existence``; ``eval_map_{table,oracle}/`` and
+``report/gain.md`` (each method's share of the achievable gain existence - none, per day).
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
 both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
 """
@@ -132,12 +135,18 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
             localize_to_file(map_dir, ds_dir, results[method], conf, feature_cache=out / "query_features")
 
         _stage(state, f"localize_{method}", [results[method]], go, log)
+    from reloc.gain import run_evidence_rows, write_gain
+
+    # Evidence rows (+ the ground-truth existence upper bound) and eval-map, on the same maps/features.
+    results.update(run_evidence_rows(out, ds_dir, maps, seed, lambda n, o, f: _stage(state, n, o, f, log), log))
     rep_dir = out / "report"
-    rep = write_report([results[m] for m in METHODS], rep_dir)
+    rep = write_report(list(results.values()), rep_dir)
+    gain = write_gain(list(results.values()), rep_dir)
     state.mark("report", 0.0)
     log("")
     log(text_table(rep["methods"]))
     log("")
+    log(gain["markdown"])
     log(f"report: {rep_dir / 'report.md'}  (report.json, "
         f"{', '.join(rep['plots'].values()) or 'no plots'} beside it)")
     log(f"results: {results['none'].parent}/  maps: {maps['table']}, {maps['oracle']}  dataset: {ds_dir}")

@@ -234,6 +234,8 @@ class Localizer:
         res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
                             seed=query_seed(conf.seed, im.name))
         t_ransac = res.time_s
+        # For the evidence loop (reloc.evidence): the final pose and the map rows of its inliers.
+        self.last_pose, self.last_inlier_rows = res.cam_from_world, map_idx[res.inlier_mask]
         ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)
         t_err, r_err = (None, None)
         if res.success:
@@ -292,8 +294,12 @@ def localize(
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
     verbose: bool = False,
+    evidence: Any = None,
 ) -> list[dict[str, Any]]:
-    """Localize the dataset's query images (or ``images``) against the map; one dict per query."""
+    """Localize the dataset's query images (or ``images``) against the map; one dict per query.
+
+    ``evidence`` (a reloc.evidence.EvidenceUpdater): each query's detections/misses are folded
+    into the map's filters before the next query (queries run in time order)."""
     from tqdm import tqdm
 
     from mapping.sfm import quiet_colmap
@@ -305,6 +311,8 @@ def localize(
     disable = None if progress is None else not progress
     for im in tqdm(queries, desc=f"localize [{loc.conf.method}]", unit="img", disable=disable):
         row = loc.localize_one(dataset, im)
+        if evidence is not None:
+            evidence.after_query(loc, dataset, im, row)
         out.append(row)
         if on_result is not None:
             on_result(row)
@@ -382,8 +390,11 @@ def localize_to_file(
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
     verbose: bool = False,
+    evidence: Callable[[Any], Any] | None = None,
 ) -> list[dict[str, Any]]:
-    """Localize into ``out`` (resuming); returns the lines of this configuration, in query order."""
+    """Localize into ``out`` (resuming); returns the lines of this configuration, in query order.
+
+    ``evidence``: called with the loaded map, returns the evidence hook of :func:`localize`."""
     from mapping.dataset import Dataset, load
 
     conf = LocalizeConfig.from_dict(conf)
@@ -393,7 +404,8 @@ def localize_to_file(
     writer = ResultsWriter(Path(out), cid, conf.method)
     try:
         localize(pmap, ds, conf, images, skip=writer.done, on_result=writer.add, progress=progress,
-                 feature_cache=feature_cache, verbose=verbose)
+                 feature_cache=feature_cache, verbose=verbose,
+                 evidence=evidence(pmap) if evidence is not None else None)
     finally:
         writer.flush()
     wanted = [im.name for im in select_queries(ds, images)]
@@ -434,6 +446,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iterations", type=int, default=10000)
     parser.add_argument("--sample-size", type=int, default=4, help="EPnP minimal sample size (4)")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
+    from .evidence import add_localize_arguments
+
+    add_localize_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
@@ -462,8 +477,12 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         conf = config_from_args(args)
+        from .evidence import updater_from_args
+
+        evidence = updater_from_args(args, conf)
         rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
-                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
+                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)),
+                                evidence=evidence)
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise

@@ -1,0 +1,174 @@
+"""``presist eval-map MAPDIR DATASET [--evidence LOG] --out DIR``: the map's beliefs vs ground truth.
+
+For every query image (time order) the evaluated points are the map points on tracked objects
+(``tracks.jsonl``; background points never leave and are left out) that the query sees: expected
+visible (:mod:`mapping.visibility`) from the query's ground-truth pose, mapped into the map frame
+through the map's Sim3. Truth: the point's object is still in the store at the query time
+(its track's ``removed`` time, else ``first_seen_absent``). Beliefs: S(t_query) from the map's
+filters (``prior``: map-time sightings only) and, with ``--evidence``, from the filters with the
+log's records *before* t_query folded in (a query's own record is never used to judge it).
+
+Metrics per group: ``mae`` = mean |S - truth|; ``bacc`` = balanced accuracy of ``S >= threshold``
+(default 0.25, the pruning threshold) against truth, (TPR + TNR) / 2, null when a group has only
+present or only departed points; ``n`` = point-query pairs. ``per_day`` groups queries by
+round(days since the map time).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DAY = 86400.0
+
+
+def _metrics(s: np.ndarray, y: np.ndarray, thr: float) -> dict[str, Any]:
+    if s.size == 0:
+        return {"mae": None, "bacc": None, "n": 0, "n_departed": 0}
+    pos, neg = y, ~y
+    pred = s >= thr
+    bacc = None
+    if pos.any() and neg.any():
+        bacc = float(0.5 * (pred[pos].mean() + (~pred[neg]).mean()))
+    return {"mae": float(np.abs(s - y).mean()), "bacc": bacc, "n": int(s.size), "n_departed": int(neg.sum())}
+
+
+def evaluate_map(pmap: Any, ds: Any, log: str | Path | None = None, threshold: float = 0.25,
+                 vis_conf: Any = None) -> dict[str, Any]:
+    from mapping.visibility import map_views, visibility
+
+    from .evidence import EvidenceError, _check_header, _refuse_baked, apply_record, point_truth, read_log
+    from .localize import map_time, query_intrinsics, select_queries
+
+    if pmap.sim3 is None:
+        raise EvidenceError(f"{pmap.root}: the map has no Sim3 to the ground-truth frame (map.json alignment); "
+                            "eval-map needs map images with ground-truth poses")
+    truth = point_truth(pmap, ds)
+    views = map_views(pmap.reconstruction, pmap.point_ids)
+    map_from_gt = pmap.sim3.inverse()
+    records: list[dict[str, Any]] = []
+    bank = None
+    if log is not None:
+        contents = read_log(log)
+        _check_header(Path(log), contents.header, pmap)
+        _refuse_baked(Path(log), pmap)
+        records = contents.records
+        bank = pmap.bank.copy()
+    t_map = map_time(pmap)
+    groups: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
+    j = 0
+    last = -np.inf
+    per_query = []
+    for im in select_queries(ds):
+        if im.cam_from_world is None:
+            continue
+        while bank is not None and j < len(records) and float(records[j]["time"]) < im.time:
+            rec = records[j]
+            if float(rec["time"]) < last:
+                raise EvidenceError(f"{log}:{rec['_line']}: record before the previous one; the log must be in time order")
+            apply_record(bank, pmap, rec, f"{log}:{rec['_line']}")
+            last = float(rec["time"])
+            j += 1
+        K, dist, size = query_intrinsics(pmap, ds, im)
+        # cam_from_map up to the camera-frame scale, which projection and the ratio tests ignore.
+        cam_from_map = map_from_gt.transform_pose(im.cam_from_world)
+        vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
+        rows = np.flatnonzero(vis.expected & truth.on_track)
+        y = truth.present(im.time)[rows]
+        day = str(int(round((im.time - t_map) / DAY)))
+        s_prior = pmap.bank.predict_clamped(im.time, rows)
+        groups["all"]["prior"].append(s_prior)
+        groups["all"]["y"].append(y)
+        groups[day]["prior"].append(s_prior)
+        groups[day]["y"].append(y)
+        q = {"image": im.name, "time": im.time, "day": int(day), "n": int(rows.size), "n_departed": int((~y).sum())}
+        if bank is not None:
+            s_ev = bank.predict_clamped(im.time, rows)
+            groups["all"]["evidence"].append(s_ev)
+            groups[day]["evidence"].append(s_ev)
+            q["mae_evidence"] = float(np.abs(s_ev - y).mean()) if rows.size else None
+        q["mae_prior"] = float(np.abs(s_prior - y).mean()) if rows.size else None
+        per_query.append(q)
+
+    def summary(g: dict[str, list[np.ndarray]]) -> dict[str, Any]:
+        y = np.concatenate(g["y"]) if g["y"] else np.zeros(0, bool)
+        out = {"prior": _metrics(np.concatenate(g["prior"]) if g["prior"] else np.zeros(0), y, threshold)}
+        if bank is not None:
+            out["evidence"] = _metrics(np.concatenate(g["evidence"]) if g["evidence"] else np.zeros(0), y, threshold)
+        return out
+
+    doc: dict[str, Any] = {**summary(groups["all"]), "threshold": threshold,
+                           "map": str(pmap.root), "dataset": str(ds.root), "evidence_log": str(log) if log else None,
+                           "records_used": j}
+    doc["per_day"] = [{"day": int(d), **summary(groups[d])} for d in sorted((k for k in groups if k != "all"), key=int)]
+    doc["per_query"] = per_query
+    return doc
+
+
+def _f(v: Any, spec: str) -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    ev = "evidence" in doc
+    head = "| day | points×queries | departed | MAE prior |" + (" MAE evidence |" if ev else "") + \
+           " bacc prior |" + (" bacc evidence |" if ev else "")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in [*doc["per_day"], {"day": "all", "prior": doc["prior"], **({"evidence": doc["evidence"]} if ev else {})}]:
+        p = r["prior"]
+        cells = [str(r["day"]), str(p["n"]), str(p["n_departed"]), _f(p["mae"], ".3f")]
+        if ev:
+            cells.append(_f(r["evidence"]["mae"], ".3f"))
+        cells.append(_f(p["bacc"], ".3f"))
+        if ev:
+            cells.append(_f(r["evidence"]["bacc"], ".3f"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map", metavar="MAPDIR")
+    parser.add_argument("dataset", metavar="DATASET", help="dataset with ground truth (tracks.jsonl, query poses)")
+    parser.add_argument("--evidence", metavar="LOG", help="evidence log from presist localize --update")
+    parser.add_argument("--out", required=True, metavar="DIR", help="writes eval_map.json and eval_map.md here")
+    parser.add_argument("--threshold", type=float, default=0.25, help="S >= threshold counts as 'still there' (0.25)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapping import PersistentMap
+    from mapping.dataset import DatasetError, load
+    from persistence.atomic import atomic_write_text
+
+    from .evidence import EvidenceError
+
+    try:
+        doc = evaluate_map(PersistentMap.load(args.map), load(args.dataset), args.evidence, args.threshold)
+    except (DatasetError, EvidenceError, ValueError) as e:
+        print(f"presist eval-map: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    atomic_write_text(out / "eval_map.json", json.dumps(doc, indent=2) + "\n")
+    md = markdown(doc)
+    atomic_write_text(out / "eval_map.md", md)
+    print(md, end="")
+    p, e = doc["prior"], doc.get("evidence")
+    line = f"eval-map: {p['n']} point-query pairs, MAE prior {_f(p['mae'], '.3f')}, bacc prior {_f(p['bacc'], '.3f')}"
+    if e:
+        line += f"; with evidence MAE {_f(e['mae'], '.3f')}, bacc {_f(e['bacc'], '.3f')}"
+    print(line + f" -> {out / 'eval_map.json'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mapping.stage_cli import stage_main
+
+    return stage_main(sys.modules[__name__], "eval-map", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,647 @@
+"""The evidence loop: what a localized query saw updates the map's persistence filters.
+
+After a query is localized (pose = the final refined pose), every map point is classified
+(:mod:`mapping.visibility`, whose limits are documented there):
+
+* **detection**: the point is an inlier of the final pose;
+* **miss**: the point is expected visible (in the image with a margin, in front, a map view
+  within 30 degrees / a factor 2 in distance, not behind nearer map points in a 12 px depth
+  buffer) and is not an inlier;
+* everything else gives no observation.
+
+Each observation carries P_M = P(not an inlier | present, expected visible) from the
+:class:`DetectionModel` (a table over the angle / distance-ratio to the nearest map view) and
+P_F = P(inlier | departed). The model is calibrated on the synthetic store's ground truth
+(``presist calibrate``), stored in ``map.json`` (``detection_model``) and overridable
+(``--detection-model FILE``, ``--p-miss``, ``--p-false``).
+
+**The evidence log** (append-only JSONL). Line 1 is a header naming the map (point count and
+a hash of its point ids) and the detection model; then one record per processed query in time
+order::
+
+    {"kind": "query", "image", "session", "time", "localized", "detected": [point3D ids],
+     "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float}
+
+The map's filters with evidence are a deterministic replay of map + log (:func:`replay`).
+Each record is written with one ``write`` + fsync; a record torn by a kill (the last line,
+without its newline or not valid JSON) is dropped on the next open and that query is redone,
+so nothing is counted twice. Ordering rule: records must not go back in time (an error naming
+the line), and a record before a point's last observation (e.g. a query older than the map) is
+an error naming the point, never a silent reorder (the filter needs monotone time).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from mapping.visibility import MapViews, VisibilityConfig, map_views, visibility
+from persistence.config import DictConfig
+
+LOG_FORMAT = "presist.evidence"
+LOG_VERSION = 1
+_RATE_LO, _RATE_HI = 1e-3, 0.999
+
+
+class EvidenceError(ValueError):
+    pass
+
+
+# ----------------------------------------------------------------------------- detection model
+
+
+@dataclass
+class DetectionModel(DictConfig):
+    """P_M per (angle, distance-ratio) bin of the nearest map view; one P_F.
+
+    Bins: ``angle_edges`` in degrees and ``scale_edges`` over max(r, 1/r) of the distance
+    ratio; values beyond the last edge use the last bin. ``p_miss`` is a scalar or a
+    len(angle_edges)-1 x len(scale_edges)-1 table.
+    """
+
+    _error: ClassVar[type[Exception]] = EvidenceError
+    _what: ClassVar[str] = "detection model field"
+
+    angle_edges: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 30.0])
+    scale_edges: list[float] = field(default_factory=lambda: [1.0, 1.25, 1.6, 2.0])
+    p_miss: Any = 0.9  # uncalibrated default: most expected-visible points are not inliers
+    p_false: float = 0.05
+    source: str = "default (uncalibrated)"
+    counts: dict[str, Any] | None = None  # calibration sample sizes
+
+    def __post_init__(self) -> None:
+        for name in ("angle_edges", "scale_edges"):
+            e = np.asarray(getattr(self, name), dtype=np.float64)
+            if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
+                raise EvidenceError(f"detection model: {name} must be >= 2 increasing numbers, got {getattr(self, name)!r}")
+        shape = (len(self.angle_edges) - 1, len(self.scale_edges) - 1)
+        pm = np.asarray(self.p_miss, dtype=np.float64)
+        if pm.ndim != 0 and pm.shape != shape:
+            raise EvidenceError(f"detection model: p_miss must be a number or a {shape[0]}x{shape[1]} table "
+                                f"(angle bins x scale bins), got shape {pm.shape}")
+        for name, v in (("p_miss", pm), ("p_false", np.asarray(self.p_false, dtype=np.float64))):
+            if not np.all((v > 0) & (v < 1)):
+                raise EvidenceError(f"detection model: {name} must be in (0, 1), got {v.tolist()!r}")
+
+    def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        pm = np.asarray(self.p_miss, dtype=np.float64)
+        angle_deg = np.asarray(angle_deg, dtype=np.float64)
+        if pm.ndim == 0:
+            return np.full(angle_deg.shape, float(pm))
+        ai, si = self.bins(angle_deg, scale)
+        return pm[ai, si]
+
+    def bins(self, angle_deg: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.nan_to_num(np.asarray(angle_deg, dtype=np.float64), posinf=1e9)
+        s = np.asarray(scale, dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            s = np.nan_to_num(np.maximum(s, 1.0 / s), posinf=1e9)
+        ai = np.clip(np.searchsorted(self.angle_edges, a, side="right") - 1, 0, len(self.angle_edges) - 2)
+        si = np.clip(np.searchsorted(self.scale_edges, s, side="right") - 1, 0, len(self.scale_edges) - 2)
+        return ai, si
+
+    @classmethod
+    def of_map(cls, pmap: Any) -> DetectionModel:
+        """The model stored in the map's map.json (``detection_model``), else the default."""
+        doc = getattr(pmap, "meta", {}).get("detection_model")
+        if doc is None:
+            return cls()
+        try:
+            return cls.from_dict(doc)
+        except EvidenceError as e:
+            raise EvidenceError(f"{Path(getattr(pmap, 'root', None) or '.') / 'map.json'}: detection_model: {e}") from None
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> DetectionModel:
+        p = Path(path)
+        try:
+            doc = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise EvidenceError(f"{p}: not a readable detection model JSON ({e}); write one with `presist calibrate`") from None
+        try:
+            return cls.from_dict(doc)
+        except EvidenceError as e:
+            raise EvidenceError(f"{p}: {e}") from None
+
+
+def resolve_model(pmap: Any, path: str | os.PathLike | None = None, p_miss: float | None = None,
+                  p_false: float | None = None) -> DetectionModel:
+    """The map's model, replaced by a file, with constant overrides on top."""
+    model = DetectionModel.load(path) if path else DetectionModel.of_map(pmap)
+    d = model.to_dict()
+    if p_miss is not None:
+        d.update(p_miss=float(p_miss), source=d["source"] + f"; p_miss overridden = {p_miss:g}")
+    if p_false is not None:
+        d.update(p_false=float(p_false), source=d["source"] + f"; p_false overridden = {p_false:g}")
+    return DetectionModel.from_dict(d)
+
+
+# ----------------------------------------------------------------------------- one query's evidence
+
+
+@dataclass
+class QueryEvidence:
+    rows: np.ndarray  # map rows observed (detected first, then missed)
+    detected: np.ndarray  # bool per row
+    p_miss: np.ndarray
+    p_false: float
+
+
+def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
+                   size: tuple[int, int], inlier_rows: np.ndarray, model: DetectionModel,
+                   vis_conf: VisibilityConfig | dict[str, Any] | None = None) -> QueryEvidence:
+    """Detections (inliers) and misses (expected visible, not inliers) of one localized query."""
+    vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
+    det = np.zeros(len(pmap.xyz), dtype=bool)
+    det[np.asarray(inlier_rows, dtype=np.int64)] = True
+    d_rows = np.flatnonzero(det)
+    m_rows = np.flatnonzero(vis.expected & ~det)
+    rows = np.concatenate([d_rows, m_rows])
+    pm = np.clip(model.p_miss_at(vis.angle_deg[rows], vis.scale[rows]), _RATE_LO, _RATE_HI)
+    flags = np.concatenate([np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)])
+    return QueryEvidence(rows, flags, pm, float(np.clip(model.p_false, _RATE_LO, _RATE_HI)))
+
+
+# ----------------------------------------------------------------------------- the log
+
+
+def map_signature(pmap: Any) -> dict[str, Any]:
+    ids = np.ascontiguousarray(np.asarray(pmap.point_ids, dtype=np.int64))
+    return {"points": int(ids.size), "ids_sha1": hashlib.sha1(ids.tobytes()).hexdigest()[:16]}
+
+
+@dataclass
+class LogContents:
+    header: dict[str, Any] | None
+    records: list[dict[str, Any]]
+    torn_at: int | None  # byte offset of a torn last line (None: the file ends cleanly)
+
+
+def read_log(path: str | os.PathLike) -> LogContents:
+    """Header and records of an evidence log; a torn last line is reported, not returned."""
+    p = Path(path)
+    data = p.read_bytes()
+    lines = data.split(b"\n")
+    header, records, torn_at = None, [], None
+    offset = 0
+    for i, raw in enumerate(lines):
+        last = i == len(lines) - 1
+        start = offset
+        offset += len(raw) + 1
+        if last:
+            if raw.strip():
+                torn_at = start  # no newline: the writer was killed mid-record
+            break
+        if not raw.strip():
+            continue
+        try:
+            doc = json.loads(raw)
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 2 and not lines[-1]:
+                # A last line cut inside its JSON but ended by a newline cannot come from our
+                # writer (one write per record), so it is corruption, not a kill.
+                pass
+            raise EvidenceError(f"{p}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt "
+                                "(delete the line and everything after it to redo those queries)") from None
+        if header is None:
+            if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
+                raise EvidenceError(f"{p}:1: not a presist evidence log (no header with format {LOG_FORMAT!r})")
+            if doc.get("version") != LOG_VERSION:
+                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {LOG_VERSION}")
+            header = doc
+            continue
+        if not (isinstance(doc, dict) and doc.get("kind") == "query"):
+            raise EvidenceError(f"{p}:{i + 1}: expected a query record ({{\"kind\": \"query\", ...}})")
+        for key in ("image", "time", "detected", "missed", "p_miss_detected", "p_miss_missed", "p_false"):
+            if key not in doc:
+                raise EvidenceError(f"{p}:{i + 1}: query record without field {key!r}")
+        if len(doc["p_miss_detected"]) != len(doc["detected"]) or len(doc["p_miss_missed"]) != len(doc["missed"]):
+            raise EvidenceError(f"{p}:{i + 1}: p_miss_detected/p_miss_missed must match detected/missed in length")
+        doc["_line"] = i + 1
+        records.append(doc)
+    return LogContents(header, records, torn_at)
+
+
+def _check_header(path: Path, header: dict[str, Any] | None, pmap: Any) -> None:
+    if header is None:
+        return
+    want = map_signature(pmap)
+    got = header.get("map", {})
+    if {k: got.get(k) for k in want} != want:
+        raise EvidenceError(
+            f"{path}: evidence log of another map (points {got.get('points')}, ids {got.get('ids_sha1')}; "
+            f"this map {(getattr(pmap, 'root', None) or '<in-memory map>')}: {want['points']}, {want['ids_sha1']}); "
+            "use a new --evidence file for this map"
+        )
+
+
+def _refuse_baked(path: Path, pmap: Any) -> None:
+    """A map made by ``presist update`` from this log already holds its records."""
+    from reloc.update import log_id
+
+    if not path.exists() or not path.stat().st_size:
+        return
+    lid = log_id(path)
+    if lid in [e.get("log_id") for e in getattr(pmap, "meta", {}).get("evidence", [])]:
+        raise EvidenceError(f"{path}: this map ({getattr(pmap, 'root', None) or '<in-memory map>'}) already holds this log's evidence "
+                            f"(baked by presist update, log id {lid}); replaying it would count it twice")
+
+
+def apply_record(bank: Any, pmap: Any, rec: dict[str, Any], where: str = "") -> None:
+    """Fold one query record into ``bank`` (rows of ``pmap``); errors name the record."""
+    from mapping.persistent_map import MapError
+
+    ids = np.asarray(list(rec["detected"]) + list(rec["missed"]), dtype=np.int64)
+    if ids.size == 0:
+        return
+    try:
+        rows = pmap.rows_of(ids)
+    except MapError as e:
+        raise EvidenceError(f"{where}: {e}") from None
+    det = np.zeros(ids.size, dtype=bool)
+    det[: len(rec["detected"])] = True
+    pm = np.asarray(list(rec["p_miss_detected"]) + list(rec["p_miss_missed"]), dtype=np.float64)
+    try:
+        bank.update(rows, det, float(rec["time"]), pm, rec["p_false"])
+    except ValueError as e:
+        raise EvidenceError(
+            f"{where}: record of {rec.get('image')!r} at t={rec['time']} cannot be applied: {e}. "
+            "Evidence must come in time order per point (a query older than the map or than an earlier "
+            "record); this record is not applied and the filters are unchanged"
+        ) from None
+
+
+def replay(pmap: Any, log: str | os.PathLike, bank: Any = None, until: float | None = None) -> Any:
+    """The map's bank (a copy unless ``bank`` is given) with every record of ``log`` folded in,
+    in file order (optionally only records with time < ``until``)."""
+    p = Path(log)
+    contents = read_log(p)
+    _check_header(p, contents.header, pmap)
+    _refuse_baked(p, pmap)
+    bank = pmap.bank.copy() if bank is None else bank
+    last = -np.inf
+    for rec in contents.records:
+        t = float(rec["time"])
+        if until is not None and t >= until:
+            break
+        if t < last:
+            raise EvidenceError(f"{p}:{rec['_line']}: record at t={t} is before the previous one (t={last}); "
+                                "an evidence log must be in time order")
+        apply_record(bank, pmap, rec, f"{p}:{rec['_line']}")
+        last = t
+    return bank
+
+
+class EvidenceLog:
+    """Append side of the log: header on creation, torn tail dropped, one fsynced write per record."""
+
+    def __init__(self, path: str | os.PathLike, pmap: Any, model: DetectionModel,
+                 vis_conf: VisibilityConfig | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.exists() and self.path.stat().st_size:
+            contents = read_log(self.path)
+            if contents.torn_at is not None:
+                # The kill happened inside this record: cut it off, its query is redone.
+                with open(self.path, "r+b") as f:
+                    f.truncate(contents.torn_at)
+                    os.fsync(f.fileno())
+                print(f"{self.path}: dropped a torn last record (interrupted run); that query is redone",
+                      file=sys.stderr)
+                contents = read_log(self.path)
+            if contents.header is None:
+                raise EvidenceError(f"{self.path}: not a presist evidence log (no header)")
+            _check_header(self.path, contents.header, pmap)
+            self.header, self.records = contents.header, contents.records
+        else:
+            self.header = {"format": LOG_FORMAT, "version": LOG_VERSION, "map": map_signature(pmap),
+                           "map_dir": str(getattr(pmap, "root", None) or ""), "detection_model": model.to_dict(),
+                           "visibility": (vis_conf or VisibilityConfig()).to_dict()}
+            self.records = []
+            self._write(self.header)
+
+    @property
+    def done(self) -> set[str]:
+        return {str(r["image"]) for r in self.records}
+
+    @property
+    def last_time(self) -> float:
+        return float(self.records[-1]["time"]) if self.records else -np.inf
+
+    def _write(self, doc: dict[str, Any]) -> None:
+        line = (json.dumps(doc, separators=(",", ":")) + "\n").encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)  # one write: a kill leaves the record whole or torn, never interleaved
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+    def append(self, rec: dict[str, Any]) -> None:
+        t = float(rec["time"])
+        if t < self.last_time:
+            raise EvidenceError(
+                f"{self.path}: query {rec['image']!r} at t={t} is before the log's last record (t={self.last_time}); "
+                "queries must be processed in time order (use a new --evidence file for an earlier set)"
+            )
+        self._write(rec)
+        self.records.append({**rec, "_line": len(self.records) + 2})
+
+
+def make_record(pmap: Any, im: Any, ev: QueryEvidence | None) -> dict[str, Any]:
+    rec: dict[str, Any] = {"kind": "query", "image": im.name, "session": getattr(im, "session", None),
+                           "time": float(im.time), "localized": ev is not None}
+    if ev is None:
+        rec.update(detected=[], missed=[], p_miss_detected=[], p_miss_missed=[], p_false=0.05)
+        return rec
+    ids = np.asarray(pmap.point_ids, dtype=np.int64)[ev.rows]
+    pm = np.round(ev.p_miss, 5)
+    rec.update(detected=ids[ev.detected].tolist(), missed=ids[~ev.detected].tolist(),
+               p_miss_detected=pm[ev.detected].tolist(), p_miss_missed=pm[~ev.detected].tolist(),
+               p_false=round(ev.p_false, 5))
+    return rec
+
+
+class EvidenceUpdater:
+    """The localize loop's hook: replays LOG into ``pmap.bank`` at start (the resume state), then
+    after each query appends its record and folds it into the bank before the next query."""
+
+    def __init__(self, pmap: Any, log: str | os.PathLike, model: DetectionModel | None = None,
+                 vis_conf: VisibilityConfig | dict[str, Any] | None = None, views: MapViews | None = None):
+        self.pmap = pmap
+        self.model = model if model is not None else DetectionModel.of_map(pmap)
+        self.vis_conf = VisibilityConfig.from_dict(vis_conf)
+        self.log = EvidenceLog(log, pmap, self.model, self.vis_conf)
+        self.views = views if views is not None else map_views(pmap.reconstruction, pmap.point_ids)
+        # In place: the localizer prunes with pmap.bank, so it sees every earlier query's evidence.
+        replay(pmap, self.log.path, bank=pmap.bank)
+        self.n_new = 0
+
+    def after_query(self, loc: Any, ds: Any, im: Any, row: dict[str, Any]) -> None:
+        from reloc.localize import query_intrinsics
+
+        if im.name in self.log.done:
+            return  # its record is in the log (a resumed run): counted once, already in the bank
+        ev = None
+        pose = getattr(loc, "last_pose", None)
+        if row.get("success") and pose is not None:
+            K, dist, size = query_intrinsics(self.pmap, ds, im)
+            ev = query_evidence(self.pmap, self.views, np.asarray(pose), K, dist, size,
+                                loc.last_inlier_rows, self.model, self.vis_conf)
+        rec = make_record(self.pmap, im, ev)
+        self.log.append(rec)
+        apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path}:{len(self.log.records) + 1}")
+        self.n_new += 1
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+
+@dataclass
+class PointTruth:
+    """Ground truth per map point (synthetic store): its object track and when it left."""
+
+    track: np.ndarray  # (N,) object: track id, "" for points on no tracked object (background)
+    removed: np.ndarray  # (N,) float seconds the object left (inf: never / background)
+
+    @property
+    def on_track(self) -> np.ndarray:
+        return self.track != ""
+
+    def present(self, t: float) -> np.ndarray:
+        return self.removed > float(t)
+
+
+def point_truth(pmap: Any, ds: Any) -> PointTruth:
+    """Majority object track under each point's map observations (masks of the map images)."""
+    from mapping.association import sample_masks
+
+    if not ds.tracks:
+        raise EvidenceError(f"{ds.root}: no tracks.jsonl; ground truth is needed here (use a synthetic store)")
+    views = map_views(pmap.reconstruction, pmap.point_ids)
+    by_name = {im.name: im for im in pmap.reconstruction.images.values()}
+    xy = np.zeros((len(views.point_idx), 2))
+    for i, name in enumerate(views.image_names):
+        rows = np.flatnonzero(views.image_idx == i)
+        pts = by_name[name].points2D
+        xy[rows] = np.array([pts[int(j)].xy for j in views.point2D_idx[rows]]).reshape(-1, 2)
+    masks = [ds.load_mask(n) for n in views.image_names]
+    ids = sample_masks(views.image_idx, xy, masks)
+    names = [""]
+    code_of = {"": 0}
+    lut = []
+    for i, n in enumerate(views.image_names):
+        inst = ds.instances(n)
+        m = max(inst, default=0)
+        table = np.zeros(m + 1, dtype=np.int64)
+        for iid, it in inst.items():
+            tr = it.track or ""
+            if tr not in code_of:
+                code_of[tr] = len(names)
+                names.append(tr)
+            table[iid] = code_of[tr]
+        lut.append(table)
+    codes = np.zeros(len(ids), dtype=np.int64)
+    for i in range(len(views.image_names)):
+        rows = np.flatnonzero(views.image_idx == i)
+        t = lut[i]
+        codes[rows] = t[np.clip(ids[rows], 0, len(t) - 1)] * (ids[rows] < len(t))
+    n = len(pmap.point_ids)
+    # Majority vote per point over (point, code) pairs; ties go to the smaller code.
+    pairs, counts = np.unique(np.stack([views.point_idx, codes], 1), axis=0, return_counts=True)
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))
+    first = np.ones(order.size, bool)
+    first[1:] = pairs[order][1:, 0] != pairs[order][:-1, 0]
+    best = pairs[order][first]
+    code = np.zeros(n, dtype=np.int64)
+    code[best[:, 0]] = best[:, 1]
+    removed_of = np.full(len(names), np.inf)
+    for c, tr in enumerate(names):
+        if not tr or tr not in ds.tracks:
+            continue
+        t = ds.tracks[tr]
+        r = t.extra.get("removed", None) if "removed" in t.extra else t.first_seen_absent
+        removed_of[c] = np.inf if r is None else float(r)
+    return PointTruth(np.array(names, dtype=object)[code], removed_of[code])
+
+
+class ExistenceBank:
+    """Ground-truth 'bank' for the upper-bound row ``existence``: survival 1 while the point's
+    object is in the store, 0 once it has left (labelled ground truth; never a method)."""
+
+    def __init__(self, truth: PointTruth):
+        self.truth = truth
+
+    def __len__(self) -> int:
+        return len(self.truth.removed)
+
+    def predict_clamped(self, t: float, index: Any = None) -> np.ndarray:
+        p = self.truth.present(t).astype(np.float64)
+        return p if index is None else p[np.asarray(index)]
+
+
+def existence_map(pmap: Any, ds: Any) -> Any:
+    """A shallow copy of ``pmap`` whose pruning survival is the ground-truth existence."""
+    import copy
+
+    m = copy.copy(pmap)
+    m.bank = ExistenceBank(point_truth(pmap, ds))
+    return m
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str | os.PathLike | None = None,
+              vis_conf: VisibilityConfig | dict[str, Any] | None = None, base: DetectionModel | None = None,
+              min_count: int = 50, progress: bool | None = None) -> DetectionModel:
+    """P_M per bin = share of present, expected-visible points that are not inliers; P_F = share
+    of departed, expected-visible points that are inliers, over the dataset's queries localized
+    without pruning (ground truth from tracks.jsonl). Bins with < ``min_count`` samples take the
+    overall rate."""
+    from tqdm import tqdm
+
+    from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
+    from reloc.pruning import PruneConfig
+
+    base = base or DetectionModel()
+    conf = LocalizeConfig.from_dict(localize_conf)
+    conf = LocalizeConfig.from_dict({**conf.to_dict(), "prune": PruneConfig(enabled=False)})
+    truth = point_truth(pmap, ds)
+    loc = Localizer(pmap, conf, feature_cache)
+    views = map_views(pmap.reconstruction, pmap.point_ids)
+    shape = (len(base.angle_edges) - 1, len(base.scale_edges) - 1)
+    n_vis = np.zeros(shape, np.int64)
+    n_miss = np.zeros(shape, np.int64)
+    gone_vis = gone_det = 0
+    n_q = 0
+    disable = None if progress is None else not progress
+    for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
+        row = loc.localize_one(ds, im)
+        if not row["success"]:
+            continue
+        n_q += 1
+        K, dist, size = query_intrinsics(pmap, ds, im)
+        vis = visibility(pmap.xyz, views, np.asarray(loc.last_pose), K, dist, size, vis_conf)
+        det = np.zeros(len(pmap.xyz), bool)
+        det[loc.last_inlier_rows] = True
+        present = truth.present(im.time)
+        e = vis.expected
+        ai, si = base.bins(vis.angle_deg, vis.scale)
+        sel = e & present
+        np.add.at(n_vis, (ai[sel], si[sel]), 1)
+        sel_m = sel & ~det
+        np.add.at(n_miss, (ai[sel_m], si[sel_m]), 1)
+        gone_vis += int((e & ~present).sum())
+        gone_det += int((e & ~present & det).sum())
+    if n_vis.sum() == 0:
+        raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
+    overall = (n_miss.sum() + 1) / (n_vis.sum() + 2)
+    table = np.where(n_vis >= min_count, (n_miss + 1) / (n_vis + 2), overall)
+    p_false = (gone_det + 1) / (gone_vis + 2)
+    return DetectionModel(
+        angle_edges=list(base.angle_edges), scale_edges=list(base.scale_edges),
+        p_miss=np.round(np.clip(table, _RATE_LO, _RATE_HI), 4).tolist(),
+        p_false=float(np.round(np.clip(p_false, _RATE_LO, _RATE_HI), 4)),
+        source=f"calibrated on {ds.root} ({ds.name}), {n_q} localized queries, ground truth tracks.jsonl",
+        counts={"visible_present": n_vis.tolist(), "missed_present": n_miss.tolist(),
+                "visible_departed": gone_vis, "inlier_departed": gone_det, "p_miss_overall": float(overall),
+                "queries": n_q},
+    )
+
+
+def write_model_to_map(map_dir: str | os.PathLike, model: DetectionModel) -> None:
+    from persistence.atomic import atomic_write_text
+
+    mj = Path(map_dir) / "map.json"
+    meta = json.loads(mj.read_text())
+    meta["detection_model"] = model.to_dict()
+    atomic_write_text(mj, json.dumps(meta, indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- CLI: presist calibrate
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("map", metavar="MAPDIR")
+    parser.add_argument("dataset", metavar="DATASET", help="a dataset with ground truth (tracks.jsonl, query poses)")
+    parser.add_argument("--out", metavar="MODEL_JSON", help="write the detection model here")
+    parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
+    parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
+    parser.add_argument("--min-count", type=int, default=50, help="bins with fewer samples take the overall rate (50)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapping import PersistentMap
+    from mapping.dataset import DatasetError, load
+
+    try:
+        pmap = PersistentMap.load(args.map)
+        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count)
+    except (DatasetError, EvidenceError, ValueError) as e:
+        print(f"presist calibrate: {e}", file=sys.stderr)
+        return 2
+    doc = json.dumps(model.to_dict(), indent=2) + "\n"
+    if args.out:
+        from persistence.atomic import atomic_write_text
+
+        atomic_write_text(args.out, doc)
+    if args.write_map:
+        write_model_to_map(args.map, model)
+    c = model.counts or {}
+    print(f"calibrate: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
+          f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points inliers) "
+          f"over {c.get('queries')} queries" + (f" -> {args.out}" if args.out else "") +
+          (f", stored in {args.map}/map.json" if args.write_map else ""))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mapping.stage_cli import stage_main
+
+    return stage_main(sys.modules[__name__], "calibrate", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+# ----------------------------------------------------------------------------- presist localize --update
+
+
+def add_localize_arguments(parser: argparse.ArgumentParser) -> None:
+    """The evidence options of ``presist localize``."""
+    g = parser.add_argument_group("evidence loop")
+    g.add_argument("--update", action="store_true",
+                   help="fold each query's detections/misses into the filters before the next query (needs --evidence)")
+    g.add_argument("--evidence", metavar="LOG", help="append-only evidence log (resumed; the map on disk is not changed)")
+    g.add_argument("--detection-model", metavar="JSON", help="P_M/P_F model (default: the map's, from presist calibrate)")
+    g.add_argument("--evidence-p-miss", type=float, metavar="P", help="constant P_M for every observation")
+    g.add_argument("--evidence-p-false", type=float, metavar="P", help="constant P_F")
+
+
+def updater_from_args(args: argparse.Namespace, conf: Any) -> Any:
+    """The factory localize_to_file calls with the loaded map (None without --update); names the
+    method '<method>+evidence' unless --name is given."""
+    if not getattr(args, "update", False):
+        if getattr(args, "evidence", None):
+            raise EvidenceError("--evidence needs --update (the log is written only by the evidence loop)")
+        return None
+    if not args.evidence:
+        raise EvidenceError("--update needs --evidence LOG: the evidence goes to an append-only log, not the map")
+    if not args.name:
+        conf.name = conf.method + "+evidence"
+
+    def factory(pmap: Any) -> EvidenceUpdater:
+        model = resolve_model(pmap, args.detection_model, args.evidence_p_miss, args.evidence_p_false)
+        return EvidenceUpdater(pmap, args.evidence, model)
+
+    return factory

@@ -1,0 +1,139 @@
+"""The demo's evidence rows and the achievable-gain table.
+
+Rows (``presist demo``): ``table+evidence`` / ``oracle+evidence`` = pruning at 0.25 with the
+table / oracle prior while every localized query's detections and misses update the filters
+(``localize --update``; logs in ``OUT/evidence/``); ``existence`` = the upper bound that prunes
+exactly the points whose object has left by the query time (ground truth, labelled as such).
+
+Gain table: per day (round(days since map)), each method's mean inlier ratio and RANSAC
+iterations, and the share of the achievable gain it captures,
+``share = (method - none) / (existence - none)`` (for iterations with the sign of a decrease);
+undefined (—) when existence gains nothing on that day.
+"""
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from persistence.atomic import atomic_write_text
+
+EVIDENCE_METHODS = ("table+evidence", "oracle+evidence", "existence")
+
+
+def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
+                      stage: Callable[[str, list[Path], Callable[[], None]], None],
+                      log: Callable[[str], None] = print) -> dict[str, Path]:
+    """Localize the demo's queries for the three rows (reusing its query features and maps);
+    then ``eval-map`` of both evidence logs into OUT/eval_map_{table,oracle}/."""
+    from mapping import PersistentMap
+    from mapping.dataset import load
+
+    from .eval_map import evaluate_map, markdown
+    from .evidence import EvidenceUpdater, existence_map
+    from .localize import LocalizeConfig, localize_to_file
+    from .pruning import PruneConfig
+    from .ransac import RansacConfig
+
+    results = {m: out / "results" / f"{m}.jsonl" for m in EVIDENCE_METHODS}
+    logs = {src: out / "evidence" / f"{src}.jsonl" for src in ("table", "oracle")}
+    cache = out / "query_features"
+    for src in ("table", "oracle"):
+        method = f"{src}+evidence"
+        conf = LocalizeConfig(name=method, seed=seed, prune=PruneConfig(threshold=0.25), ransac=RansacConfig(seed=seed))
+
+        def go(src: str = src, conf: LocalizeConfig = conf, method: str = method) -> None:
+            results[method].parent.mkdir(parents=True, exist_ok=True)
+            localize_to_file(maps[src], ds_dir, results[method], conf, feature_cache=cache,
+                             evidence=lambda pmap, src=src: EvidenceUpdater(pmap, logs[src]))
+
+        stage(f"localize_{method}", [results[method], logs[src]], go)
+
+    def go_existence() -> None:
+        ds = load(ds_dir)
+        pmap = existence_map(PersistentMap.load(maps["table"]), ds)
+        conf = LocalizeConfig(name="existence", seed=seed, prune=PruneConfig(threshold=0.5), ransac=RansacConfig(seed=seed))
+        localize_to_file(pmap, ds, results["existence"], conf, feature_cache=cache)
+
+    stage("localize_existence", [results["existence"]], go_existence)
+
+    for src in ("table", "oracle"):
+        d = out / f"eval_map_{src}"
+
+        def go_eval(src: str = src, d: Path = d) -> None:
+            doc = evaluate_map(PersistentMap.load(maps[src]), load(ds_dir), logs[src])
+            atomic_write_text(d / "eval_map.json", json.dumps(doc, indent=2) + "\n")
+            atomic_write_text(d / "eval_map.md", markdown(doc))
+            p, e = doc["prior"], doc["evidence"]
+            log(f"  eval-map [{src}]: MAE {p['mae']:.3f} -> {e['mae']:.3f}, bacc "
+                f"{p['bacc'] or float('nan'):.3f} -> {e['bacc'] or float('nan'):.3f} (prior -> with evidence)")
+
+        stage(f"eval_map_{src}", [d / "eval_map.json"], go_eval)
+    return results
+
+
+def _share(v: float | None, none: float | None, best: float | None) -> float | None:
+    if v is None or none is None or best is None or abs(best - none) < 1e-12:
+        return None
+    return (v - none) / (best - none)
+
+
+def gain_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per day and overall: mean inlier ratio / iterations per method and their gain shares."""
+    groups: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        day = r.get("days_since_map")
+        key = str(int(round(day))) if isinstance(day, (int, float)) else "?"
+        groups[key][str(r["method"])].append(r)
+        groups["all"][str(r["method"])].append(r)
+
+    def mean(rs: list[dict[str, Any]], k: str) -> float | None:
+        v = [float(r[k]) for r in rs if isinstance(r.get(k), (int, float))]
+        return float(np.mean(v)) if v else None
+
+    out: dict[str, Any] = {}
+    for g, by_m in groups.items():
+        stats = {m: {"inlier_ratio": mean(rs, "inlier_ratio"), "iterations": mean(rs, "iterations"),
+                     "n": len(rs)} for m, rs in by_m.items()}
+        none, best = stats.get("none"), stats.get("existence")
+        for m, s in stats.items():
+            s["share_inliers"] = _share(s["inlier_ratio"], none and none["inlier_ratio"], best and best["inlier_ratio"])
+            s["share_iterations"] = _share(s["iterations"], none and none["iterations"], best and best["iterations"])
+        out[g] = stats
+    return out
+
+
+def gain_markdown(table: dict[str, Any]) -> str:
+    def f(v: float | None, spec: str, scale: float = 1.0) -> str:
+        return "—" if v is None else format(v * scale, spec)
+
+    methods: list[str] = []
+    for stats in table.values():
+        methods += [m for m in stats if m not in methods]
+    head = "| day | " + " | ".join(methods) + " |"
+    lines = ["Inlier ratio % (share of the achievable gain existence − none):", "", head, "|" + "---|" * (len(methods) + 1)]
+    days = sorted((d for d in table if d not in ("all", "?")), key=int) + [d for d in ("?", "all") if d in table]
+    for d in days:
+        cells = [f"{f(table[d][m]['inlier_ratio'], '.1f', 100)} ({f(table[d][m]['share_inliers'], '.0%')})"
+                 if m in table[d] else "" for m in methods]
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    lines += ["", "RANSAC iterations (share of the achievable decrease):", "", head, "|" + "---|" * (len(methods) + 1)]
+    for d in days:
+        cells = [f"{f(table[d][m]['iterations'], '.0f')} ({f(table[d][m]['share_iterations'], '.0%')})"
+                 if m in table[d] else "" for m in methods]
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_gain(results: list[Path], out_dir: Path) -> dict[str, Any]:
+    from .report import read_results
+
+    table = gain_table(read_results(results))
+    atomic_write_text(out_dir / "gain.json", json.dumps(table, indent=2) + "\n")
+    md = gain_markdown(table)
+    atomic_write_text(out_dir / "gain.md", md)
+    return {"table": table, "markdown": md}

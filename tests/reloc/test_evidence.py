@@ -1,0 +1,207 @@
+"""The evidence loop on a hand-made map: closed-form misses, occlusion, replay, resume, time order."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mapping.dataset import Camera, ImageRecord
+from mapping.persistent_map import MapError, PersistentMap
+from mapping.visibility import MapViews, visibility
+from persistence.filter import FilterBank
+from persistence.weibull import weibull_from_quantiles
+from reloc.evidence import (
+    DetectionModel,
+    EvidenceError,
+    EvidenceLog,
+    EvidenceUpdater,
+    query_evidence,
+    read_log,
+    replay,
+)
+
+DAY = 86400.0
+F = 400.0
+W, H = 640, 480
+CAM = Camera("cam", "PINHOLE", W, H, [F, F, W / 2, H / 2])
+K = CAM.K()
+DS = SimpleNamespace(cameras={"cam": CAM})
+P_M, P_F = 0.7, 0.05
+
+
+def _pose(cx: float) -> np.ndarray:
+    """Camera at (cx, 0, 0) looking down +z (cam_from_map)."""
+    return np.hstack([np.eye(3), np.array([[-cx], [0.0], [0.0]])])
+
+
+@pytest.fixture()
+def world():
+    """Points on a wall at z = 10 seen by two map cameras, plus one point hidden behind a nearer one."""
+    import pycolmap
+
+    gx, gy = np.meshgrid(np.linspace(-4, 4, 9), np.linspace(-3, 3, 7))
+    wall = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, 10.0)]
+    front = np.array([[0.5, 0.5, 5.0]])  # projects like the wall point behind it
+    hidden = np.array([[1.0, 1.0, 10.0]])  # same ray as `front`, twice as deep
+    xyz = np.vstack([wall, front, hidden])
+    n = len(xyz)
+    q25, q75 = np.full(n, 2.0 * DAY), np.full(n, 10.0 * DAY)
+    k, lam = weibull_from_quantiles(q25, q75)
+    bank = FilterBank(k, lam, 0.0)
+    pmap = PersistentMap(root=None, reconstruction=pycolmap.Reconstruction(), point_ids=np.arange(100, 100 + n),
+                         xyz=xyz, q25=q25, q75=q75, k=bank.k, lam=bank.lam, t0=bank.t0,
+                         votes=np.ones(n, np.int32), bank=bank, descriptors=np.zeros((n, 128), np.uint8))
+    # Map views: every point seen by map cameras at x = 0 and x = 0.5.
+    views = MapViews(point_idx=np.r_[np.arange(n), np.arange(n)], image_idx=np.r_[np.zeros(n, int), np.ones(n, int)],
+                     point2D_idx=np.zeros(2 * n, int), image_names=["m0", "m1"],
+                     centers=np.array([[0.0, 0, 0], [0.5, 0, 0]]))
+    return pmap, views
+
+
+def _query(name: str, t: float) -> ImageRecord:
+    return ImageRecord(name, f"s{int(t // DAY)}", t, "cam", "query", None)
+
+
+def _loc(inlier_rows, cx=0.0):
+    return SimpleNamespace(last_pose=_pose(cx), last_inlier_rows=np.asarray(inlier_rows, dtype=np.int64))
+
+
+def _closed_form(k: float, lam: float, times: list[float], t: float, pm: float, pf: float) -> float:
+    """p(present at t | N misses at `times`): sum over the interval the survival time falls in."""
+    S = lambda x: np.exp(-((x / lam) ** k))  # noqa: E731
+    ts = [0.0, *times]
+    n = len(times)
+    evidence = sum((S(ts[i]) - S(ts[i + 1])) * pm**i * (1 - pf) ** (n - i) for i in range(n)) + S(ts[n]) * pm**n
+    return float(S(t) * pm**n / evidence)
+
+
+def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path):
+    pmap, views = world
+    model = DetectionModel(p_miss=P_M, p_false=P_F)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    target = 30  # a wall point in the middle, seen head-on
+    others = [i for i in range(len(pmap.xyz)) if i != target]
+    times = [1.0 * DAY, 1.5 * DAY, 2.0 * DAY, 3.0 * DAY]
+    for j, t in enumerate(times):
+        up.after_query(_loc(others), DS, _query(f"q{j}", t), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records
+    assert all(int(pmap.point_ids[target]) in r["missed"] for r in rec)
+    got = float(pmap.survival_of([pmap.point_ids[target]], 4 * DAY)[0])
+    want = _closed_form(float(pmap.k[target]), float(pmap.lam[target]), times, 4 * DAY, P_M, P_F)
+    assert got == pytest.approx(want, rel=1e-9)
+    prior = float(pmap.bank.prior_survival(4 * DAY, target))
+    assert got < prior
+    # The detected points went up instead.
+    assert float(pmap.survival_of([pmap.point_ids[0]], 4 * DAY)[0]) > prior
+
+
+def test_occluded_point_gets_no_miss_and_bad_views_none_either(world):
+    pmap, views = world
+    hidden, front = len(pmap.xyz) - 1, len(pmap.xyz) - 2
+    vis = visibility(pmap.xyz, views, _pose(0.0), K, None, (W, H))
+    assert vis.in_image[hidden] and vis.occluded[hidden] and not vis.expected[hidden]
+    assert vis.expected[front]
+    ev = query_evidence(pmap, views, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel())
+    assert hidden not in ev.rows and front in ev.rows
+    # A view 60 degrees off every map view: nothing is expected, so nothing is missed.
+    R = np.array([[0.5, 0, -np.sqrt(3) / 2], [0, 1, 0], [np.sqrt(3) / 2, 0, 0.5]])
+    c = np.array([-10 * np.sqrt(3) / 2 * 2, 0, 10 - 10 * 0.5 * 2])  # looks at the wall centre from the side
+    oblique = np.hstack([R, (-R @ c)[:, None]])
+    vis2 = visibility(pmap.xyz, views, oblique, K, None, (W, H))
+    assert vis2.in_image.any() and not vis2.expected.any()
+
+
+def test_replayed_log_gives_the_identical_bank(world, tmp_path):
+    pmap, views = world
+    original = pmap.bank.copy()
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    rng = np.random.default_rng(0)
+    for j in range(6):
+        inl = rng.choice(len(pmap.xyz), 20, replace=False)
+        up.after_query(_loc(inl, cx=0.1 * j), DS, _query(f"q{j}", DAY * (1 + j / 3)), {"success": True})
+    up.after_query(_loc([]), DS, _query("failed", 4 * DAY), {"success": False})
+    pmap_fresh = replace(pmap, bank=original)
+    again = replay(pmap_fresh, tmp_path / "ev.jsonl")
+    for k_, v in pmap.bank.to_arrays().items():
+        np.testing.assert_array_equal(again.to_arrays()[k_], v, err_msg=k_)
+    assert read_log(tmp_path / "ev.jsonl").records[-1]["localized"] is False
+
+
+def _run(pmap, views, log, queries, stop_after=None):
+    up = EvidenceUpdater(pmap, log, DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    for j, (name, t, inl) in enumerate(queries):
+        if stop_after is not None and j >= stop_after:
+            break
+        up.after_query(_loc(inl), DS, _query(name, t), {"success": True})
+    return up
+
+
+@pytest.mark.parametrize("kill", ["stop_after_k", "torn_record"])
+def test_resume_after_a_kill_counts_nothing_twice(world, tmp_path, kill):
+    pmap, views = world
+    fresh = lambda: replace(pmap, bank=pmap.bank.copy())  # noqa: E731
+    rng = np.random.default_rng(1)
+    queries = [(f"q{j}", DAY * (1 + j), rng.choice(len(pmap.xyz), 15, replace=False)) for j in range(5)]
+    ref = fresh()
+    _run(ref, views, tmp_path / "ref.jsonl", queries)
+
+    log = tmp_path / "ev.jsonl"
+    first = fresh()
+    _run(first, views, log, queries, stop_after=3)
+    if kill == "torn_record":
+        data = log.read_bytes()
+        last_start = data.rstrip(b"\n").rfind(b"\n") + 1
+        log.write_bytes(data[: last_start + (len(data) - last_start) // 2])  # killed inside record 3
+        assert read_log(log).torn_at is not None
+    resumed = fresh()
+    # The rerun replays the log, then goes through *all* queries: the ones in the log are skipped.
+    _run(resumed, views, log, queries)
+    names = [r["image"] for r in read_log(log).records]
+    assert names == [q[0] for q in queries]
+    for k_, v in ref.bank.to_arrays().items():
+        np.testing.assert_array_equal(resumed.bank.to_arrays()[k_], v, err_msg=k_)
+
+
+def test_time_going_backwards_is_an_error_and_changes_nothing(world, tmp_path):
+    pmap, views = world
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", views=views)
+    up.after_query(_loc([0, 1]), DS, _query("late", 3 * DAY), {"success": True})
+    before = pmap.bank.to_arrays()
+    with pytest.raises(EvidenceError, match="time order"):
+        up.after_query(_loc([0, 1]), DS, _query("early", 2 * DAY), {"success": True})
+    for k_, v in pmap.bank.to_arrays().items():
+        np.testing.assert_array_equal(v, before[k_])
+    # A record older than a point's last observation (hand-written log): an error naming the line.
+    lines = (tmp_path / "ev.jsonl").read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec.update(image="older", time=1.0 * DAY)
+    (tmp_path / "bad.jsonl").write_text("\n".join([lines[0], lines[1], json.dumps(rec)]) + "\n")
+    with pytest.raises(EvidenceError, match=r"bad.jsonl:3.*time order"):
+        replay(pmap, tmp_path / "bad.jsonl")
+
+
+def test_log_of_another_map_and_unknown_ids_are_rejected(world, tmp_path):
+    pmap, views = world
+    EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel())
+    other = replace(pmap, point_ids=pmap.point_ids + 1000)
+    with pytest.raises(EvidenceError, match="another map"):
+        EvidenceLog(tmp_path / "ev.jsonl", other, DetectionModel())
+    with pytest.raises(MapError, match="not in the map"):
+        pmap.observe([5], False, DAY, 0.5, 0.05)
+    pmap.observe([100, 101], [True, False], DAY, 0.5, 0.05)
+    assert pmap.bank.n_obs[:2].tolist() == [1, 1]
+
+
+def test_detection_model_bins_and_validation():
+    m = DetectionModel(p_miss=[[0.5, 0.6, 0.7], [0.6, 0.7, 0.8], [0.7, 0.8, 0.9]], p_false=0.02)
+    got = m.p_miss_at(np.array([0.0, 15.0, 25.0, 80.0, np.inf]), np.array([1.0, 0.7, 1.7, 3.0, np.inf]))
+    assert got.tolist() == [0.5, 0.7, 0.9, 0.9, 0.9]
+    with pytest.raises(EvidenceError, match="p_miss must be"):
+        DetectionModel(p_miss=[[0.5, 0.6]])
+    with pytest.raises(EvidenceError, match="p_false must be in"):
+        DetectionModel(p_false=0.0)
+    with pytest.raises(EvidenceError, match="unknown"):
+        DetectionModel.from_dict({"p_mis": 0.5})
