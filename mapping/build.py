@@ -46,6 +46,7 @@ class MapConfig(DictConfig):
     background_q75: float = BACKGROUND_Q75
     p_miss: float = 0.2  # filter init: one detection per distinct map observation time
     p_false: float = 0.05
+    p_miss_unseen: float = 0.8  # multi-session maps: a later map image that should have seen a point and did not
     sfm: SfMConfig = field(default_factory=SfMConfig)
 
     def __post_init__(self) -> None:
@@ -53,7 +54,7 @@ class MapConfig(DictConfig):
             raise BuildError(
                 f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, {self.background_q75}"
             )
-        for name in ("p_miss", "p_false"):
+        for name in ("p_miss", "p_false", "p_miss_unseen"):
             v = getattr(self, name)
             if not 0 < v < 1:
                 raise BuildError(f"{name}: must be in (0, 1), got {v}")
@@ -198,6 +199,15 @@ def build_map(
     k, lam = weibull_from_quantiles(assoc.q25, assoc.q75)
     obs_time = np.array([im.time for im in images], dtype=np.float64)[obs.image_idx]
     bank = init_filter_bank(np.asarray(k), np.asarray(lam), obs.point_idx, obs_time, cfg.p_miss, cfg.p_false)
+    session_stats = None
+    if len({im.session for im in images}) > 1:
+        # Map images from several sessions: later sessions' misses count too (mapping/visibility.py).
+        from mapping.visibility import multi_session_bank
+
+        bank, session_stats = multi_session_bank(
+            np.asarray(k), np.asarray(lam), rec, obs.point_ids, obs.xyz, obs.point_idx, obs_time,
+            {im.name: im.time for im in images}, {im.name: im.session for im in images},
+            cfg.p_miss, cfg.p_false, cfg.p_miss_unseen)
     timings["filter_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -232,7 +242,9 @@ def build_map(
                    "first_without_prior": list(without[0]) if without else None},
         "background_prior": {"q25": cfg.background_q25, "q75": cfg.background_q75},
         "filter": {"p_miss": cfg.p_miss, "p_false": cfg.p_false,
-                   "init": "t0 = first map observation; one detection per distinct observation time"},
+                   "init": "t0 = first map observation; one detection per distinct observation time"
+                   + ("; misses where a later session's map image should have seen the point" if session_stats else ""),
+                   "sessions": session_stats},
         "descriptors": {"kind": "mean of track SIFT descriptors, unit-L2, x512, uint8 (COLMAP database format)",
                         "dtype": "uint8"},
         "cameras": {k_: int(v) for k_, v in sfm.camera_ids.items()},

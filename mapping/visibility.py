@@ -253,3 +253,44 @@ def session_evidence(rec: Any, point_ids: np.ndarray, xyz: np.ndarray, image_tim
 
 def sessions_of(names: Sequence[str], image_sessions: dict[str, str]) -> set[str]:
     return {image_sessions.get(n, "") for n in names}
+
+
+def colmap_camera_intrinsics(cam: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """(K, dist, (w, h)) in OpenCV pixels of a pycolmap camera; distortion is ignored (zeros),
+    which is fine for the visibility tests (a margin, a coarse buffer)."""
+    K = np.asarray(cam.calibration_matrix(), dtype=np.float64).copy()
+    K[0, 2] -= 0.5  # COLMAP pixel centres are at +0.5
+    K[1, 2] -= 0.5
+    return K, np.zeros(5), (int(cam.width), int(cam.height))
+
+
+def multi_session_bank(k: np.ndarray, lam: np.ndarray, rec: Any, point_ids: np.ndarray, xyz: np.ndarray,
+                       point_idx: np.ndarray, obs_time: np.ndarray, image_times: dict[str, float],
+                       image_sessions: dict[str, str], p_miss: float, p_false: float, p_miss_unseen: float,
+                       conf: VisibilityConfig | dict[str, Any] | None = None) -> tuple[Any, dict[str, int]]:
+    """FilterBank of a map whose images span several sessions: t0 = first observation, one detection
+    per distinct (point, observation time) with ``p_miss``, and one miss with ``p_miss_unseen``
+    wherever a registered map image of a later session should have seen the point and did not
+    (:func:`session_evidence`); all in time order (detections first at equal times)."""
+    from persistence.filter import FilterBank
+
+    n = len(point_ids)
+    t0 = np.full(n, np.inf)
+    np.minimum.at(t0, point_idx, obs_time)
+    t0[~np.isfinite(t0)] = 0.0
+    bank = FilterBank(k, lam, t0)
+    det_pairs = np.unique(np.stack([obs_time, point_idx.astype(np.float64)], axis=1), axis=0)
+    intr = {im.name: colmap_camera_intrinsics(rec.cameras[im.camera_id]) for im in rec.images.values() if im.has_pose}
+    rows, det, t = session_evidence(rec, point_ids, xyz, image_times, image_sessions, intr, conf)
+    miss_rows, miss_t = rows[~det], t[~det]
+    # Misses before a point's first sighting say nothing (it may not have been placed yet).
+    later = miss_t >= t0[miss_rows]
+    miss_rows, miss_t = miss_rows[later], miss_t[later]
+    all_rows = np.concatenate([det_pairs[:, 1].astype(np.int64), miss_rows])
+    all_t = np.concatenate([det_pairs[:, 0], miss_t])
+    all_det = np.concatenate([np.ones(len(det_pairs), bool), np.zeros(miss_rows.size, bool)])
+    all_pm = np.concatenate([np.full(len(det_pairs), p_miss), np.full(miss_rows.size, p_miss_unseen)])
+    order = np.lexsort((~all_det, all_t))  # time order, a detection before a miss at the same time
+    if order.size:
+        bank.update(all_rows[order], all_det[order], all_t[order], all_pm[order], p_false)
+    return bank, {"detections": int(len(det_pairs)), "misses": int(miss_rows.size)}

@@ -27,10 +27,16 @@ def test_demo_writes_report_for_three_methods(demo):
     out, rep, logs = demo
     n_queries = len(load(out / "dataset").by_role("query"))
     on_disk = json.loads((out / "report" / "report.json").read_text())
-    assert set(on_disk["methods"]) == {"none", "table", "oracle"}
+    assert set(on_disk["methods"]) == {"none", "table", "oracle", "table+evidence", "oracle+evidence", "existence"}
     for name, m in on_disk["methods"].items():
         assert m["n_queries"] == n_queries, name
-    assert len(on_disk["per_query"]) == 3 * n_queries
+    assert len(on_disk["per_query"]) == 6 * n_queries
+    # Evidence rows: one log record per query, eval-map and the gain table beside the report.
+    for src in ("table", "oracle"):
+        assert len((out / "evidence" / f"{src}.jsonl").read_text().splitlines()) == 1 + n_queries
+        assert json.loads((out / f"eval_map_{src}" / "eval_map.json").read_text())["evidence"]["n"] > 0
+    gain = json.loads((out / "report" / "gain.json").read_text())
+    assert gain["all"]["existence"]["share_inliers"] in (1.0, None)
     for f in ("report.md", "inlier_ratio_vs_days.png", "iterations_vs_days.png"):
         assert (out / "report" / f).stat().st_size > 0
     assert any("Inl. %" in line for line in logs)
@@ -54,7 +60,7 @@ def test_demo_rerun_reuses_every_stage(demo):
     logs: list[str] = []
     rep2 = run_demo(out, preset="tiny", seed=0, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == 9  # synth, 2 priors, 2 maps, query features, 3 localizations
+    assert len(reused) == 14  # synth, 2 priors, 2 maps, query features, 6 localizations, 2 eval-maps
     after = {m: (out / "results" / f"{m}.jsonl").read_text() for m in before}
     assert after == before
     assert rep2["methods"] == rep["methods"]
