@@ -157,13 +157,21 @@ class QueryEvidence:
 
 def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                    size: tuple[int, int], inlier_rows: np.ndarray, model: DetectionModel,
-                   vis_conf: VisibilityConfig | dict[str, Any] | None = None) -> QueryEvidence:
-    """Detections (inliers) and misses (expected visible, not inliers) of one localized query."""
+                   vis_conf: VisibilityConfig | dict[str, Any] | None = None,
+                   testable: np.ndarray | None = None) -> QueryEvidence:
+    """Detections (inliers) and misses (expected visible, not inliers) of one localized query.
+
+    ``testable`` (bool per point): points that could have become inliers at all; a point the
+    query's survival pruning dropped had no chance, so it gets no miss (else a pruned point
+    would only ever collect misses and sink for good)."""
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
     d_rows = np.flatnonzero(det)
-    m_rows = np.flatnonzero(vis.expected & ~det)
+    miss = vis.expected & ~det
+    if testable is not None:
+        miss &= testable
+    m_rows = np.flatnonzero(miss)
     rows = np.concatenate([d_rows, m_rows])
     pm = np.clip(model.p_miss_at(vis.angle_deg[rows], vis.scale[rows]), _RATE_LO, _RATE_HI)
     flags = np.concatenate([np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)])
@@ -345,13 +353,16 @@ class EvidenceLog:
         finally:
             os.close(fd)
 
-    def append(self, rec: dict[str, Any]) -> None:
+    def check_order(self, rec: dict[str, Any]) -> None:
         t = float(rec["time"])
         if t < self.last_time:
             raise EvidenceError(
                 f"{self.path}: query {rec['image']!r} at t={t} is before the log's last record (t={self.last_time}); "
                 "queries must be processed in time order (use a new --evidence file for an earlier set)"
             )
+
+    def append(self, rec: dict[str, Any]) -> None:
+        self.check_order(rec)
         self._write(rec)
         self.records.append({**rec, "_line": len(self.records) + 2})
 
@@ -394,11 +405,19 @@ class EvidenceUpdater:
         pose = getattr(loc, "last_pose", None)
         if row.get("success") and pose is not None:
             K, dist, size = query_intrinsics(self.pmap, ds, im)
+            testable = None
+            prune_conf = getattr(getattr(loc, "conf", None), "prune", None)
+            if prune_conf is not None and prune_conf.enabled:
+                # The bank is still the one this query was pruned with.
+                testable = self.pmap.bank.predict_clamped(float(im.time)) >= prune_conf.threshold
             ev = query_evidence(self.pmap, self.views, np.asarray(pose), K, dist, size,
-                                loc.last_inlier_rows, self.model, self.vis_conf)
+                                loc.last_inlier_rows, self.model, self.vis_conf, testable)
         rec = make_record(self.pmap, im, ev)
+        self.log.check_order(rec)
+        # Bank first (it validates everything before changing anything), then the log: a record
+        # that cannot be applied never reaches the log, and a kill in between loses only memory.
+        apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path} (query {im.name})")
         self.log.append(rec)
-        apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path}:{len(self.log.records) + 1}")
         self.n_new += 1
 
 

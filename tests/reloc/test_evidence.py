@@ -205,3 +205,17 @@ def test_detection_model_bins_and_validation():
         DetectionModel(p_false=0.0)
     with pytest.raises(EvidenceError, match="unknown"):
         DetectionModel.from_dict({"p_mis": 0.5})
+
+
+def test_points_dropped_by_pruning_get_no_miss(world, tmp_path):
+    pmap, views = world
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    rows = np.arange(10)
+    pmap.bank.update(rows, False, 1.9 * DAY, 0.01, 0.5)  # strong misses: these points fall below 0.25
+    assert (pmap.bank.predict_clamped(2 * DAY, rows) < 0.25).all()
+    loc = _loc([20, 21])
+    loc.conf = SimpleNamespace(prune=SimpleNamespace(enabled=True, threshold=0.25))
+    up.after_query(loc, DS, _query("q", 2 * DAY), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records[0]
+    assert not set(pmap.point_ids[rows].tolist()) & set(rec["missed"])
+    assert len(rec["missed"]) > 20  # the rest of the wall is missed
