@@ -213,10 +213,8 @@ def read_log(path: str | os.PathLike) -> LogContents:
         try:
             doc = json.loads(raw)
         except json.JSONDecodeError as e:
-            if i == len(lines) - 2 and not lines[-1]:
-                # A last line cut inside its JSON but ended by a newline cannot come from our
-                # writer (one write per record), so it is corruption, not a kill.
-                pass
+            # A complete (newline-ended) line that is not JSON cannot come from a kill of our
+            # writer (one write per record): corruption, not an interrupted run.
             raise EvidenceError(f"{p}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt "
                                 "(delete the line and everything after it to redo those queries)") from None
         if header is None:

@@ -79,7 +79,7 @@ def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
 def _share(v: float | None, none: float | None, best: float | None) -> float | None:
     if v is None or none is None or best is None or abs(best - none) < 1e-12:
         return None
-    return (v - none) / (best - none)
+    return (v - none) / (best - none) + 0.0  # + 0.0: no "-0 %" for the baseline itself
 
 
 def gain_table(rows: list[dict[str, Any]]) -> dict[str, Any]:

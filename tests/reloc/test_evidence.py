@@ -219,3 +219,21 @@ def test_points_dropped_by_pruning_get_no_miss(world, tmp_path):
     rec = read_log(tmp_path / "ev.jsonl").records[0]
     assert not set(pmap.point_ids[rows].tolist()) & set(rec["missed"])
     assert len(rec["missed"]) > 20  # the rest of the wall is missed
+
+
+def test_gain_table_reports_the_share_of_the_achievable_gain_per_day():
+    from reloc.gain import gain_markdown, gain_table
+
+    def row(method, day, ratio, iters):
+        return {"method": method, "image": f"{method}{day}", "days_since_map": day + 0.1,
+                "inlier_ratio": ratio, "iterations": iters, "success": True}
+
+    rows = [row("none", 1, 0.60, 100), row("existence", 1, 0.70, 60), row("table+evidence", 1, 0.65, 90),
+            row("none", 2, 0.50, 100), row("existence", 2, 0.50, 100), row("table+evidence", 2, 0.55, 80)]
+    t = gain_table(rows)
+    assert t["1"]["table+evidence"]["share_inliers"] == pytest.approx(0.5)
+    assert t["1"]["table+evidence"]["share_iterations"] == pytest.approx(0.25)
+    assert t["2"]["table+evidence"]["share_inliers"] is None  # existence gains nothing on day 2
+    assert t["1"]["none"]["share_inliers"] == 0.0 and t["1"]["existence"]["share_inliers"] == 1.0
+    md = gain_markdown(t)
+    assert "| 1 | 60.0 (0%) | 70.0 (100%) | 65.0 (50%) |" in md and "-0%" not in md
