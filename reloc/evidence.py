@@ -72,9 +72,14 @@ class DetectionModel(DictConfig):
 
     angle_edges: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 30.0])
     scale_edges: list[float] = field(default_factory=lambda: [1.0, 1.25, 1.6, 2.0])
-    p_miss: Any = 0.9  # uncalibrated default: most expected-visible points are not inliers
-    p_false: float = 0.05
-    source: str = "default (uncalibrated)"
+    # Default: `presist calibrate` on the default synthetic store, seed 1 (a store the demo, seed 0,
+    # does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
+    # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
+    p_miss: Any = field(default_factory=lambda: [[0.6243, 0.7882, 0.7342],
+                                                 [0.8689, 0.9454, 0.9757],
+                                                 [0.928, 0.9876, 0.9959]])
+    p_false: float = 0.0743
+    source: str = "built-in: presist calibrate on the default synthetic store, seed 1"
     counts: dict[str, Any] | None = None  # calibration sample sizes
 
     def __post_init__(self) -> None:
