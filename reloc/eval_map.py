@@ -121,9 +121,9 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in [*doc["per_day"], {"day": "all", "prior": doc["prior"], **({"evidence": doc["evidence"]} if ev else {})}]:
         p = r["prior"]
-        cells = [str(r["day"]), str(p["n"]), str(p["n_departed"]), _f(p["mae"], ".3f")]
+        cells = [str(r["day"]), str(p["n"]), str(p["n_departed"]), _f(p["mae"], ".4f")]
         if ev:
-            cells.append(_f(r["evidence"]["mae"], ".3f"))
+            cells.append(_f(r["evidence"]["mae"], ".4f"))
         cells.append(_f(p["bacc"], ".3f"))
         if ev:
             cells.append(_f(r["evidence"]["bacc"], ".3f"))

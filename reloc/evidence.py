@@ -457,19 +457,16 @@ def point_truth(pmap: Any, ds: Any) -> PointTruth:
         xy[rows] = np.array([pts[int(j)].xy for j in views.point2D_idx[rows]]).reshape(-1, 2)
     masks = [ds.load_mask(n) for n in views.image_names]
     ids = sample_masks(views.image_idx, xy, masks)
-    names = [""]
-    code_of = {"": 0}
+    # Codes in sorted track order, so that ties (broken towards the smaller code) do not depend
+    # on the order the reconstruction lists its images in.
+    names = [""] + sorted({it.track for n in views.image_names for it in ds.instances(n).values() if it.track})
+    code_of = {tr: c for c, tr in enumerate(names)}
     lut = []
-    for i, n in enumerate(views.image_names):
+    for n in views.image_names:
         inst = ds.instances(n)
-        m = max(inst, default=0)
-        table = np.zeros(m + 1, dtype=np.int64)
+        table = np.zeros(max(inst, default=0) + 1, dtype=np.int64)
         for iid, it in inst.items():
-            tr = it.track or ""
-            if tr not in code_of:
-                code_of[tr] = len(names)
-                names.append(tr)
-            table[iid] = code_of[tr]
+            table[iid] = code_of[it.track or ""]
         lut.append(table)
     codes = np.zeros(len(ids), dtype=np.int64)
     for i in range(len(views.image_names)):
