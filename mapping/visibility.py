@@ -21,7 +21,6 @@ map build for maps whose images span several sessions (:func:`session_evidence`)
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -250,9 +249,6 @@ def session_evidence(rec: Any, point_ids: np.ndarray, xyz: np.ndarray, image_tim
     order = np.argsort(t, kind="stable")
     return rows[order], det[order], t[order]
 
-
-def sessions_of(names: Sequence[str], image_sessions: dict[str, str]) -> set[str]:
-    return {image_sessions.get(n, "") for n in names}
 
 
 def colmap_camera_intrinsics(cam: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
