@@ -21,6 +21,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
     "show": ("reloc.show", "draw a map's survival S(t): heat-maps of map images, or a PLY point cloud"),
     "eval": ("mapping.evaluate_priors", "score priors files against tracks.jsonl: MAE / balanced accuracy / Brier over horizons"),
+    "calibrate": ("reloc.evidence", "calibrate the evidence detection model (P_M, P_F) on ground truth"),
+    "update": ("reloc.update", "bake an evidence log from localize --update into a new map"),
+    "eval-map": ("reloc.eval_map", "map beliefs S(t) vs ground-truth existence, prior vs with evidence"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }

@@ -12,6 +12,9 @@ OUT/
   results/{none,table,oracle}.viz/   correspondence drawings of the 2 worst and 2 best queries
   report/                report.html (self-contained), report.json, report.md, PNG plots, heat-maps
 ```
+Evidence rows (reloc.gain): ``table+evidence``, ``oracle+evidence`` (localize --update, logs in
+``evidence/``), the ground-truth upper bound ``existence``; ``eval_map_{table,oracle}/`` and
+``report/gain.md`` (each method's share of the achievable gain existence - none, per day).
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
 both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true remaining-life prior (`priors oracle`).
 """
@@ -141,12 +144,18 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
                 if r.get("method") == method]
         draw_extremes(map_dir, ds_dir, results[method], conf, rows, 2, feature_cache=out / "query_features",
                       log=lambda s: log(f"  {s}"))
+    from reloc.gain import run_evidence_rows, write_gain
+
+    # Evidence rows (+ the ground-truth existence upper bound) and eval-map, on the same maps/features.
+    results.update(run_evidence_rows(out, ds_dir, maps, seed, lambda n, o, f: _stage(state, n, o, f, log), log))
     rep_dir = out / "report"
-    rep = write_report([results[m] for m in METHODS], rep_dir, maps=[maps["table"], maps["oracle"]])
+    rep = write_report(list(results.values()), rep_dir, maps=[maps["table"], maps["oracle"]])
+    gain = write_gain(list(results.values()), rep_dir)
     state.mark("report", 0.0)
     log("")
     log(text_table(rep["methods"]))
     log("")
+    log(gain["markdown"])
     log(f"report: {rep_dir / 'report.html'}  (report.md, report.json, "
         f"{', '.join(rep['plots'].values()) or 'no plots'} beside it)")
     log(f"results: {results['none'].parent}/  maps: {maps['table']}, {maps['oracle']}  dataset: {ds_dir}")
