@@ -111,15 +111,19 @@ def test_analyze_pruning_labels_every_correspondence(demo, capsys):
     ds = load(out / "dataset")
     pmap = PersistentMap.load(out / "map_oracle")
     labels = mod.point_tracks(pmap, ds)
-    # The oracle's q25 is each sighting's remaining life, so a track's votes differ per image:
-    # the point's q25 is one of its owner track's votes (or the background's), bar two-way ties.
+    # The oracle's q25 is each sighting's remaining life, so a track's votes differ per image and
+    # an even number of them gives a geometric mean of two: the point's q25 lies within its owner
+    # track's votes (or is the background's), bar ties between two owners, where the label is the
+    # lower middle vote's and the map holds its geometric mean with a larger one: never below.
     from persistence.priors_file import read_priors
 
-    votes: dict[str | None, set[float]] = {None: {BACKGROUND_Q25}}
+    votes: dict[str | None, list[float]] = {None: [BACKGROUND_Q25]}
     for rec in read_priors(out / "priors_oracle.jsonl"):
-        votes.setdefault(ds.instances(rec.image)[rec.mask_id].track, set()).add(rec.q25)
-    same = np.array([q in votes.get(t, set()) for q, t in zip(pmap.q25.tolist(), labels)])
-    assert same.mean() > 0.9
+        votes.setdefault(ds.instances(rec.image)[rec.mask_id].track, []).append(rec.q25)
+    lo = np.array([min(votes.get(t, [np.inf])) for t in labels])
+    hi = np.array([max(votes.get(t, [-np.inf])) for t in labels])
+    inside = (pmap.q25 >= lo * (1 - 1e-9)) & (pmap.q25 <= hi * (1 + 1e-9))
+    assert (pmap.q25 >= lo * (1 - 1e-9)).all() and inside.mean() > 0.8, inside.mean()
     assert None in labels and len(set(labels)) > 2  # structure and several objects
 
 

@@ -112,7 +112,9 @@ def test_dense_mask_pixels_read_back_as_instance_median(pmap, tiny, tmp_path):
         row = int(np.floor(np.polyval(ay_, r[j])))
         value, dist = _invert(png[row, col][None])
         assert dist[0] < 6.0
-        assert value[0] == pytest.approx(np.median(truth_s[inst == iid]), abs=1.5 / 255 + 1e-9), int(iid)
+        # The colormap floors to one of 256 entries and neighbouring viridis entries are ~1.5 RGB
+        # units apart, so the read-back may land one entry off: 2.5 entries of tolerance.
+        assert value[0] == pytest.approx(np.median(truth_s[inst == iid]), abs=2.5 / 255 + 1e-9), int(iid)
         assert panel.instance_survival[int(iid)] == pytest.approx(np.median(truth_s[inst == iid]))
         checked += 1
     assert checked >= 3
