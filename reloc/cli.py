@@ -16,6 +16,7 @@ from mapping.stage_cli import run_stage
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("mapping.synth.generate", "generate the synthetic multi-day grocery store dataset"),
     "priors": ("mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
+    "vis": ("mapping.priors_vis", "PreSIST-Vis: train the vision-only prior predictor (vis train) -> checkpoint"),
     "map": ("mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "localize": ("reloc.localize", "localize query images with survival pruning + EPnP RANSAC"),
     "report": ("reloc.report", "summarize results.jsonl files into report.json/.md and plots"),

@@ -1,0 +1,40 @@
+"""The offline default PreSIST-Vis: a small random-init ViT trained here (no pretrained backbone).
+
+No DINOv2 weights can be downloaded on the machines this project is built on, so the model that
+``presist priors vis`` and ``presist demo`` use by default is the paper's "no pretrained backbone"
+ablation at a CPU size: a 4-block ViT (patch 16, width 96) trained end to end on synthetic
+stores of other seeds than the one it is evaluated on. ``scripts/train_vis_default.py`` is the
+exact recipe of the shipped ``persistence/data/vis_default.pt``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_MODEL", "OFFLINE_TRAIN", "TRAIN_SEEDS"]
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
+
+OFFLINE_MODEL: dict[str, Any] = {
+    "backbone": "vit_tiny_patch16_224",
+    "pretrained": False,  # random init, honestly: the "no pretrained backbone" ablation
+    "weights": None,
+    "backbone_kwargs": {"depth": 4, "embed_dim": 96, "num_heads": 3},
+    "image_size": (240, 320),
+    "adapters": "full",  # a random backbone must be trained; LoRA on random weights learns little
+    "heads": 4,
+    "hidden": 128,
+}
+
+OFFLINE_TRAIN: dict[str, Any] = {
+    "lr": 1e-3,
+    # Encoding the image is the cost, its masks are nearly free: 4 images x up to 64 masks per step.
+    "batch_size": 256,
+    "masks_per_image": 64,
+    "instances_per_epoch": 8192,
+    "epochs": 20,
+    "patience": 6,
+}
+
+# Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
+TRAIN_SEEDS = (1, 2)

@@ -1,0 +1,291 @@
+"""PreSIST-Vis: a ViT that predicts (q25, q75) and a confidence for every instance mask of an image.
+
+One forward pass of the backbone per image; every mask of that image becomes one query:
+
+1. patch tokens of the (frozen, LoRA-adapted) timm ViT;
+2. object query = the tokens averaged under the mask, resampled to the patch grid as soft
+   weights (fraction of each patch cell the mask covers);
+3. the query cross-attends to all patch tokens of the image (the scene context);
+4. an MLP head gives ẑ1, ẑ2 and a confidence logit.
+
+Targets are z1 = log q25, z2 = log(q75/q25 - 1), standardized with training statistics kept in
+the checkpoint; decoding q25 = e^ẑ1, q75 = q25 (1 + e^ẑ2) is ordered by construction.
+
+Ablations (the paper's): ``masked_only`` (the backbone sees only the masked pixels, one forward
+per mask, no scene), ``adapters="none"`` (frozen backbone, no adapters), ``pretrained=False``
+(random init; then ``adapters="full"`` trains the whole backbone), ``dense`` (the head runs on
+every patch token and its outputs are pooled under the mask instead of one query per mask).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from persistence.config import DictConfig
+
+__all__ = [
+    "ADAPTERS",
+    "DEFAULT_BACKBONE",
+    "LoRALinear",
+    "TargetStats",
+    "VisConfig",
+    "VisError",
+    "VisModel",
+    "decode",
+    "encode_targets",
+]
+
+DEFAULT_BACKBONE = "vit_large_patch14_dinov2.lvd142m"
+ADAPTERS = ("lora", "none", "full")
+WEIGHTS_HELP = (
+    "download it on a machine with network, e.g. Meta's raw checkpoint "
+    "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitl14/dinov2_vitl14_pretrain.pth "
+    "(vits14 / vitb14 / vitg14 likewise) or the model.safetensors of the timm model "
+    "timm/vit_large_patch14_dinov2.lvd142m, copy it here and pass its path "
+    "(--weights PATH); or train without pretrained weights (--no-pretrained)"
+)
+
+
+class VisError(ValueError):
+    """A bad model config, weights file, checkpoint or input; the message says what to do."""
+
+
+@dataclass
+class VisConfig(DictConfig):
+    """The model; stored in every checkpoint so that it can be rebuilt exactly."""
+
+    backbone: str = DEFAULT_BACKBONE  # any timm ViT name
+    pretrained: bool = True
+    weights: str | None = None  # local file with the backbone weights (required when pretrained)
+    backbone_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. depth/embed_dim for small models
+    image_size: tuple[int, int] = (476, 644)  # (H, W) the images are resized to; multiples of the patch
+    adapters: str = "lora"  # lora | none (frozen backbone) | full (train the whole backbone)
+    lora_rank: int = 8
+    lora_alpha: float = 16.0
+    heads: int = 8  # cross-attention heads of the object query
+    hidden: int = 256  # MLP head width
+    masked_only: bool = False  # ablation: the backbone sees only the masked region
+    dense: bool = False  # ablation: per-patch head, pooled under the mask
+
+    _error = VisError
+
+    def __post_init__(self) -> None:
+        if self.adapters not in ADAPTERS:
+            raise VisError(f"adapters must be one of {', '.join(ADAPTERS)}, got {self.adapters!r}")
+        self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
+        if len(self.image_size) != 2 or min(self.image_size) <= 0:
+            raise VisError(f"image_size must be (height, width) > 0, got {self.image_size!r}")
+        if self.pretrained and not self.weights:
+            raise VisError(
+                f"backbone {self.backbone!r}: pretrained weights come from a local file only (no model hub here); "
+                + WEIGHTS_HELP
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["image_size"] = list(self.image_size)
+        return d
+
+
+# ---------------------------------------------------------------------------------- targets
+
+
+@dataclass
+class TargetStats:
+    """Mean and std of (z1, z2) over the training set: the head predicts standardized values."""
+
+    mean: tuple[float, float] = (0.0, 0.0)
+    std: tuple[float, float] = (1.0, 1.0)
+
+    @classmethod
+    def fit(cls, z: np.ndarray) -> TargetStats:
+        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        if len(z) == 0:
+            raise VisError("no training targets to fit the target statistics on")
+        std = z.std(axis=0)
+        # A constant target (e.g. a single-context training set) would divide by zero.
+        std = np.where(std > 1e-6, std, 1.0)
+        return cls(tuple(map(float, z.mean(axis=0))), tuple(map(float, std)))  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": list(self.mean), "std": list(self.std)}
+
+
+def encode_targets(q25: np.ndarray, q75: np.ndarray) -> np.ndarray:
+    """(N,) quantiles in seconds -> (N, 2) z = (log q25, log(q75/q25 - 1))."""
+    q25 = np.asarray(q25, dtype=np.float64)
+    q75 = np.asarray(q75, dtype=np.float64)
+    if np.any(~np.isfinite(q25)) or np.any(q25 <= 0) or np.any(~(q75 > q25)):
+        raise VisError("targets need finite 0 < q25 < q75 (seconds)")
+    return np.stack([np.log(q25), np.log(q75 / q25 - 1.0)], axis=-1)
+
+
+def decode(z: torch.Tensor | np.ndarray, stats: TargetStats) -> tuple[np.ndarray, np.ndarray]:
+    """Standardized head outputs (N, 2) -> (q25, q75) in seconds, q75 > q25 always."""
+    z = torch.as_tensor(z, dtype=torch.float64).reshape(-1, 2)
+    mean = torch.tensor(stats.mean, dtype=torch.float64)
+    std = torch.tensor(stats.std, dtype=torch.float64)
+    zz = z * std + mean
+    # Clamp so exp stays finite: e^60 s is far beyond any lifetime we could be asked about.
+    z1 = zz[:, 0].clamp(-30.0, 60.0)
+    z2 = zz[:, 1].clamp(-30.0, 30.0)
+    q25 = torch.exp(z1)
+    q75 = q25 * (1.0 + torch.exp(z2))
+    # In float64 q25 * (1 + e^-30) == q25 would break the order; keep the smallest strict gap.
+    q75 = torch.maximum(q75, torch.nextafter(q25, torch.full_like(q25, math.inf)))
+    return q25.numpy(), q75.numpy()
+
+
+# ---------------------------------------------------------------------------------- LoRA
+
+
+class LoRALinear(nn.Module):
+    """y = W x + (alpha / r) B A x with W frozen; B starts at zero so training starts at W."""
+
+    def __init__(self, base: nn.Linear, rank: int, alpha: float):
+        super().__init__()
+        if rank < 1:
+            raise VisError(f"lora_rank must be >= 1, got {rank}")
+        self.base = base
+        for p in self.base.parameters():
+            p.requires_grad_(False)
+        self.lora_a = nn.Parameter(torch.empty(rank, base.in_features))
+        self.lora_b = nn.Parameter(torch.zeros(base.out_features, rank))
+        nn.init.kaiming_uniform_(self.lora_a, a=math.sqrt(5))
+        self.scale = alpha / rank
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.base(x) + (x @ self.lora_a.t() @ self.lora_b.t()) * self.scale
+
+
+# ---------------------------------------------------------------------------------- backbone
+
+
+def _create_backbone(cfg: VisConfig) -> nn.Module:
+    import timm
+
+    kwargs: dict[str, Any] = dict(cfg.backbone_kwargs)
+    kwargs.update(num_classes=0, dynamic_img_size=True, img_size=cfg.image_size)
+    if cfg.pretrained:
+        path = Path(cfg.weights or "")
+        if not path.is_file():
+            raise VisError(f"backbone weights {path} not found; " + WEIGHTS_HELP)
+        try:
+            # The file overlay makes timm load a local file (its filters convert Meta's raw .pth).
+            return timm.create_model(cfg.backbone, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)),
+                                     **kwargs)
+        except RuntimeError as e:
+            raise VisError(f"backbone weights {path} do not fit timm model {cfg.backbone!r}: {e}") from None
+    try:
+        return timm.create_model(cfg.backbone, pretrained=False, **kwargs)
+    except RuntimeError as e:  # timm's "Unknown model"
+        raise VisError(f"timm cannot create backbone {cfg.backbone!r}: {e} (see timm.list_models('vit_*'))") from None
+
+
+class VisModel(nn.Module):
+    """Backbone + object queries + head; ``forward_image`` handles one image and all its masks."""
+
+    def __init__(self, cfg: VisConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = _create_backbone(cfg)
+        patch = self.backbone.patch_embed.patch_size
+        self.patch = (int(patch[0]), int(patch[1]))
+        h, w = cfg.image_size
+        if h % self.patch[0] or w % self.patch[1]:
+            raise VisError(
+                f"image_size {cfg.image_size} must be a multiple of the backbone's patch {self.patch} "
+                f"(e.g. {(h // self.patch[0]) * self.patch[0]}, {(w // self.patch[1]) * self.patch[1]})"
+            )
+        self.grid = (h // self.patch[0], w // self.patch[1])
+        dcfg = self.backbone.pretrained_cfg
+        self.register_buffer("pixel_mean", torch.tensor(dcfg.get("mean", (0.5, 0.5, 0.5))).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(dcfg.get("std", (0.5, 0.5, 0.5))).view(1, 3, 1, 1),
+                             persistent=False)
+        self.n_prefix = int(getattr(self.backbone, "num_prefix_tokens", 1))
+        dim = int(self.backbone.embed_dim)
+        self._set_adapters()
+        self.attn = nn.MultiheadAttention(dim, cfg.heads, batch_first=True)
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 3))
+
+    def _set_adapters(self) -> None:
+        if self.cfg.adapters == "full":
+            return
+        for p in self.backbone.parameters():
+            p.requires_grad_(False)
+        if self.cfg.adapters == "lora":
+            n = 0
+            for blk in getattr(self.backbone, "blocks", []):
+                qkv = getattr(getattr(blk, "attn", None), "qkv", None)
+                if isinstance(qkv, nn.Linear):
+                    blk.attn.qkv = LoRALinear(qkv, self.cfg.lora_rank, self.cfg.lora_alpha)
+                    n += 1
+            if n == 0:
+                raise VisError(f"backbone {self.cfg.backbone!r} has no blocks[i].attn.qkv to put LoRA on; "
+                               "use --adapters none or full")
+
+    def backbone_param_names(self) -> set[str]:
+        """Backbone parameters that stay as the weights file has them (not stored in checkpoints)."""
+        if not self.cfg.pretrained:
+            return set()
+        return {f"backbone.{n}" for n, p in self.backbone.named_parameters() if not p.requires_grad}
+
+    # -------------------------------------------------------------------------- forward
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) uint8/float in [0, 255] -> (B, gh*gw, D) patch tokens."""
+        x = images.float() / 255.0
+        x = (x - self.pixel_mean) / self.pixel_std
+        tokens = self.backbone.forward_features(x)
+        return tokens[:, self.n_prefix:]
+
+    def forward_image(self, image: torch.Tensor, weights: torch.Tensor, labels: torch.Tensor | None = None,
+                      mask_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """One image (3, H, W), its masks' patch weights (M, gh, gw) -> (M, 3) = (ẑ1, ẑ2, logit).
+
+        ``masked_only`` needs ``labels`` (H, W) (the instance image at model resolution) and
+        ``mask_ids`` (M,).
+        """
+        m = weights.shape[0]
+        w = weights.reshape(m, -1).to(image.device, torch.float32)
+        w = w / w.sum(dim=1, keepdim=True)
+        if self.cfg.masked_only:
+            if labels is None or mask_ids is None:
+                raise VisError("masked_only needs the instance label image and mask ids")
+            keep = (labels[None] == mask_ids.view(-1, 1, 1)).unsqueeze(1)  # (M, 1, H, W)
+            tokens = self.encode(image[None] * keep)  # one forward per mask: no scene at all
+            q = torch.einsum("mp,mpd->md", w, tokens)
+            # Each query attends to its own masked image's tokens: the object, not the scene.
+            return self.head(q + self._attend(q[:, None], tokens)[:, 0])
+        return self.forward_tokens(self.encode(image[None])[0], weights)  # encoded once for all masks
+
+    def forward_tokens(self, tokens: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """One image's patch tokens (P, D) and its masks' patch weights (M, gh, gw) -> (M, 3)."""
+        m = weights.shape[0]
+        w = weights.reshape(m, -1).to(tokens.device, torch.float32)
+        w = w / w.sum(dim=1, keepdim=True)
+        if self.cfg.dense:
+            # Ablation: every patch predicts for itself (with the scene context), then the mask pools.
+            per_patch = self.head(tokens + self._attend(tokens[None], tokens[None])[0])  # (P, 3)
+            return w @ per_patch
+        q = w @ tokens  # (M, D) object queries
+        ctx = self._attend(q[None], tokens[None])[0]
+        return self.head(q + ctx)
+
+    def _attend(self, q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+        kvn = self.norm_kv(kv)
+        out, _ = self.attn(self.norm_q(q), kvn, kvn, need_weights=False)
+        return out
+
+
+def param_count(model: nn.Module, trainable: bool = False) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable)

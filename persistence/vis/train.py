@@ -1,0 +1,281 @@
+"""Training PreSIST-Vis on prepared images (``VisImage`` with targets), resumable.
+
+Loss per mask: Huber on each standardized target (δ per target) + ``confidence_weight`` × BCE on
+the confidence logit. The confidence target (``confidence_target``):
+
+* ``"error"`` (default): 1 when the prediction of both targets is within its Huber δ of the label
+  (standardized units), else 0, from the detached prediction: the head learns how likely its own
+  answer is close, which is what a map needs from it and works for labels without a confidence
+  (``oracle``);
+* ``"label"``: the teacher's confidence (PreSIST-Lang writes one), as a soft BCE target; masks
+  without one fall back to ``"error"``.
+
+Sampling: every step draws images uniformly (so every image counts equally, however many masks
+it has) and up to ``masks_per_image`` of its masks; a mask's loss is averaged within its image,
+then over images. AdamW. Validation on whole held-out images; the best epoch's weights are kept,
+training stops after ``patience`` epochs without improvement. After every epoch the whole state
+(model, optimizer, epoch, best weights, history) is saved next to the output, so an interrupted
+run resumes where it stopped; epoch ``e`` draws from ``seed + e``, so resuming changes nothing.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from persistence.config import DictConfig
+from persistence.vis.checkpoint import load_checkpoint, model_state, save_checkpoint
+from persistence.vis.data import VisImage, split_by_image
+from persistence.vis.model import TargetStats, VisConfig, VisError, VisModel
+
+__all__ = ["PAPER", "TrainConfig", "TrainResult", "state_path", "train"]
+
+# The paper's values (PreSIST-Vis on DINOv2 ViT-L with LoRA); the defaults below are CPU-sized.
+PAPER: dict[str, Any] = {"lr": 1e-5, "batch_size": 32, "instances_per_epoch": 64_000, "epochs": 100, "patience": 10}
+
+
+@dataclass
+class TrainConfig(DictConfig):
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    batch_size: int = 32  # instances (masks) per step
+    masks_per_image: int = 8  # at most this many masks of one image per step (images per step = batch / this)
+    instances_per_epoch: int = 1024
+    epochs: int = 20
+    patience: int = 10  # epochs without validation gain before stopping
+    val_fraction: float = 0.15
+    huber_delta: tuple[float, float] = (1.0, 1.0)  # per target, standardized units
+    confidence_weight: float = 0.2
+    confidence_target: str = "error"  # error | label
+    warmup_steps: int = 50  # linear lr warm-up (a random-init ViT diverges without it at lr 1e-3)
+    hflip: bool = True  # mirror images (and their masks) half of the time
+    seed: int = 0
+
+    _error = VisError
+
+    def __post_init__(self) -> None:
+        self.huber_delta = tuple(float(v) for v in self.huber_delta)  # type: ignore[assignment]
+        if self.confidence_target not in ("error", "label"):
+            raise VisError(f"confidence_target must be 'error' or 'label', got {self.confidence_target!r}")
+        for name in ("batch_size", "masks_per_image", "instances_per_epoch", "epochs"):
+            if getattr(self, name) < 1:
+                raise VisError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or len(self.huber_delta) != 2 or min(self.huber_delta) <= 0:
+            raise VisError("lr and both huber_delta values must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = super().to_dict()
+        d["huber_delta"] = list(self.huber_delta)
+        return d
+
+
+@dataclass
+class TrainResult:
+    path: Path
+    epochs_run: int
+    best_epoch: int
+    best_val: float
+    history: list[dict[str, float]]
+    resumed_from: int  # epochs found done in the state file (0: fresh)
+    seconds: float
+
+
+def state_path(out: str | os.PathLike[str]) -> Path:
+    out = Path(out)
+    return out.with_name(out.name + ".train-state")
+
+
+def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig) -> str:
+    h = hashlib.sha1()
+    h.update(repr(sorted(mcfg.to_dict().items())).encode())
+    # epochs / patience may change between runs: more epochs continue a finished training.
+    h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in ("epochs", "patience"))).encode())
+    for im in images:
+        h.update(im.name.encode())
+        h.update(np.ascontiguousarray(im.z).tobytes())
+        h.update(np.ascontiguousarray(im.weights[:, ::4, ::4]).tobytes())
+    return h.hexdigest()
+
+
+def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]], stats_t: tuple[torch.Tensor, torch.Tensor],
+                tcfg: TrainConfig, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+    mean, std = stats_t
+    delta = torch.tensor(tcfg.huber_delta, device=device)
+    losses, reg_parts, conf_parts = [], [], []
+    imgs = torch.stack([torch.from_numpy(im.image) for im, _, _ in batch]).to(device)
+    flips = [f for _, _, f in batch]
+    if any(flips):
+        imgs = torch.stack([im.flip(-1) if f else im for im, f in zip(imgs, flips)])
+    tokens = None if model.cfg.masked_only else model.encode(imgs)
+    for b, (im, sel, flip) in enumerate(batch):
+        w = torch.from_numpy(im.weights[sel]).to(device)
+        labels = ids = None
+        if flip:
+            w = w.flip(-1)
+        if model.cfg.masked_only:
+            labels = torch.from_numpy(im.labels).to(device)
+            labels = labels.flip(-1) if flip else labels
+            ids = torch.from_numpy(im.mask_ids[sel]).to(device)
+            out = model.forward_image(imgs[b], w, labels, ids)
+        else:
+            out = model.forward_tokens(tokens[b], w)
+        z = (torch.from_numpy(im.z[sel]).to(device) - mean) / std
+        err = out[:, :2] - z
+        # Huber with its own δ per target (F.huber_loss takes one δ).
+        reg = torch.where(err.abs() <= delta, 0.5 * err**2, delta * (err.abs() - 0.5 * delta)).sum(dim=1)
+        close = (err.detach().abs() <= delta).all(dim=1).float()
+        target = close
+        if tcfg.confidence_target == "label" and im.confidence is not None:
+            c = torch.from_numpy(im.confidence[sel]).to(device)
+            target = torch.where(torch.isnan(c), close, c)
+        conf = F.binary_cross_entropy_with_logits(out[:, 2], target, reduction="none")
+        losses.append((reg + tcfg.confidence_weight * conf).mean())
+        reg_parts.append(float(reg.detach().mean()))
+        conf_parts.append(float(conf.detach().mean()))
+    loss = torch.stack(losses).mean()  # every image weighs the same
+    return loss, {"reg": float(np.mean(reg_parts)), "conf": float(np.mean(conf_parts))}
+
+
+def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainConfig, device: torch.device) -> dict[str, float]:
+    model.eval()
+    vals, logerr = [], []
+    with torch.no_grad():
+        for im in images:
+            sel = np.arange(im.n_masks)
+            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device)
+            vals.append(float(loss))
+            out = model.forward_image(torch.from_numpy(im.image).to(device), torch.from_numpy(im.weights).to(device),
+                                      None if im.labels is None else torch.from_numpy(im.labels).to(device),
+                                      torch.from_numpy(im.mask_ids).to(device))
+            z1 = out[:, 0] * stats_t[1][0] + stats_t[0][0]
+            logerr.append(float(torch.median((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs())))
+    model.train()
+    return {"val_loss": float(np.mean(vals)), "val_median_abs_log_q25": float(np.median(logerr))}
+
+
+def train(
+    images: Sequence[VisImage],
+    out: str | os.PathLike[str],
+    model_cfg: VisConfig | dict[str, Any] | None = None,
+    train_cfg: TrainConfig | dict[str, Any] | None = None,
+    device: str | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    provenance: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train (or resume, or reuse a finished) checkpoint at ``out`` from prepared images with targets."""
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    mcfg = VisConfig.from_any(model_cfg)
+    tcfg = TrainConfig.from_any(train_cfg)
+    images = [im for im in images if im.n_masks > 0]
+    if not images:
+        raise VisError("no training images with masks and targets")
+    for im in images:
+        if im.z is None:
+            raise VisError(f"{im.name}: training needs targets (q25, q75) for every mask")
+        if mcfg.masked_only and im.labels is None:
+            raise VisError(f"{im.name}: masked_only needs the label image (prepare with keep_labels=True)")
+    out = Path(out)
+    fp = _fingerprint(images, mcfg, tcfg)
+    if out.exists():
+        doc = load_checkpoint(out)
+        t = doc.get("train", {})
+        if doc.get("fingerprint") == fp and doc.get("finished") and (
+                t.get("epochs_run", 0) >= tcfg.epochs or t.get("stopped_early")):
+            log(f"vis train: {out} was trained on these data with this config; reused")
+            return TrainResult(out, t["epochs_run"], t["best_epoch"], t["best_val"], t["history"], t["epochs_run"],
+                               time.perf_counter() - t_start)
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.manual_seed(tcfg.seed)
+    model = VisModel(mcfg).to(dev)
+    is_val = split_by_image([im.name for im in images], tcfg.val_fraction, tcfg.seed)
+    tr = [im for im, v in zip(images, is_val) if not v]
+    va = [im for im, v in zip(images, is_val) if v]
+    stats = TargetStats.fit(np.concatenate([im.z for im in tr]))
+    stats_t = (torch.tensor(stats.mean, device=dev, dtype=torch.float32),
+               torch.tensor(stats.std, device=dev, dtype=torch.float32))
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+
+    sp = state_path(out)
+    start_epoch, best_val, best_epoch, bad, history = 0, math.inf, -1, 0, []
+    best_state = model_state(model)
+    if sp.exists():
+        st = load_checkpoint(sp)
+        if st.get("fingerprint") != fp:
+            raise VisError(f"{sp} holds a training state for other data or another config; delete it to start over, "
+                           "or rerun with the same datasets, priors and options to resume")
+        model.load_state_dict(st["model"], strict=False)
+        opt.load_state_dict(st["optimizer"])
+        start_epoch, best_val, best_epoch, bad = st["epoch"], st["best_val"], st["best_epoch"], st["bad_epochs"]
+        history, best_state = list(st["history"]), st["best_model"]
+        log(f"vis train: resuming after epoch {start_epoch} from {sp}")
+    resumed_from = start_epoch
+
+    img_per_step = max(1, math.ceil(tcfg.batch_size / tcfg.masks_per_image))
+    steps = max(1, math.ceil(tcfg.instances_per_epoch / tcfg.batch_size))
+    n_trainable = sum(p.numel() for p in params)
+    if start_epoch == 0:
+        log(f"vis train: {len(tr)} train / {len(va)} validation images "
+            f"({sum(im.n_masks for im in tr)} / {sum(im.n_masks for im in va)} masks), "
+            f"{n_trainable:,} trainable parameters, device {dev}")
+    model.train()
+    epoch = start_epoch
+    for epoch in range(start_epoch, tcfg.epochs):
+        if bad >= tcfg.patience:
+            break
+        rng = np.random.default_rng(tcfg.seed + 1000 + epoch)
+        bar = tqdm(range(steps), desc=f"vis epoch {epoch + 1}/{tcfg.epochs}", unit="step", disable=not progress,
+                   leave=False)
+        run_loss = []
+        for _ in bar:
+            batch = []
+            for i in rng.integers(0, len(tr), size=img_per_step):
+                im = tr[i]
+                k = min(tcfg.masks_per_image, im.n_masks)
+                sel = np.sort(rng.choice(im.n_masks, size=k, replace=False))
+                batch.append((im, sel, bool(tcfg.hflip and rng.random() < 0.5)))
+            step = epoch * steps + len(run_loss)
+            for g in opt.param_groups:
+                g["lr"] = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
+            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            run_loss.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{np.mean(run_loss[-20:]):.3f}")
+        bar.close()
+        row = {"epoch": epoch + 1, "train_loss": float(np.mean(run_loss))}
+        row.update(_evaluate(model, va or tr, stats_t, tcfg, dev))
+        history.append(row)
+        if row["val_loss"] < best_val:
+            best_val, best_epoch, bad = row["val_loss"], epoch + 1, 0
+            best_state = model_state(model)
+        else:
+            bad += 1
+        save_checkpoint(sp, model, stats, fingerprint=fp, optimizer=opt.state_dict(), epoch=epoch + 1,
+                        best_val=best_val, best_epoch=best_epoch, bad_epochs=bad, history=history,
+                        best_model=best_state)
+        log(f"vis epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
+            f"median |log q25 err| {row['val_median_abs_log_q25']:.3f}" + ("  *" if bad == 0 else ""))
+    epochs_run = len(history)
+    stopped_early = bad >= tcfg.patience
+    model.load_state_dict(best_state, strict=False)
+    model.cpu()
+    save_checkpoint(out, model, stats, fingerprint=fp, finished=True, train_config=tcfg.to_dict(),
+                    train={"epochs_run": epochs_run, "stopped_early": stopped_early, "best_epoch": best_epoch, "best_val": best_val,
+                           "history": history, "n_train_images": len(tr), "n_val_images": len(va),
+                           "val_images": [im.name for im in va]},
+                    provenance=provenance or {})
+    return TrainResult(out, epochs_run, best_epoch, best_val, history, resumed_from, time.perf_counter() - t_start)

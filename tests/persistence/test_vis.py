@@ -1,0 +1,174 @@
+"""PreSIST-Vis model pieces on plain arrays: targets, mask weights, checkpoints, weights files."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from persistence.vis import (
+    TargetStats,
+    VisConfig,
+    VisError,
+    VisModel,
+    decode,
+    encode_targets,
+    load_checkpoint,
+    load_model,
+    patch_weights,
+    prepare_image,
+    save_checkpoint,
+)
+
+MICRO = {
+    "backbone": "vit_tiny_patch16_224",
+    "pretrained": False,
+    "backbone_kwargs": {"depth": 1, "embed_dim": 32, "num_heads": 2, "patch_size": 8},
+    "image_size": (48, 64),
+    "adapters": "full",
+    "heads": 2,
+    "hidden": 16,
+}
+
+
+def _scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    labels = np.zeros((96, 128), np.uint16)
+    labels[10:40, 10:50] = 3
+    labels[50:90, 60:120] = 7
+    labels[0, 127] = 9  # a single pixel, smaller than a patch
+    return img, labels
+
+
+def test_decode_is_ordered_and_inverts_encode() -> None:
+    q25 = np.array([1.0, 600.0, 86400.0, 3.0e7])
+    q75 = np.array([1.0 + 1e-9, 7200.0, 5 * 86400.0, 3.0e9])
+    z = encode_targets(q25, q75)
+    stats = TargetStats.fit(z)
+    zs = (z - np.array(stats.mean)) / np.array(stats.std)
+    a, b = decode(torch.from_numpy(zs), stats)
+    np.testing.assert_allclose(a, q25, rtol=1e-9)
+    np.testing.assert_allclose(b, q75, rtol=1e-6)
+    # Any head output, however extreme, decodes to 0 < q25 < q75.
+    wild = torch.tensor([[-1e3, -1e3], [1e3, 1e3], [0.0, -50.0], [3.0, 40.0]], dtype=torch.float64)
+    a, b = decode(wild, TargetStats((0.0, 0.0), (1.0, 1.0)))
+    assert np.all(a > 0) and np.all(b > a) and np.all(np.isfinite(b))
+    with pytest.raises(VisError, match="q25 < q75"):
+        encode_targets(np.array([10.0]), np.array([5.0]))
+
+
+def test_patch_weights_are_area_fractions() -> None:
+    _, labels = _scene()
+    w = patch_weights(labels, np.array([3, 7, 9]), (12, 16))  # 8 px cells
+    assert w.shape == (3, 12, 16)
+    # Mask 3 covers rows 10..39, cols 10..49: cell (2, 2) (rows 16-23, cols 16-23) fully, cell (1, 1) 6x6 of 64 px.
+    assert w[0, 2, 2] == pytest.approx(1.0)
+    assert w[0, 1, 1] == pytest.approx(36 / 64)
+    assert w[0].sum() * 64 == pytest.approx(30 * 40)
+    assert w[2].sum() == pytest.approx(1 / 64) and w[2, 0, 15] > 0  # tiny masks keep a weight
+
+
+def test_zero_area_mask_is_a_clear_error() -> None:
+    img, labels = _scene()
+    with pytest.raises(VisError, match=r"img\.jpg: mask id\(s\) \[5\] cover no pixels"):
+        prepare_image("img.jpg", img, labels, np.array([3, 5]), (48, 64), (8, 8))
+
+
+def test_config_errors_name_the_fix(tmp_path) -> None:
+    with pytest.raises(VisError, match="dinov2_vitl14_pretrain.pth"):
+        VisConfig()  # pretrained without a weights file
+    missing = tmp_path / "nope.pth"
+    with pytest.raises(VisError, match=f"{missing} not found"):
+        VisModel(VisConfig(weights=str(missing), backbone="vit_tiny_patch16_224"))
+    with pytest.raises(VisError, match="multiple of the backbone's patch"):
+        VisModel(VisConfig.from_dict({**MICRO, "image_size": (50, 64)}))
+    with pytest.raises(VisError, match="unknown option"):
+        VisConfig.from_dict({**MICRO, "lora": 3})
+
+
+def _forward(model: VisModel, seed: int = 0) -> torch.Tensor:
+    img, labels = _scene(seed)
+    im = prepare_image("x", img, labels, np.array([3, 7, 9]), model.cfg.image_size, model.patch, keep_labels=True)
+    with torch.no_grad():
+        return model.forward_image(torch.from_numpy(im.image), torch.from_numpy(im.weights),
+                                   torch.from_numpy(im.labels), torch.from_numpy(im.mask_ids))
+
+
+def test_checkpoint_round_trip_is_exact(tmp_path) -> None:
+    torch.manual_seed(0)
+    model = VisModel(VisConfig.from_dict(MICRO)).eval()
+    stats = TargetStats((9.0, 1.5), (2.0, 0.5))
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, stats, note="x")
+    back, st2, doc = load_model(path)
+    assert st2 == stats and doc["note"] == "x" and doc["versions"]["torch"] == torch.__version__
+    sd1, sd2 = model.state_dict(), back.state_dict()
+    assert sd1.keys() == sd2.keys() and all(torch.equal(sd1[k], sd2[k]) for k in sd1)
+    assert torch.equal(_forward(model), _forward(back))
+
+
+def test_truncated_or_foreign_checkpoint_is_a_clear_error(tmp_path) -> None:
+    model = VisModel(VisConfig.from_dict(MICRO))
+    good = tmp_path / "m.pt"
+    save_checkpoint(good, model, TargetStats())
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(VisError, match="truncated, corrupt or not a PyTorch checkpoint"):
+        load_checkpoint(cut)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, foreign)
+    with pytest.raises(VisError, match="not a PreSIST-Vis checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(VisError, match="not found"):
+        load_checkpoint(tmp_path / "none.pt")
+
+
+def test_lora_on_a_local_weights_file(tmp_path) -> None:
+    """Pretrained path: weights from a local file, frozen backbone, LoRA on every qkv, and the
+    checkpoint holds only what was trained (the backbone comes from the weights file again)."""
+    import timm
+
+    kw = {"depth": 2, "embed_dim": 32, "num_heads": 2, "patch_size": 8, "img_size": (48, 64)}
+    src = timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, **kw)
+    weights = tmp_path / "backbone.pth"
+    torch.save(src.state_dict(), weights)
+    cfg = {**MICRO, "pretrained": True, "weights": str(weights), "adapters": "lora", "lora_rank": 2,
+           "backbone_kwargs": {k: v for k, v in kw.items() if k != "img_size"}}
+    model = VisModel(VisConfig.from_dict(cfg))
+    assert torch.equal(model.backbone.patch_embed.proj.weight, src.patch_embed.proj.weight)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert {n for n in trainable if n.startswith("backbone.")} == {
+        f"backbone.blocks.{i}.attn.qkv.lora_{ab}" for i in range(2) for ab in "ab"}
+    # LoRA's B starts at zero: the adapted backbone equals the original at the start.
+    x = torch.randint(0, 255, (1, 3, 48, 64), dtype=torch.uint8)
+    src.eval(), model.eval()
+    with torch.no_grad():
+        xin = (x.float() / 255 - model.pixel_mean) / model.pixel_std
+        torch.testing.assert_close(model.encode(x), src.forward_features(xin)[:, 1:])
+    path = tmp_path / "lora.pt"
+    save_checkpoint(path, model, TargetStats())
+    stored = load_checkpoint(path)["model"]
+    assert not any(k == "backbone.patch_embed.proj.weight" for k in stored)
+    back, _, _ = load_model(path)
+    assert torch.equal(_forward(model), _forward(back))
+    frozen = VisModel(VisConfig.from_dict({**cfg, "adapters": "none"}))
+    assert not any(p.requires_grad for p in frozen.backbone.parameters())
+
+
+@pytest.mark.parametrize("switch", [{"masked_only": True}, {"dense": True}])
+def test_ablation_switches_predict_every_mask(switch) -> None:
+    torch.manual_seed(0)
+    model = VisModel(VisConfig.from_dict({**MICRO, **switch})).eval()
+    out = _forward(model)
+    assert out.shape == (3, 3) and torch.isfinite(out).all()
+    # masked_only: pixels outside a mask do not change its prediction.
+    if switch.get("masked_only"):
+        img, labels = _scene(0)
+        img2 = img.copy()
+        img2[labels == 0] = 0
+        ims = [prepare_image("x", a, labels, np.array([3, 7, 9]), model.cfg.image_size, model.patch, keep_labels=True)
+               for a in (img, img2)]
+        with torch.no_grad():
+            o = [model.forward_image(torch.from_numpy(i.image), torch.from_numpy(i.weights),
+                                     torch.from_numpy(i.labels), torch.from_numpy(i.mask_ids)) for i in ims]
+        torch.testing.assert_close(o[0][:2], o[1][:2])
