@@ -273,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
             mcfg, tcfg = _train_configs(args)
             res = train_on_datasets(args.datasets, args.priors, args.out, mcfg, tcfg, device=args.device,
                                     progress=not args.no_progress)
-            best = res.history[res.best_epoch - 1] if res.best_epoch >= 1 else {}
+            best = res.history[res.best_epoch] if res.history else {}
             print(f"{prog}: {res.path}: best epoch {res.best_epoch}/{res.epochs_run} "
                   f"(val loss {res.best_val:.4f}, median |log q25 err| {best.get('val_median_abs_log_q25', float('nan')):.3f}"
                   f"); {res.seconds:.1f} s")

@@ -27,13 +27,14 @@ OFFLINE_MODEL: dict[str, Any] = {
 }
 
 OFFLINE_TRAIN: dict[str, Any] = {
-    "lr": 1e-3,
+    "lr": 5e-4,
+    "warmup_steps": 20,
     # Encoding the image is the cost, its masks are nearly free: 4 images x up to 64 masks per step.
     "batch_size": 256,
     "masks_per_image": 64,
     "instances_per_epoch": 8192,
-    "epochs": 20,
-    "patience": 6,
+    "epochs": 30,
+    "patience": 8,
 }
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.

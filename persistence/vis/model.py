@@ -216,6 +216,10 @@ class VisModel(nn.Module):
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 3))
+        # Start at the training mean (standardized 0) and confidence 0.5: a random last layer starts
+        # O(1) away, and Adam's ~lr-sized steps take thousands of steps to walk that back.
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
 
     def _set_adapters(self) -> None:
         if self.cfg.adapters == "full":

@@ -230,6 +230,13 @@ def train(
         log(f"vis train: {len(tr)} train / {len(va)} validation images "
             f"({sum(im.n_masks for im in tr)} / {sum(im.n_masks for im in va)} masks), "
             f"{n_trainable:,} trainable parameters, device {dev}")
+    if start_epoch == 0:
+        # The zero-initialised head predicts the training mean: the loss to beat.
+        base = _evaluate(model, va or tr, stats_t, tcfg, dev)
+        history.append({"epoch": 0, "train_loss": float("nan"), **base})
+        best_val, best_epoch = base["val_loss"], 0
+        log(f"vis epoch 0 (predicts the training mean): val {base['val_loss']:.4f}  "
+            f"median |log q25 err| {base['val_median_abs_log_q25']:.3f}")
     model.train()
     epoch = start_epoch
     for epoch in range(start_epoch, tcfg.epochs):
@@ -269,7 +276,7 @@ def train(
                         best_model=best_state)
         log(f"vis epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
             f"median |log q25 err| {row['val_median_abs_log_q25']:.3f}" + ("  *" if bad == 0 else ""))
-    epochs_run = len(history)
+    epochs_run = len(history) - 1
     stopped_early = bad >= tcfg.patience
     model.load_state_dict(best_state, strict=False)
     model.cpu()

@@ -19,6 +19,16 @@ from persistence.vis import (
     save_checkpoint,
 )
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a machine shared with other jobs, spinning OpenMP threads make these
+    small models 10x slower (measured); the results do not depend on it."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 MICRO = {
     "backbone": "vit_tiny_patch16_224",
     "pretrained": False,
