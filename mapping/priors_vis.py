@@ -266,7 +266,14 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "threads", None):
         import torch
 
+        # Restored afterwards: `presist demo` runs this in its own process.
+        before = torch.get_num_threads()
         torch.set_num_threads(args.threads)
+        try:
+            args.threads = None
+            return run(args)
+        finally:
+            torch.set_num_threads(before)
     prog = "presist vis train" if action == "train" else "presist priors vis" if action is None else "presist vis predict"
     try:
         if action == "train":
@@ -287,6 +294,34 @@ def run(args: argparse.Namespace) -> int:
           f"(checkpoint {info['checkpoint']}, {info['device']}; {info['predicted_images']} images predicted, "
           f"{1000 * info['model_s'] / n_img:.0f} ms per image; predictor time {info['seconds']:.2f} s)")
     return 0
+
+
+def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
+    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
+    trained on that very seed (then one is trained in ``work`` on two other seeds, a few minutes)."""
+    from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
+
+    if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():
+        return DEFAULT_CHECKPOINT
+    from mapping import priors as priors_cli
+    from mapping.synth import generate
+
+    work = Path(work)
+    seeds = [s for s in range(seed + 1, seed + 10) if s != seed][:2]
+    why = "it was trained on this seed" if seed in TRAIN_SEEDS else f"{DEFAULT_CHECKPOINT} is missing"
+    log(f"vis: training a checkpoint on stores of seeds {seeds} ({why})")
+    datasets, priors = [], []
+    for s in seeds:
+        d, p = work / f"store_s{s}", work / f"store_s{s}.oracle.jsonl"
+        if not (d / "dataset.json").exists():
+            generate(d, preset="default", seed=s)
+        if not p.exists() and priors_cli.main(["oracle", str(d), "--role", "all", "--out", str(p)]) != 0:
+            raise ValueError(f"presist priors oracle {d} failed")
+        datasets.append(str(d))
+        priors.append(str(p))
+    out = work / "vis.pt"
+    train_on_datasets(datasets, priors, out, OFFLINE_MODEL, OFFLINE_TRAIN, log=log)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,14 +5,16 @@ OUT/
   demo.json              preset, seed and the stages already finished (a rerun skips them)
   dataset/               the synthetic store (presist synth)
   priors_table.jsonl     class-only table prior        priors_oracle.jsonl  true per-track prior
+  priors_vis.jsonl       PreSIST-Vis (shipped offline checkpoint; vis_model/ when it must train one)
   sfm_work/              ONE COLMAP reconstruction, shared by both maps (only the priors differ)
-  map_table/ map_oracle/ persistence-aware maps
+  map_table/ map_oracle/ map_vis/  persistence-aware maps
   query_features/        query SIFT, extracted once before the three (timed) localization runs
-  results/{none,table,oracle}.jsonl   localization of every query image
+  results/{none,table,oracle,vis}.jsonl   localization of every query image
   report/                report.json, report.md, PNG plots
 ```
 Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points are the same in
-both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior.
+both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true prior,
+``vis`` = pruning with PreSIST-Vis priors (the offline random-init model, trained on other seeds).
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ from typing import Any
 
 from persistence.atomic import atomic_write_text
 
-METHODS = ("none", "table", "oracle")
+METHODS = ("none", "table", "oracle", "vis")
 
 
 class DemoError(ValueError):
@@ -89,16 +91,24 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
     state = _State(out, preset, seed)
     ds_dir = out / "dataset"
     work = out / "sfm_work"
-    priors = {src: out / f"priors_{src}.jsonl" for src in ("table", "oracle")}
-    maps = {src: out / f"map_{src}" for src in ("table", "oracle")}
+    priors = {src: out / f"priors_{src}.jsonl" for src in ("table", "oracle", "vis")}
+    maps = {src: out / f"map_{src}" for src in ("table", "oracle", "vis")}
     results = {m: out / "results" / f"{m}.jsonl" for m in METHODS}
 
     _stage(state, "synth", [ds_dir / "dataset.json"], lambda: generate(ds_dir, preset=preset, seed=seed), log)
     for src in ("oracle", "table"):
         _stage(state, f"priors_{src}", [priors[src]],
                lambda src=src: _cli(["priors", src, str(ds_dir), "--out", str(priors[src])]), log)
+    # PreSIST-Vis: the shipped offline checkpoint (trained on stores of other seeds), one thread.
+    def vis_priors() -> None:
+        from mapping.priors_vis import demo_checkpoint
+
+        ckpt = demo_checkpoint(seed, out / "vis_model", log=lambda s: log(f"  {s}"))
+        _cli(["priors", "vis", str(ds_dir), "--checkpoint", str(ckpt), "--out", str(priors["vis"]), "--threads", "1"])
+
+    _stage(state, "priors_vis", [priors["vis"]], vis_priors, log)
     map_conf = {"sfm": {"seed": seed}}
-    for src in ("table", "oracle"):
+    for src in ("table", "oracle", "vis"):
         # Same work dir: the second map reuses the first one's reconstruction.
         _stage(state, f"map_{src}", [maps[src] / "map.json"],
                lambda src=src: build_map(ds_dir, maps[src], priors[src], map_conf, work=work, verbose=verbose,
@@ -122,6 +132,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
         "none": (maps["table"], PruneConfig(enabled=False)),
         "table": (maps["table"], PruneConfig(threshold=0.25)),
         "oracle": (maps["oracle"], PruneConfig(threshold=0.25)),
+        "vis": (maps["vis"], PruneConfig(threshold=0.25)),
     }
     for method, (map_dir, prune) in plans.items():
         conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed))

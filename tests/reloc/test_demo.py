@@ -27,10 +27,10 @@ def test_demo_writes_report_for_three_methods(demo):
     out, rep, logs = demo
     n_queries = len(load(out / "dataset").by_role("query"))
     on_disk = json.loads((out / "report" / "report.json").read_text())
-    assert set(on_disk["methods"]) == {"none", "table", "oracle"}
+    assert set(on_disk["methods"]) == {"none", "table", "oracle", "vis"}
     for name, m in on_disk["methods"].items():
         assert m["n_queries"] == n_queries, name
-    assert len(on_disk["per_query"]) == 3 * n_queries
+    assert len(on_disk["per_query"]) == 4 * n_queries
     for f in ("report.md", "inlier_ratio_vs_days.png", "iterations_vs_days.png"):
         assert (out / "report" / f).stat().st_size > 0
     assert any("Inl. %" in line for line in logs)
@@ -50,11 +50,11 @@ def test_demo_writes_report_for_three_methods(demo):
 
 def test_demo_rerun_reuses_every_stage(demo):
     out, rep, _ = demo
-    before = {m: (out / "results" / f"{m}.jsonl").read_text() for m in ("none", "table", "oracle")}
+    before = {m: (out / "results" / f"{m}.jsonl").read_text() for m in ("none", "table", "oracle", "vis")}
     logs: list[str] = []
     rep2 = run_demo(out, preset="tiny", seed=0, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == 9  # synth, 2 priors, 2 maps, query features, 3 localizations
+    assert len(reused) == 12  # synth, 3 priors, 3 maps, query features, 4 localizations
     after = {m: (out / "results" / f"{m}.jsonl").read_text() for m in before}
     assert after == before
     assert rep2["methods"] == rep["methods"]
