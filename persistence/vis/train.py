@@ -106,8 +106,29 @@ def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig)
     return h.hexdigest()
 
 
+class _TokenCache:
+    """Patch tokens of a frozen backbone, computed once per (image, flip): with nothing in the
+    backbone to train, a step costs only the queries and the head."""
+
+    def __init__(self, model: VisModel, device: torch.device):
+        self.model, self.device = model, device
+        self.cache: dict[tuple[int, bool], torch.Tensor] = {}
+
+    def __call__(self, im: VisImage, flip: bool) -> torch.Tensor:
+        key = (id(im), flip)
+        if key not in self.cache:
+            x = torch.from_numpy(im.image).to(self.device)
+            with torch.no_grad():
+                self.cache[key] = self.model.encode((x.flip(-1) if flip else x)[None])[0]
+        return self.cache[key]
+
+
+def _frozen_backbone(model: VisModel) -> bool:
+    return not model.cfg.masked_only and not any(p.requires_grad for p in model.backbone.parameters())
+
+
 def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]], stats_t: tuple[torch.Tensor, torch.Tensor],
-                tcfg: TrainConfig, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+                tcfg: TrainConfig, device: torch.device, cache: _TokenCache | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     mean, std = stats_t
     delta = torch.tensor(tcfg.huber_delta, device=device)
     losses, reg_parts, conf_parts = [], [], []
@@ -115,7 +136,10 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
     flips = [f for _, _, f in batch]
     if any(flips):
         imgs = torch.stack([im.flip(-1) if f else im for im, f in zip(imgs, flips)])
-    tokens = None if model.cfg.masked_only else model.encode(imgs)
+    if cache is not None:
+        tokens = [cache(im, f) for im, _, f in batch]
+    else:
+        tokens = None if model.cfg.masked_only else model.encode(imgs)
     for b, (im, sel, flip) in enumerate(batch):
         w = torch.from_numpy(im.weights[sel]).to(device)
         labels = ids = None
@@ -145,17 +169,22 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
     return loss, {"reg": float(np.mean(reg_parts)), "conf": float(np.mean(conf_parts))}
 
 
-def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainConfig, device: torch.device) -> dict[str, float]:
+def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainConfig, device: torch.device,
+              cache: _TokenCache | None = None) -> dict[str, float]:
     model.eval()
     vals, logerr = [], []
     with torch.no_grad():
         for im in images:
             sel = np.arange(im.n_masks)
-            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device)
+            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device, cache)
             vals.append(float(loss))
-            out = model.forward_image(torch.from_numpy(im.image).to(device), torch.from_numpy(im.weights).to(device),
-                                      None if im.labels is None else torch.from_numpy(im.labels).to(device),
-                                      torch.from_numpy(im.mask_ids).to(device))
+            w = torch.from_numpy(im.weights).to(device)
+            if model.cfg.masked_only:
+                out = model.forward_image(torch.from_numpy(im.image).to(device), w,
+                                          torch.from_numpy(im.labels).to(device), torch.from_numpy(im.mask_ids).to(device))
+            else:
+                tok = cache(im, False) if cache is not None else model.encode(torch.from_numpy(im.image).to(device)[None])[0]
+                out = model.forward_tokens(tok, w)
             z1 = out[:, 0] * stats_t[1][0] + stats_t[0][0]
             logerr.append(float(torch.median((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs())))
     model.train()
@@ -230,9 +259,10 @@ def train(
         log(f"vis train: {len(tr)} train / {len(va)} validation images "
             f"({sum(im.n_masks for im in tr)} / {sum(im.n_masks for im in va)} masks), "
             f"{n_trainable:,} trainable parameters, device {dev}")
+    cache = _TokenCache(model, dev) if _frozen_backbone(model) else None
     if start_epoch == 0:
         # The zero-initialised head predicts the training mean: the loss to beat.
-        base = _evaluate(model, va or tr, stats_t, tcfg, dev)
+        base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache)
         history.append({"epoch": 0, "train_loss": float("nan"), **base})
         best_val, best_epoch = base["val_loss"], 0
         log(f"vis epoch 0 (predicts the training mean): val {base['val_loss']:.4f}  "
@@ -256,7 +286,7 @@ def train(
             step = epoch * steps + len(run_loss)
             for g in opt.param_groups:
                 g["lr"] = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
-            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev)
+            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev, cache)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -264,7 +294,7 @@ def train(
             bar.set_postfix(loss=f"{np.mean(run_loss[-20:]):.3f}")
         bar.close()
         row = {"epoch": epoch + 1, "train_loss": float(np.mean(run_loss))}
-        row.update(_evaluate(model, va or tr, stats_t, tcfg, dev))
+        row.update(_evaluate(model, va or tr, stats_t, tcfg, dev, cache))
         history.append(row)
         if row["val_loss"] < best_val:
             best_val, best_epoch, bad = row["val_loss"], epoch + 1, 0
