@@ -182,3 +182,22 @@ def test_ablation_switches_predict_every_mask(switch) -> None:
             o = [model.forward_image(torch.from_numpy(i.image), torch.from_numpy(i.weights),
                                      torch.from_numpy(i.labels), torch.from_numpy(i.mask_ids)) for i in ims]
         torch.testing.assert_close(o[0][:2], o[1][:2])
+
+
+def test_meta_raw_dinov2_file_loads(tmp_path) -> None:
+    """A file shaped like Meta's raw dinov2_*_pretrain.pth (518 px position grid, mask_token) loads
+    through timm's file overlay into a model at our input size."""
+    import timm
+
+    kw = {"depth": 1, "embed_dim": 32, "num_heads": 2}
+    src = timm.create_model("vit_small_patch14_dinov2.lvd142m", pretrained=False, num_classes=0, **kw)
+    raw = dict(src.state_dict())
+    raw["mask_token"] = torch.zeros(1, 32)
+    path = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(raw, path)
+    cfg = VisConfig(backbone="vit_small_patch14_dinov2.lvd142m", weights=str(path), backbone_kwargs=kw,
+                    image_size=(56, 84), heads=2, hidden=16)
+    model = VisModel(cfg)
+    assert model.grid == (4, 6)
+    assert torch.equal(model.backbone.blocks[0].attn.qkv.base.weight, src.blocks[0].attn.qkv.weight)
+    assert _forward(model).shape == (3, 3)
