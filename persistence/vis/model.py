@@ -259,10 +259,10 @@ class VisModel(nn.Module):
         ``masked_only`` needs ``labels`` (H, W) (the instance image at model resolution) and
         ``mask_ids`` (M,).
         """
-        m = weights.shape[0]
-        w = weights.reshape(m, -1).to(image.device, torch.float32)
-        w = w / w.sum(dim=1, keepdim=True)
         if self.cfg.masked_only:
+            m = weights.shape[0]
+            w = weights.reshape(m, -1).to(image.device, torch.float32)
+            w = w / w.sum(dim=1, keepdim=True)
             if labels is None or mask_ids is None:
                 raise VisError("masked_only needs the instance label image and mask ids")
             keep = (labels[None] == mask_ids.view(-1, 1, 1)).unsqueeze(1)  # (M, 1, H, W)
