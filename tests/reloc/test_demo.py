@@ -25,10 +25,10 @@ def test_demo_writes_report_for_three_methods(demo):
     out, rep, logs = demo
     n_queries = len(load(out / "dataset").by_role("query"))
     on_disk = json.loads((out / "report" / "report.json").read_text())
-    assert set(on_disk["methods"]) == {"none", "table", "oracle", "table+evidence", "oracle+evidence", "existence"}
+    assert set(on_disk["methods"]) == {"none", "table", "oracle", "vis", "table+evidence", "oracle+evidence", "existence"}
     for name, m in on_disk["methods"].items():
         assert m["n_queries"] == n_queries, name
-    assert len(on_disk["per_query"]) == 6 * n_queries
+    assert len(on_disk["per_query"]) == 7 * n_queries
     # Evidence rows: one log record per query, eval-map and the gain table beside the report.
     for src in ("table", "oracle"):
         assert len((out / "evidence" / f"{src}.jsonl").read_text().splitlines()) == 1 + n_queries
@@ -54,11 +54,11 @@ def test_demo_writes_report_for_three_methods(demo):
 
 def test_demo_rerun_reuses_every_stage(demo):
     out, rep, _ = demo
-    before = {m: (out / "results" / f"{m}.jsonl").read_text() for m in ("none", "table", "oracle")}
+    before = {m: (out / "results" / f"{m}.jsonl").read_text() for m in ("none", "table", "oracle", "vis")}
     logs: list[str] = []
     rep2 = run_demo(out, preset="tiny", seed=0, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == 14  # synth, 2 priors, 2 maps, query features, 6 localizations, 2 eval-maps
+    assert len(reused) == 17  # synth, 3 priors, 3 maps, query features, 7 localizations, 2 eval-maps
     after = {m: (out / "results" / f"{m}.jsonl").read_text() for m in before}
     assert after == before
     assert rep2["methods"] == rep["methods"]
@@ -136,7 +136,7 @@ def test_demo_links_a_report_html_that_loads_in_chromium(demo):
     page = out / "report" / "report.html"
     assert any(str(page) in line for line in logs[-3:])
     doc = page.read_text()
-    # 2 plots + 2 maps x 2 map images x (points, dense) heat-maps + 3 methods x (2 worst + 2 best) drawings
-    assert doc.count("<img ") == 2 + 2 * 2 * 2 + 3 * 4
+    # 2 plots + 2 maps x 2 map images x (points, dense) heat-maps + 4 methods x (2 worst + 2 best) drawings
+    assert doc.count("<img ") == 2 + 2 * 2 * 2 + 4 * 4
     imgs, _ = _loaded_images(_chromium(), page)
-    assert len(imgs) == 22 and all(i["w"] > 0 for i in imgs), [i["alt"] for i in imgs if i["w"] == 0]
+    assert len(imgs) == 26 and all(i["w"] > 0 for i in imgs), [i["alt"] for i in imgs if i["w"] == 0]
