@@ -30,7 +30,7 @@ from mapping.features import descriptors_to_float
 
 from persistence.config import DictConfig
 from .evaluate import query_errors
-from .matching import DescriptorMatcher, MatchConfig
+from .matching import DescriptorMatcher, MapMatcher, MatchConfig
 from .pruning import PruneConfig, prune
 from .ransac import ESTIMATORS, REFINERS, RansacConfig, estimate_pose
 
@@ -152,12 +152,20 @@ class Localizer:
         self.t_map = map_time(pmap)
         self.st_time = map_st_time(pmap)
         self._matcher: DescriptorMatcher | None = None
+        self._map_matcher: MapMatcher | None = None
 
     @property
     def matcher(self) -> DescriptorMatcher:
-        if self._matcher is None:
-            self._matcher = DescriptorMatcher(self.desc, self.conf.match)
-        return self._matcher
+        return self.map_matcher.full
+
+    @property
+    def map_matcher(self) -> MapMatcher:
+        """The matching step (candidate rows, search, pruning before/after), built once per map."""
+        if self._map_matcher is None:
+            from .retrieval import map_visibility
+
+            self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap))
+        return self._map_matcher
 
     def features(self, ds: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
         from mapping.features import extract_sift, load_gray, resolve_conf
@@ -202,33 +210,10 @@ class Localizer:
     ) -> dict[str, Any]:
         """Matching -> pruning -> RANSAC -> errors for one query's features (OpenCV pixels)."""
         conf = self.conf
-        t_prune = 0.0
-        t0 = time.perf_counter()
         qdesc = descriptors_to_float(qdesc)  # same unit-L2 float rows as the map's
-        if conf.prune.enabled and conf.prune.before_matching:
-            pr = prune(self.pmap.bank, im.time, np.arange(len(self.xyz)), conf.prune)
-            t_prune += pr.time_s
-            rows = np.flatnonzero(pr.keep)
-            t0 = time.perf_counter()
-            m = DescriptorMatcher(self.desc[rows], conf.match).match(qdesc) if rows.size else None
-            if m is None:
-                q_idx = np.zeros(0, np.int64)
-                map_idx = np.zeros(0, np.int64)
-            else:
-                q_idx, map_idx = m.query_idx, rows[m.map_idx]
-            n_matches = len(q_idx)
-            t_match = time.perf_counter() - t0
-            n_kept = n_matches
-        else:
-            m = self.matcher.match(qdesc)
-            t_match = time.perf_counter() - t0
-            q_idx, map_idx = m.query_idx, m.map_idx
-            n_matches = len(q_idx)
-            if conf.prune.enabled:
-                pr = prune(self.pmap.bank, im.time, map_idx, conf.prune)
-                t_prune += pr.time_s
-                q_idx, map_idx = q_idx[pr.keep], map_idx[pr.keep]
-            n_kept = len(q_idx)
+        step = self.map_matcher.match(qdesc, im.time, self.pmap.bank, conf.prune)
+        q_idx, map_idx, n_matches, n_kept = step.query_idx, step.map_idx, step.n_matches, step.n_kept
+        t_match, t_prune = step.time_match_s, step.time_prune_s
 
         rconf = conf.ransac
         res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
@@ -264,6 +249,7 @@ class Localizer:
             "refine": rconf.refine,
             "threshold": conf.prune.threshold if conf.prune.enabled else None,
             "prune_before_matching": bool(conf.prune.enabled and conf.prune.before_matching),
+            "match_info": {k: v for k, v in step.info.items() if k != "cache"},
             "cam_from_map": pose,
         }
 
@@ -292,8 +278,10 @@ def localize(
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
     verbose: bool = False,
+    workers: int = 1,
 ) -> list[dict[str, Any]]:
-    """Localize the dataset's query images (or ``images``) against the map; one dict per query."""
+    """Localize the dataset's query images (or ``images``) against the map; one dict per query.
+    ``workers`` > 1: that many processes (rows identical to serial; not with evidence updates)."""
     from tqdm import tqdm
 
     from mapping.sfm import quiet_colmap
@@ -303,8 +291,10 @@ def localize(
     queries = [im for im in select_queries(dataset, images) if not skip or im.name not in skip]
     out = []
     disable = None if progress is None else not progress
-    for im in tqdm(queries, desc=f"localize [{loc.conf.method}]", unit="img", disable=disable):
-        row = loc.localize_one(dataset, im)
+    from .parallel import localize_rows
+
+    rows = localize_rows(loc, dataset, queries, workers)
+    for row in tqdm(rows, total=len(queries), desc=f"localize [{loc.conf.method}]", unit="img", disable=disable):
         out.append(row)
         if on_result is not None:
             on_result(row)
@@ -382,6 +372,7 @@ def localize_to_file(
     progress: bool | None = None,
     feature_cache: str | os.PathLike | None = None,
     verbose: bool = False,
+    workers: int = 1,
 ) -> list[dict[str, Any]]:
     """Localize into ``out`` (resuming); returns the lines of this configuration, in query order."""
     from mapping.dataset import Dataset, load
@@ -393,7 +384,7 @@ def localize_to_file(
     writer = ResultsWriter(Path(out), cid, conf.method)
     try:
         localize(pmap, ds, conf, images, skip=writer.done, on_result=writer.add, progress=progress,
-                 feature_cache=feature_cache, verbose=verbose)
+                 feature_cache=feature_cache, verbose=verbose, workers=workers)
     finally:
         writer.flush()
     wanted = [im.name for im in select_queries(ds, images)]
@@ -417,8 +408,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--threshold", type=float, default=0.25, help="drop matched points with survival below this (0.25)")
     g.add_argument("--no-prune", action="store_true", help="no survival pruning (the unfiltered baseline)")
-    parser.add_argument("--prune-before-matching", action="store_true",
-                        help="drop low-survival map points before matching instead of pruning the matches")
+    pg = parser.add_mutually_exclusive_group()
+    pg.add_argument("--prune-before-matching", action="store_true",
+                    help="drop low-survival map points before matching (the default; ratio test among survivors)")
+    pg.add_argument("--prune-after-matching", action="store_true",
+                    help="match against every point, then drop the matches on low-survival points")
     parser.add_argument("--name", help="method label in results/report (default: 'none' or 'prune@THR')")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="ours",
                         help="ours: EPnP RANSAC with iteration count; pycolmap: COLMAP LO-RANSAC; opencv: solvePnPRansac")
@@ -427,6 +421,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--images", nargs="+", help="only these query images (names as in images.jsonl)")
     parser.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for 2D-3D matching (0.8)")
     parser.add_argument("--matcher", choices=("auto", "brute", "flann"), default="auto")
+    parser.add_argument("--backend", choices=("numpy", "torch"), default="numpy",
+                        help="exact matching on numpy (BLAS) or torch (CPU threads, CUDA when present)")
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device (auto)")
+    parser.add_argument("--retrieval", choices=("none", "bow"), default="none",
+                        help="bow: match only against the points of the --retrieval-k most similar map images "
+                             "(tf-idf bag of words), full map when fewer than --retrieval-min-matches survive")
+    parser.add_argument("--retrieval-k", type=int, default=10, help="map images retrieved per query (10)")
+    parser.add_argument("--retrieval-min-matches", type=int, default=30,
+                        help="fewer correspondences than this from the retrieved images: full-map fallback (30)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="localize queries in N processes (results identical to serial; default 1)")
     parser.add_argument("--max-error", type=float, default=8.0, help="inlier reprojection threshold in pixels (8)")
     parser.add_argument("--min-inliers", type=int, default=12, help="inliers needed to call a query localized (12)")
     parser.add_argument("--confidence", type=float, default=0.99, help="RANSAC confidence p (0.99)")
@@ -442,8 +447,10 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
         estimator=args.estimator,
         seed=args.seed,
         prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
-                          before_matching=args.prune_before_matching),
-        match=MatchConfig(ratio=args.ratio, method=args.matcher),
+                          before_matching=not args.prune_after_matching),
+        match=MatchConfig(ratio=args.ratio, method=args.matcher, backend=args.backend, device=args.device,
+                          retrieval={"method": args.retrieval, "k": args.retrieval_k,
+                                     "min_matches": args.retrieval_min_matches}),
         ransac=RansacConfig(
             sample_size=args.sample_size,
             max_error_px=args.max_error,
@@ -462,8 +469,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         conf = config_from_args(args)
+        if args.workers < 1:
+            raise LocalizeError(f"--workers: must be >= 1, got {args.workers}")
+        # Evidence updates change the map after each query: those runs stay serial, in time order.
+        workers = 1 if getattr(args, "update", None) else args.workers
         rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
-                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)))
+                                feature_cache=args.feature_cache, verbose=bool(getattr(args, "verbose", False)),
+                                workers=workers)
     except (DatasetError, LocalizeError, ValueError) as e:
         if getattr(args, "verbose", False):
             raise

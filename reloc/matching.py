@@ -1,22 +1,38 @@
 """2D-3D matching: query SIFT descriptors against the map's per-point descriptors.
 
 Nearest neighbour + Lowe's ratio test. Exact search is one matrix product per block of queries
-(``|q|^2 + |m|^2 - 2 q.m``), blocked so the distance matrix stays under ~64 MB; above
-``flann_above`` map points an approximate FLANN kd-tree forest (built once per map and reused for
-every query) is used instead. FLANN is not exact: it sometimes misses the true second neighbour,
-which lets more ambiguous matches through the ratio test, and its kd-trees are randomized, so
-results are not bit-reproducible. Exact search is the default for maps up to 50k points.
+against an augmented map matrix ``[-2 m | |m|^2]`` (so ``|m|^2 - 2 q.m`` comes out of the product,
+no extra pass over the distance block; ``|q|^2`` is added after the selection), blocked so the
+distance block stays under ~16 MB. It runs on numpy (BLAS threads) or on torch (CPU threads, CUDA
+when present): same arithmetic, same selection, same ratio test. Above ``flann_above`` searched
+points an approximate FLANN kd-tree forest is used instead. FLANN is not exact: it sometimes misses
+the true second neighbour, which lets more ambiguous matches through the ratio test, and its
+kd-trees are randomized, so results are not bit-reproducible.
+
+:class:`MapMatcher` is the localizer's matching step: it chooses the map rows a query is matched
+against (all of them, or the points seen by the ``k`` map images most similar to the query, see
+:mod:`reloc.retrieval`) and prunes either the matches (ratio test against the whole candidate set,
+then drop matched points with low survival) or the candidates before matching (ratio test among the
+surviving points only). Pruning before matching over the whole map keeps one cached sub-matrix of
+the kept rows and masks (distance +inf) the rows that dropped out since it was gathered, so nothing
+is rebuilt per query; the mask is exact, so results equal a fresh search over the kept rows.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from persistence.config import DictConfig
 
+from .retrieval import RetrievalConfig
+
 METHODS = ("auto", "brute", "flann")
+BACKENDS = ("numpy", "torch")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 class MatchConfigError(ValueError):
@@ -30,17 +46,31 @@ class MatchConfig(DictConfig):
 
     ratio: float = 0.8  # accept when d1 < ratio * d2 (distances, not squared)
     method: str = "auto"  # auto | brute | flann
-    flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many points
+    flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many searched points
     flann_trees: int = 4
     flann_checks: int = 256
-    block_entries: int = 16_000_000  # max query x map entries per distance block
+    block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
+    backend: str = "numpy"  # exact search on numpy | torch
+    device: str = "auto"  # torch device: auto (cuda when present, else cpu) | cpu | cuda
+    recache_fraction: float = 0.1  # prune before matching: re-gather the cached kept rows when more than
+    # this fraction of them is masked (pruned since they were gathered) or a pruned row came back
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ratio <= 1.0:
             raise MatchConfigError(f"ratio: must be in (0, 1], got {self.ratio}")
         if self.method not in METHODS:
             raise MatchConfigError(f"method: expected one of {METHODS}, got {self.method!r}")
+        if self.backend not in BACKENDS:
+            raise MatchConfigError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
+        if self.device not in DEVICES:
+            raise MatchConfigError(f"device: expected one of {DEVICES}, got {self.device!r}")
+        if self.block_entries < 1:
+            raise MatchConfigError(f"block_entries: must be >= 1, got {self.block_entries}")
+        if not 0.0 <= self.recache_fraction <= 1.0:
+            raise MatchConfigError(f"recache_fraction: must be in [0, 1], got {self.recache_fraction}")
+        self.retrieval = RetrievalConfig.from_dict(self.retrieval)
 
 
 @dataclass
@@ -63,35 +93,168 @@ def _as_f32(d: np.ndarray, what: str) -> np.ndarray:
     return np.ascontiguousarray(d, dtype=np.float32)
 
 
+def torch_device(name: str = "auto") -> str:
+    """``auto``: CUDA when torch sees a GPU, else CPU; ``cuda`` without a GPU is an error."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise MatchConfigError("device: 'cuda' asked for, but torch sees no CUDA device (use auto or cpu)")
+    return name
+
+
+class ExactIndex:
+    """Exact 2-NN over fixed reference rows: the augmented matrix ``[-2 r | |r|^2]`` built once.
+
+    ``search(q, keep)`` masks rows (``keep`` False: distance +inf) by rewriting the norm column,
+    O(N) per call, instead of gathering a new matrix.
+    """
+
+    def __init__(self, ref: np.ndarray, backend: str = "numpy", device: str = "auto",
+                 block_entries: int = 4_000_000, sqnorm: np.ndarray | None = None):
+        ref = _as_f32(ref, "map descriptors")
+        self.n, self.dim = ref.shape
+        self.backend = backend
+        self.block_entries = int(block_entries)
+        self.sqnorm = (ref * ref).sum(1) if sqnorm is None else np.asarray(sqnorm, np.float32)
+        aug = np.empty((self.n, self.dim + 1), np.float32)
+        np.multiply(ref, -2.0, out=aug[:, : self.dim])
+        aug[:, self.dim] = self.sqnorm
+        self._masked = False
+        if backend == "torch":
+            import torch
+
+            self.device = torch_device(device)
+            self._t = torch.from_numpy(aug).to(self.device)
+            self._tnorm = torch.from_numpy(self.sqnorm).to(self.device)
+            self.aug = None
+        else:
+            self.device = "cpu"
+            self.aug = aug
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _set_mask(self, keep: np.ndarray | None) -> None:
+        if keep is None:
+            if not self._masked:
+                return
+            col = self.sqnorm
+        else:
+            col = np.where(keep, self.sqnorm, np.float32(np.inf)).astype(np.float32)
+        if self.backend == "torch":
+            import torch
+
+            self._t[:, self.dim] = torch.from_numpy(col).to(self.device)
+        else:
+            self.aug[:, self.dim] = col
+        self._masked = keep is not None
+
+    def search(self, query: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (M, 2) and squared distances (M, 2) of the two nearest unmasked rows (inf when
+        fewer than two are left)."""
+        q = _as_f32(query, "query descriptors")
+        if q.shape[1] != self.dim:
+            raise ValueError(f"query descriptors have {q.shape[1]} dimensions, the map's have {self.dim}")
+        M = len(q)
+        self._set_mask(keep)
+        if M == 0 or self.n == 0:
+            return np.zeros((M, 2), np.int64), np.full((M, 2), np.inf, np.float32)
+        if self.backend == "torch":
+            return self._search_torch(q)
+        qa = np.empty((M, self.dim + 1), np.float32)
+        qa[:, : self.dim] = q
+        qa[:, self.dim] = 1.0
+        qn = (q * q).sum(1)
+        idx = np.zeros((M, 2), np.int64)
+        d2 = np.full((M, 2), np.inf, np.float32)
+        step = max(1, self.block_entries // self.n)
+        for a in range(0, M, step):
+            D = qa[a : a + step] @ self.aug.T  # |r|^2 - 2 q.r
+            rows = np.arange(len(D))
+            # Two argmin passes are ~50x faster than argpartition on wide rows.
+            i1 = D.argmin(axis=1)
+            idx[a : a + step, 0] = i1
+            d2[a : a + step, 0] = D[rows, i1]
+            if self.n >= 2:
+                D[rows, i1] = np.inf
+                i2 = D.argmin(axis=1)
+                idx[a : a + step, 1] = i2
+                d2[a : a + step, 1] = D[rows, i2]
+        d2 += qn[:, None]
+        np.maximum(d2, 0.0, out=d2)
+        return idx, d2
+
+    def _search_torch(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import torch
+
+        M = len(q)
+        qt = torch.from_numpy(q).to(self.device)
+        qa = torch.cat([qt, torch.ones((M, 1), dtype=qt.dtype, device=self.device)], 1)
+        qn = (qt * qt).sum(1)
+        idx = torch.zeros((M, 2), dtype=torch.int64, device=self.device)
+        d2 = torch.full((M, 2), float("inf"), dtype=torch.float32, device=self.device)
+        step = max(1, self.block_entries // self.n)
+        with torch.no_grad():
+            for a in range(0, M, step):
+                D = qa[a : a + step] @ self._t.T
+                rows = torch.arange(len(D), device=self.device)
+                # Same selection as numpy: first minimum, then the minimum of the rest.
+                v1, i1 = D.min(dim=1)
+                idx[a : a + step, 0] = i1
+                d2[a : a + step, 0] = v1
+                if self.n >= 2:
+                    D[rows, i1] = float("inf")
+                    v2, i2 = D.min(dim=1)
+                    idx[a : a + step, 1] = i2
+                    d2[a : a + step, 1] = v2
+            d2 += qn[:, None]
+            d2.clamp_(min=0.0)
+        return idx.cpu().numpy(), d2.cpu().numpy()
+
+    def take(self, rows: np.ndarray) -> "ExactIndex":
+        """A new index over ``rows`` of this one (a gather, no recomputation of norms)."""
+        sub = ExactIndex.__new__(ExactIndex)
+        sub.n, sub.dim, sub.backend, sub.block_entries = len(rows), self.dim, self.backend, self.block_entries
+        sub.sqnorm = self.sqnorm[rows]
+        sub._masked = False
+        sub.device = self.device
+        if self.backend == "torch":
+            import torch
+
+            r = torch.from_numpy(np.asarray(rows, np.int64)).to(self.device)
+            sub._t = self._t.index_select(0, r)
+            sub._t[:, self.dim] = torch.from_numpy(sub.sqnorm).to(self.device)
+            sub._tnorm = self._tnorm.index_select(0, r)
+            sub.aug = None
+        else:
+            sub.aug = self.aug[rows]
+            sub.aug[:, self.dim] = sub.sqnorm  # this index may have had a mask on
+        return sub
+
+
 def two_nearest_brute(
-    query: np.ndarray, ref: np.ndarray, ref_sqnorm: np.ndarray | None = None, block_entries: int = 16_000_000
+    query: np.ndarray, ref: np.ndarray, ref_sqnorm: np.ndarray | None = None, block_entries: int = 4_000_000
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact 2 nearest neighbours: indices (M, 2) and squared distances (M, 2); inf when ref has 1 row."""
-    M, N = len(query), len(ref)
-    idx = np.zeros((M, 2), dtype=np.int64)
-    d2 = np.full((M, 2), np.inf, dtype=np.float32)
-    if M == 0 or N == 0:
-        return idx, d2
-    rn = (ref * ref).sum(1) if ref_sqnorm is None else ref_sqnorm
-    step = max(1, block_entries // N)
-    for a in range(0, M, step):
-        q = query[a : a + step]
-        D = q @ ref.T
-        D *= -2.0
-        D += rn[None, :]  # |q|^2 is added after the selection
-        qn = (q * q).sum(1)
-        rows = np.arange(len(q))
-        # Two argmin passes are ~50x faster than argpartition on wide rows.
-        i1 = D.argmin(axis=1)
-        idx[a : a + step, 0] = i1
-        d2[a : a + step, 0] = D[rows, i1] + qn
-        if N >= 2:
-            D[rows, i1] = np.inf
-            i2 = D.argmin(axis=1)
-            idx[a : a + step, 1] = i2
-            d2[a : a + step, 1] = D[rows, i2] + qn
-    np.maximum(d2, 0.0, out=d2)
-    return idx, d2
+    return ExactIndex(ref, "numpy", block_entries=block_entries, sqnorm=ref_sqnorm).search(query)
+
+
+def ratio_matches(idx: np.ndarray, d2: np.ndarray, ratio: float, unique_map_points: bool = False) -> Matches:
+    """Lowe's ratio test on 2-NN results (d1 < ratio * d2 on distances, compared squared)."""
+    r2 = np.float32(ratio**2)
+    keep = d2[:, 0] < r2 * d2[:, 1]
+    qi = np.flatnonzero(keep)
+    mi = idx[keep, 0]
+    dist = np.sqrt(d2[keep, 0])
+    if unique_map_points and len(qi):
+        order = np.lexsort((dist, mi))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = mi[order][1:] != mi[order][:-1]
+        sel = np.sort(order[first])
+        qi, mi, dist = qi[sel], mi[sel], dist[sel]
+    return Matches(qi.astype(np.int64), mi.astype(np.int64), dist.astype(np.float32))
 
 
 class DescriptorMatcher:
@@ -100,46 +263,43 @@ class DescriptorMatcher:
     def __init__(self, map_descriptors: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None):
         self.conf = MatchConfig.from_dict(conf)
         self.ref = _as_f32(map_descriptors, "map descriptors")
-        self.ref_sqnorm = (self.ref * self.ref).sum(1)
         method = self.conf.method
         if method == "auto":
             method = "flann" if len(self.ref) > self.conf.flann_above else "brute"
         self.method = method
         self._flann = None
+        self._exact: ExactIndex | None = None
         if method == "flann" and len(self.ref) >= 2:
             import cv2
 
             # FLANN_INDEX_KDTREE = 1
             self._flann = cv2.flann_Index(self.ref, {"algorithm": 1, "trees": self.conf.flann_trees})
+        else:
+            self._exact = ExactIndex(self.ref, self.conf.backend, self.conf.device, self.conf.block_entries)
 
     def __len__(self) -> int:
         return len(self.ref)
 
-    def knn2(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def knn2(self, query: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """2-NN of each query row; ``keep`` (exact search only) masks map rows out."""
         q = _as_f32(query, "query descriptors")
         if q.shape[1] != self.ref.shape[1]:
             raise ValueError(
                 f"query descriptors have {q.shape[1]} dimensions, the map's have {self.ref.shape[1]}"
             )
-        if self._flann is not None and len(q):
+        if self._flann is not None:
+            if keep is not None:
+                raise ValueError("a FLANN index cannot mask rows; build it over the kept rows")
+            if not len(q):
+                return np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32)
             idx, d2 = self._flann.knnSearch(q, 2, params={"checks": self.conf.flann_checks})
             return idx.astype(np.int64), d2.astype(np.float32)
-        return two_nearest_brute(q, self.ref, self.ref_sqnorm, self.conf.block_entries)
+        assert self._exact is not None
+        return self._exact.search(q, keep)
 
-    def match(self, query: np.ndarray) -> Matches:
-        idx, d2 = self.knn2(query)
-        r2 = np.float32(self.conf.ratio**2)
-        keep = d2[:, 0] < r2 * d2[:, 1]
-        qi = np.flatnonzero(keep)
-        mi = idx[keep, 0]
-        dist = np.sqrt(d2[keep, 0])
-        if self.conf.unique_map_points and len(qi):
-            order = np.lexsort((dist, mi))
-            first = np.ones(len(order), dtype=bool)
-            first[1:] = mi[order][1:] != mi[order][:-1]
-            sel = np.sort(order[first])
-            qi, mi, dist = qi[sel], mi[sel], dist[sel]
-        return Matches(qi.astype(np.int64), mi.astype(np.int64), dist.astype(np.float32))
+    def match(self, query: np.ndarray, keep: np.ndarray | None = None) -> Matches:
+        idx, d2 = self.knn2(query, keep)
+        return ratio_matches(idx, d2, self.conf.ratio, self.conf.unique_map_points)
 
 
 def match_descriptors(
@@ -147,3 +307,178 @@ def match_descriptors(
 ) -> Matches:
     """One-shot NN + ratio test (builds the index each call; use DescriptorMatcher for many queries)."""
     return DescriptorMatcher(map_descriptors, conf).match(query)
+
+
+# ----------------------------------------------------------------------------- the matching step
+
+
+@dataclass
+class MatchStep:
+    """One query's correspondences after matching and pruning, with what it cost."""
+
+    query_idx: np.ndarray  # (K,) rows of the query keypoints
+    map_idx: np.ndarray  # (K,) rows of the map
+    n_matches: int  # ratio-test matches (before pruning the matches; = n_kept when pruned before)
+    time_match_s: float  # retrieval + search + ratio test
+    time_prune_s: float
+    info: dict[str, Any] = field(default_factory=dict)  # candidates, retrieval, fallback, cache
+
+    @property
+    def n_kept(self) -> int:
+        return int(len(self.query_idx))
+
+
+class MapMatcher:
+    """Chooses the map rows a query is matched against, matches, and prunes (before or after).
+
+    ``visibility`` returns, per map image, the rows of the points it observes (for retrieval);
+    it is called once, when retrieval is first needed.
+    """
+
+    def __init__(self, desc: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None,
+                 visibility: Callable[[], list[np.ndarray]] | None = None):
+        self.conf = MatchConfig.from_dict(conf)
+        self.desc = _as_f32(desc, "map descriptors")
+        self._visibility = visibility
+        self._full: DescriptorMatcher | None = None
+        self._retrieval: Any = None
+        self._retrieval_ready = False
+        # prune before matching over the whole map: (rows gathered, index over them, rows as a mask)
+        self._pcache: tuple[np.ndarray, DescriptorMatcher, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.desc)
+
+    @property
+    def full(self) -> DescriptorMatcher:
+        if self._full is None:
+            self._full = DescriptorMatcher(self.desc, self.conf)
+        return self._full
+
+    @property
+    def retrieval(self) -> Any:
+        """The bag-of-words index (None when retrieval is off or the map has no images)."""
+        if not self._retrieval_ready:
+            self._retrieval_ready = True
+            rc = self.conf.retrieval
+            if rc.method != "none" and self._visibility is not None:
+                from .retrieval import BowIndex
+
+                image_rows = self._visibility()
+                if len(image_rows):
+                    self._retrieval = BowIndex(self.desc, image_rows, rc)
+        return self._retrieval
+
+    def prepare(self, prune_before: bool = False) -> None:
+        """Build what every query needs now (e.g. before forking worker processes)."""
+        if self.conf.retrieval.method != "none":
+            _ = self.retrieval
+        if self.retrieval is None or self.conf.retrieval.min_matches > 0:
+            _ = self.full
+
+    def _sub_matcher(self, rows: np.ndarray) -> DescriptorMatcher:
+        conf = self.conf
+        if conf.method == "brute" or (conf.method == "auto" and len(rows) <= conf.flann_above):
+            # A gather of the full index's augmented rows (norms not recomputed) when it is exact.
+            m = DescriptorMatcher.__new__(DescriptorMatcher)
+            m.conf, m.ref, m.method, m._flann = conf, self.desc[rows], "brute", None
+            full = self._full
+            m._exact = (full._exact.take(rows) if full is not None and full._exact is not None
+                        else ExactIndex(m.ref, conf.backend, conf.device, conf.block_entries))
+            return m
+        return DescriptorMatcher(self.desc[rows], conf)
+
+    def _pruned_full(self, keep: np.ndarray, info: dict[str, Any]) -> tuple[np.ndarray | None, DescriptorMatcher, np.ndarray | None]:
+        """(rows searched or None for all, matcher, mask over those rows or None) for the kept set."""
+        if keep.all():
+            info["cache"] = "full"
+            return None, self.full, None
+        c = self._pcache
+        n_keep = int(keep.sum())
+        if c is not None:
+            rows, matcher, in_rows = c
+            if not np.any(keep & ~in_rows) and len(rows) - n_keep <= self.conf.recache_fraction * len(rows):
+                sub_keep = keep[rows]
+                info["cache"] = "hit"
+                return rows, matcher, (None if sub_keep.all() else sub_keep)
+            if matcher.method == "flann" and np.array_equal(keep, in_rows):
+                info["cache"] = "hit"
+                return rows, matcher, None
+        rows = np.flatnonzero(keep)
+        matcher = self._sub_matcher(rows)
+        self._pcache = (rows, matcher, keep.copy())
+        info["cache"] = "gathered"
+        return rows, matcher, None
+
+    def _match_rows(self, q: np.ndarray, rows: np.ndarray | None, t: float, bank: Any, prune_conf: Any,
+                    info: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, int, float, float]:
+        from .pruning import prune
+
+        t_prune = 0.0
+        t0 = time.perf_counter()
+        before = bool(prune_conf is not None and prune_conf.enabled and prune_conf.before_matching)
+        if before:
+            pr = prune(bank, t, rows if rows is not None else None, prune_conf)
+            t_prune = pr.time_s
+            t1 = time.perf_counter()
+            if rows is None:
+                searched, matcher, mask = self._pruned_full(pr.keep, info)
+            else:
+                searched = rows[pr.keep]
+                matcher, mask = (self._sub_matcher(searched) if len(searched) else None), None
+            info["n_searched"] = int(pr.n_kept)
+            if matcher is None:
+                q_idx, map_idx = np.zeros(0, np.int64), np.zeros(0, np.int64)
+            else:
+                m = matcher.match(q, mask)
+                q_idx = m.query_idx
+                map_idx = m.map_idx if searched is None else searched[m.map_idx]
+            t_match = (t1 - t0 - pr.time_s) + (time.perf_counter() - t1)
+            return q_idx, map_idx, len(q_idx), t_match, t_prune
+        if rows is None:
+            m = self.full.match(q)
+            q_idx, map_idx = m.query_idx, m.map_idx
+            info["n_searched"] = len(self.desc)
+        elif len(rows):
+            m = self._sub_matcher(rows).match(q)
+            q_idx, map_idx = m.query_idx, rows[m.map_idx]
+            info["n_searched"] = int(len(rows))
+        else:
+            q_idx, map_idx = np.zeros(0, np.int64), np.zeros(0, np.int64)
+            info["n_searched"] = 0
+        t_match = time.perf_counter() - t0
+        n_matches = len(q_idx)
+        if prune_conf is not None and prune_conf.enabled:
+            pr = prune(bank, t, map_idx, prune_conf)
+            t_prune = pr.time_s
+            q_idx, map_idx = q_idx[pr.keep], map_idx[pr.keep]
+        return q_idx, map_idx, n_matches, t_match, t_prune
+
+    def match(self, query: np.ndarray, t: float = 0.0, bank: Any = None, prune_conf: Any = None) -> MatchStep:
+        """Match one query's float descriptors; ``prune_conf`` (a PruneConfig or None) at time ``t``
+        against ``bank`` (the map's FilterBank)."""
+        q = _as_f32(query, "query descriptors")
+        if q.shape[1] != self.desc.shape[1]:
+            raise ValueError(f"query descriptors have {q.shape[1]} dimensions, the map's have {self.desc.shape[1]}")
+        info: dict[str, Any] = {}
+        rc = self.conf.retrieval
+        t0 = time.perf_counter()
+        index = self.retrieval if rc.method != "none" else None
+        if index is None:
+            q_idx, map_idx, n_matches, t_match, t_prune = self._match_rows(q, None, t, bank, prune_conf, info)
+            return MatchStep(q_idx, map_idx, n_matches, t_match, t_prune, info)
+        images, _ = index.query(q)
+        rows = index.candidates(images)
+        t_ret = time.perf_counter() - t0
+        info.update(retrieved=[int(i) for i in images], n_candidates=int(len(rows)), time_retrieval_s=t_ret)
+        q_idx, map_idx, n_matches, t_match, t_prune = self._match_rows(q, rows, t, bank, prune_conf, info)
+        t_match += t_ret
+        info["fallback"] = False
+        if len(q_idx) < rc.min_matches:
+            # Too few correspondences from the retrieved images: the exact full-map search instead.
+            info["fallback"] = True
+            fq, fm, fn, ft_match, ft_prune = self._match_rows(q, None, t, bank, prune_conf, info)
+            q_idx, map_idx, n_matches = fq, fm, fn
+            t_match += ft_match
+            t_prune += ft_prune
+        return MatchStep(q_idx, map_idx, n_matches, t_match, t_prune, info)

@@ -28,7 +28,9 @@ class PruneConfig(DictConfig):
 
     enabled: bool = True
     threshold: float = 0.25
-    before_matching: bool = False  # prune the map's descriptors before matching instead of the matches
+    # Prune the candidate map points before matching (ratio test among the survivors; the
+    # default: it makes matching cheaper) instead of the matches (ratio test over all points).
+    before_matching: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:

@@ -75,7 +75,7 @@ def _run(scene, **conf):
 def test_pruning_drops_departed_points_and_cuts_iterations(scene):
     *_, n_static = scene
     base = _run(scene, prune={"enabled": False}, seed=1)
-    pruned = _run(scene, prune={"threshold": 0.25}, seed=1)
+    pruned = _run(scene, prune={"threshold": 0.25, "before_matching": False}, seed=1)  # prune the matches
     assert base["method"] == "none" and pruned["method"] == "prune@0.25"
     assert base["n_matches"] == pruned["n_matches"] == 600  # distinct descriptors: every point matches
     assert base["n_kept"] == 600
