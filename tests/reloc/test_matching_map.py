@@ -1,0 +1,101 @@
+"""The matching step on a real (tiny synthetic) map: visibility from the COLMAP model, retrieval,
+pruning before vs after matching, and process-parallel localization identical to serial."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mapping.dataset import load
+from reloc.localize import localize, localize_to_file, main
+from reloc.retrieval import map_visibility
+
+TIMING = ("time_s", "time_match_s", "time_prune_s", "time_ransac_s", "time_features_s")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    synth = pytest.importorskip("mapping.synth")
+    from mapping.build import build_map
+    from mapping.sfm import quiet_colmap
+    from reloc.cli import main as cli
+
+    quiet_colmap(False)
+    root = tmp_path_factory.mktemp("tiny_speed")
+    ds_dir = synth.generate(root / "store", preset="tiny", seed=0)
+    priors = root / "priors.jsonl"
+    assert cli(["priors", "oracle", str(ds_dir), "--out", str(priors)]) == 0
+    pmap = build_map(ds_dir, root / "map", priors, log=lambda s: None)
+    return root, load(ds_dir), pmap
+
+
+def _strip(rows):
+    out = []
+    for r in rows:
+        r = {k: v for k, v in r.items() if k not in TIMING}
+        r["match_info"] = {k: v for k, v in r["match_info"].items() if not k.startswith("time_")}
+        out.append(r)
+    return out
+
+
+def test_visibility_rows_are_the_points_each_image_observes(tiny):
+    _, _, pmap = tiny
+    vis = map_visibility(pmap)
+    rec = pmap.reconstruction
+    registered = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    assert len(vis) == len(registered) >= 2
+    for im, rows in zip(registered, vis):
+        ids = {p.point3D_id for p in im.points2D if p.has_point3D()}
+        assert set(pmap.point_ids[rows].tolist()) == ids
+    # Every point of the model is seen by some image.
+    assert len(np.unique(np.concatenate(vis))) == len(pmap)
+
+
+def test_retrieval_and_pruning_modes_on_a_real_map(tiny):
+    root, ds, pmap = tiny
+    cache = root / "features"
+    full = localize(pmap, ds, {"prune": {"enabled": False}}, progress=False, feature_cache=cache)
+    ret = localize(pmap, ds, {"prune": {"enabled": False},
+                              "match": {"retrieval": {"method": "bow", "k": 2, "min_matches": 0}}},
+                   progress=False, feature_cache=cache)
+    for a, b in zip(full, ret):
+        assert a["match_info"]["n_searched"] == len(pmap)
+        info = b["match_info"]
+        assert len(info["retrieved"]) == 2 and not info["fallback"]
+        assert info["n_searched"] == info["n_candidates"] <= len(pmap)
+    assert sum(r["success"] for r in ret) >= sum(r["success"] for r in full) - 1
+    before = localize(pmap, ds, {"prune": {"threshold": 0.25}}, progress=False, feature_cache=cache)
+    after = localize(pmap, ds, {"prune": {"threshold": 0.25, "before_matching": False}}, progress=False,
+                     feature_cache=cache)
+    for b, a in zip(before, after):
+        assert b["prune_before_matching"] and not a["prune_before_matching"]
+        assert b["n_matches"] == b["n_kept"] and a["n_kept"] <= a["n_matches"]
+
+
+def test_workers_give_the_serial_rows(tiny):
+    pytest.importorskip("threadpoolctl")
+    root, ds, pmap = tiny
+    conf = {"prune": {"threshold": 0.25}, "match": {"retrieval": {"method": "bow", "k": 3}}}
+    serial = localize(pmap, ds, conf, progress=False, feature_cache=root / "features")
+    par = localize(pmap, ds, conf, progress=False, feature_cache=root / "features", workers=2)
+    assert [r["image"] for r in par] == [r["image"] for r in serial]
+    assert _strip(par) == _strip(serial)
+
+
+def test_cli_options(tiny, capsys):
+    root, ds, pmap = tiny
+    out = root / "cli.jsonl"
+    rc = main([str(pmap.root), str(ds.root), "--out", str(out), "--retrieval", "bow", "--retrieval-k", "3",
+               "--workers", "2", "--prune-after-matching", "--feature-cache", str(root / "features")])
+    assert rc == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == len(ds.by_role("query"))
+    assert all(not r["prune_before_matching"] and len(r["match_info"]["retrieved"]) == 3 for r in rows)
+    assert main([str(pmap.root), str(ds.root), "--out", str(out), "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(pmap.root), str(ds.root), "--out", str(out), "--prune-before-matching", "--prune-after-matching"])
+    # Resuming with the same options redoes nothing.
+    assert localize_to_file(pmap.root, ds.root, out, {"prune": {"before_matching": False},
+                                                      "match": {"retrieval": {"method": "bow", "k": 3}}}) == rows
