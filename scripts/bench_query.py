@@ -1,0 +1,337 @@
+"""Benchmark: per-query cost of matching + pruning + RANSAC (query SIFT apart).
+
+1. **Demo map** (``--demo-dir``, a ``presist demo`` output directory; its cached query SIFT is
+   reused): every combination that matters of no pruning / pruning after matching / pruning
+   before matching, full map / bag-of-words retrieval, numpy / torch, on the same queries with
+   ``Localizer.localize_features`` (the code ``presist localize`` runs). Inlier ratios are compared
+   with exact full-map matching under the same pruning choice.
+2. **Synthetic maps** of 1e4 .. 1e6 points (``--sizes``): a strip of map images along a corridor,
+   each observing ``--per-image`` points, neighbours sharing a third; random unit descriptors; a
+   query of 3400 features at one image's pose, 1000 of them noisy copies of that image's points
+   (20 % of those on short-lived objects that have moved: wrong 2D positions, pruned at the query
+   time), the rest random. Brute force (numpy, torch) up to ``--brute-max`` points, retrieval at
+   every size; peak memory is the traced numpy allocation peak of building the matcher and
+   running the queries (``tracemalloc``), plus the process's peak RSS at the end.
+
+Writes ``OUT/bench_query.json``, ``OUT/bench_query.md`` and ``OUT/cost_vs_map_size.png``
+(log-log). The machine's load (``os.getloadavg``) is recorded with every table: timings on a
+shared machine are noisy; compare rows of one run.
+
+    python scripts/bench_query.py --demo-dir demo_out [--out /tmp/bench_query] [--queries 40]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from persistence.filter import FilterBank  # noqa: E402
+from reloc.matching import MapMatcher  # noqa: E402
+from reloc.pruning import PruneConfig  # noqa: E402
+from reloc.ransac import RansacConfig, estimate_pose  # noqa: E402
+
+DAY = 86400.0
+F = 500.0
+K = np.array([[F, 0, 320.0], [0, F, 240.0], [0, 0, 1.0]])
+SIZE = (640, 480)
+
+
+def _load() -> str:
+    a, b, c = os.getloadavg()
+    return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def _mean(v: list[float]) -> float | None:
+    v = [x for x in v if x is not None]
+    return float(np.mean(v)) if v else None
+
+
+# ----------------------------------------------------------------------------- demo map
+
+def demo_configs(ks: list[int]) -> list[tuple[str, dict[str, Any]]]:
+    """(label, spec): pruning none / after / before matching x full map / retrieval (each k) x backend."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    prunes = {"none": {"enabled": False}, "after": {"before_matching": False}, "before": {"before_matching": True}}
+    for name, pr in prunes.items():
+        out.append((f"{name} / full / numpy", {"prune": pr}))
+        for k in ks:
+            out.append((f"{name} / retrieval k={k} / numpy", {"prune": pr, "k": k}))
+    out.append(("before / full / torch", {"prune": prunes["before"], "backend": "torch"}))
+    out.append((f"before / retrieval k={ks[0]} / torch", {"prune": prunes["before"], "k": ks[0], "backend": "torch"}))
+    return out
+
+
+def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int) -> dict[str, Any]:
+    from mapping import PersistentMap
+    from mapping.dataset import load
+    from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
+
+    ds = load(demo_dir / "dataset")
+    pmap = PersistentMap.load(demo_dir / map_name)
+    queries = select_queries(ds)
+    if n_queries and n_queries < len(queries):
+        # Evenly over the days, so every day since mapping is in.
+        queries = [queries[i] for i in np.linspace(0, len(queries) - 1, n_queries).round().astype(int)]
+    feats = {}
+    probe = Localizer(pmap, LocalizeConfig(), feature_cache=demo_dir / "query_features")
+    for im in queries:
+        feats[im.name] = probe.features(ds, im.name)
+    n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
+    out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
+                           "features_per_query": n_feat, "k": ks, "load_before": _load(), "rows": {}}
+    for label, spec in demo_configs(ks):
+        match: dict[str, Any] = {"backend": spec.get("backend", "numpy")}
+        if spec.get("k"):
+            match["retrieval"] = {"method": "bow", "k": spec["k"]}
+        conf = LocalizeConfig(prune=spec["prune"], match=match)
+        loc = Localizer(pmap, conf)
+        t0 = time.perf_counter()
+        loc.map_matcher.prepare(conf.prune.enabled and conf.prune.before_matching)
+        build = time.perf_counter() - t0
+        per: list[dict[str, Any]] = []
+        for rep in range(repeats):
+            for im in queries:
+                kp, desc = feats[im.name]
+                Kq, dist, size = query_intrinsics(pmap, ds, im)
+                r = loc.localize_features(im, kp, desc, Kq, dist, size)
+                if rep == repeats - 1:
+                    per.append(r)
+        mi = [r["match_info"] for r in per]
+        out["rows"][label] = {
+            "build_s": build,
+            "time_ms": 1e3 * _mean([r["time_s"] for r in per]),
+            "match_ms": 1e3 * _mean([r["time_match_s"] for r in per]),
+            "retrieval_ms": 1e3 * (_mean([m.get("time_retrieval_s", 0.0) for m in mi]) or 0.0),
+            "prune_ms": 1e3 * _mean([r["time_prune_s"] for r in per]),
+            "ransac_ms": 1e3 * _mean([r["time_ransac_s"] for r in per]),
+            "searched": _mean([m["n_searched"] for m in mi]),
+            "fallbacks": int(sum(bool(m.get("fallback")) for m in mi)),
+            "kept": _mean([r["n_kept"] for r in per]),
+            "inlier_pct": 100 * _mean([r["inlier_ratio"] for r in per]),
+            "iterations": _mean([r["iterations"] for r in per]),
+            "localized_pct": 100 * float(np.mean([r["success"] for r in per])),
+            "t_err_m": float(np.median([r["t_err"] for r in per if r["t_err"] is not None] or [np.nan])),
+        }
+        print(f"  demo {label:34s} {out['rows'][label]['time_ms']:7.1f} ms  inl {out['rows'][label]['inlier_pct']:.2f} %"
+              f"  searched {out['rows'][label]['searched']:.0f}", flush=True)
+    out["load_after"] = _load()
+    return out
+
+
+# ----------------------------------------------------------------------------- synthetic maps
+
+
+def synthetic_world(n_points: int, per_image: int, seed: int = 0) -> dict[str, Any]:
+    """Images along a corridor (x axis, looking +z); image i's own points lie in its view."""
+    rng = np.random.default_rng(seed)
+    stride = per_image * 2 // 3
+    n_images = max(2, int(np.ceil((n_points - per_image) / stride)) + 1)
+    n = stride * (n_images - 1) + per_image
+    home = np.minimum(np.arange(n) // stride, n_images - 1)
+    cx = home * 0.5
+    xyz = np.c_[cx + rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(4, 10, n)]
+    desc = np.abs(rng.standard_normal((n, 128), dtype=np.float32))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    image_rows = [np.arange(i * stride, i * stride + per_image) for i in range(n_images)]
+    short = rng.random(n) < 0.2
+    q25 = np.where(short, 0.3, 30.0) * DAY
+    bank = FilterBank.from_quantiles(q25, 3 * q25, t0=np.zeros(n))
+    return {"xyz": xyz, "desc": desc, "image_rows": image_rows, "home": home, "short": short, "bank": bank,
+            "n_images": n_images}
+
+
+def synthetic_query(w: dict[str, Any], image: int, rng: np.random.Generator, n_feat: int = 3400,
+                    n_true: int = 1000) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keypoints, descriptors, planted map rows) of a query at ``image``'s pose."""
+    own = np.flatnonzero(w["home"] == image)
+    pick = rng.choice(own, min(n_true, len(own)), replace=False)
+    cx = image * 0.5
+    Xc = w["xyz"][pick] - np.array([cx, 0.0, 0.0])
+    kp = Xc[:, :2] / Xc[:, 2:] * F + K[:2, 2] + rng.normal(0, 0.7, (len(pick), 2))
+    moved = w["short"][pick]  # these objects left: same look, elsewhere in the image
+    kp[moved] = rng.uniform((0, 0), SIZE, (int(moved.sum()), 2))
+    d = w["desc"][pick] + 0.02 * rng.standard_normal((len(pick), 128), dtype=np.float32)
+    noise = np.abs(rng.standard_normal((n_feat - len(pick), 128), dtype=np.float32))
+    desc = np.vstack([d, noise]).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    kp = np.vstack([kp, rng.uniform((0, 0), SIZE, (n_feat - len(pick), 2))])
+    return kp, desc, pick
+
+
+def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: int, k: int,
+                    backends: list[str]) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    w = synthetic_world(n_points, per_image)
+    gen = time.perf_counter() - t0
+    n = len(w["desc"])
+    rng = np.random.default_rng(1)
+    images = rng.choice(w["n_images"], n_queries, replace=False)
+    qs = [synthetic_query(w, int(i), rng) for i in images]
+    t_q = 3 * DAY
+    pc = PruneConfig(threshold=0.25, before_matching=True)
+    res: dict[str, Any] = {"points": n, "images": w["n_images"], "per_image": per_image, "queries": n_queries,
+                           "generate_s": gen, "load": _load(), "rows": {}}
+    plans = [(f"retrieval / {b}", {"method": "brute", "backend": b, "retrieval": {"method": "bow", "k": k}})
+             for b in backends]
+    if n <= brute_max:
+        plans = [(f"brute / {b}", {"method": "brute", "backend": b}) for b in backends] + plans
+    for label, mconf in plans:
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        mm = MapMatcher(w["desc"], mconf, visibility=lambda: w["image_rows"])
+        mm.prepare(True)
+        build = time.perf_counter() - t0
+        _, peak_build = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        times: dict[str, list[float]] = {"match": [], "retrieval": [], "prune": [], "ransac": []}
+        inl, found, fallbacks = [], [], 0
+        for kp, desc, pick in qs:
+            st = mm.match(desc, t_q, w["bank"], pc)
+            r = estimate_pose(kp[st.query_idx], w["xyz"][st.map_idx], K, None, RansacConfig(), "ours", SIZE, seed=0)
+            times["match"].append(st.time_match_s)
+            times["retrieval"].append(st.info.get("time_retrieval_s", 0.0))
+            times["prune"].append(st.time_prune_s)
+            times["ransac"].append(r.time_s)
+            inl.append(r.n_inliers / max(st.n_kept, 1))
+            planted = dict(zip(range(len(pick)), pick.tolist()))
+            found.append(np.mean([planted.get(int(q)) == int(m) for q, m in zip(st.query_idx, st.map_idx)]))
+            fallbacks += int(bool(st.info.get("fallback")))
+        _, peak_q = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        ms = {key: 1e3 * float(np.mean(v)) for key, v in times.items()}
+        res["rows"][label] = {
+            "build_s": build, "time_ms": ms["match"] + ms["prune"] + ms["ransac"], **{f"{k_}_ms": v for k_, v in ms.items()},
+            "inlier_pct": 100 * float(np.mean(inl)), "correct_match_pct": 100 * float(np.mean(found)),
+            "fallbacks": fallbacks, "peak_build_mb": peak_build / 2**20, "peak_query_mb": peak_q / 2**20,
+        }
+        del mm
+        row = res["rows"][label]
+        print(f"  {n:>8d} pts {label:20s} {row['time_ms']:8.1f} ms/query (build {build:.1f} s, "
+              f"peak {row['peak_build_mb']:.0f} MB)", flush=True)
+    res["map_mb"] = w["desc"].nbytes / 2**20
+    return res
+
+
+# ----------------------------------------------------------------------------- output
+
+
+def write_outputs(out: Path, doc: dict[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_query.json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = [f"machine: {doc['machine']}", ""]
+    if doc.get("demo"):
+        d = doc["demo"]
+        lines += [f"Demo map {d['map']}: {d['points']} points, {d['queries']} queries, "
+                  f"{d['features_per_query']:.0f} features/query; "
+                  f"load {d['load_before']} -> {d['load_after']}", "",
+                  "| pruning / candidates / backend | query ms | match | (retrieval) | prune | RANSAC | points searched "
+                  "| fallbacks | inl. % | Δ inl. vs full | iter. | localized |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        rows = d["rows"]
+        for label, r in rows.items():
+            ref = rows[label.split(" / ")[0] + " / full / numpy"]
+            lines.append(f"| {label} | {r['time_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
+                         f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
+                         f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
+                         f"{r['localized_pct']:.0f} % |")
+        lines.append("")
+    if doc.get("synthetic"):
+        lines += ["| map points | images | method | query ms | match | (retrieval) | prune | RANSAC | correct matches % "
+                  "| build s | peak MB (build / queries) | load |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for s in doc["synthetic"]:
+            for label, r in s["rows"].items():
+                lines.append(f"| {s['points']:,} | {s['images']} | {label} | {r['time_ms']:.1f} | {r['match_ms']:.1f} | "
+                             f"{r['retrieval_ms']:.1f} | {r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | "
+                             f"{r['correct_match_pct']:.1f} | {r['build_s']:.1f} | "
+                             f"{r['peak_build_mb']:.0f} / {r['peak_query_mb']:.0f} | {s['load']} |")
+        lines.append("")
+    lines.append(f"peak RSS of the benchmark process: {doc['peak_rss_mb']:.0f} MB")
+    (out / "bench_query.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    if doc.get("synthetic"):
+        plot(out / "cost_vs_map_size.png", doc)
+
+
+def plot(path: Path, doc: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    series: dict[str, list[tuple[int, float]]] = {}
+    for s in doc["synthetic"]:
+        for label, r in s["rows"].items():
+            series.setdefault(label, []).append((s["points"], r["time_ms"]))
+    for label, pts in series.items():
+        x, y = zip(*sorted(pts))
+        ax.plot(x, y, "o-", label=f"synthetic: {label}")
+    if doc.get("demo"):
+        d = doc["demo"]
+        for label, marker in (("none / full / numpy", "s"), ("before / full / numpy", "^"),
+                              (f"before / retrieval k={d['k'][0]} / numpy", "*")):
+            if label in d["rows"]:
+                ax.plot([d["points"]], [d["rows"][label]["time_ms"]], marker, ms=10, label=f"demo map: {label}")
+    ax.axhline(150, color="grey", ls=":", lw=1)
+    ax.axhline(30, color="grey", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("map points")
+    ax.set_ylabel("matching + pruning + RANSAC per query (ms)")
+    ax.set_title(f"query cost vs map size ({doc['machine']})", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--demo-dir", type=Path, help="a presist demo output directory (skipped when not given)")
+    p.add_argument("--map", default="map_oracle", help="map inside --demo-dir (map_oracle)")
+    p.add_argument("--queries", type=int, default=40, help="demo queries timed, spread over the days (40; 0: all)")
+    p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
+    p.add_argument("--k", type=int, nargs="+", default=[10, 5], help="retrieved map images (demo: each; synthetic: the first)")
+    p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
+    p.add_argument("--per-image", type=int, default=1500, help="synthetic: points each map image observes")
+    p.add_argument("--synthetic-queries", type=int, default=5)
+    p.add_argument("--brute-max", type=float, default=1e5, help="brute force only up to this many points")
+    p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
+    p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
+    args = p.parse_args(argv)
+    import platform
+
+    import torch
+
+    dev = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    doc: dict[str, Any] = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.get_num_threads()} threads, {dev}, "
+                                      f"{platform.processor() or platform.machine()}", "load_start": _load()}
+    t0 = time.perf_counter()
+    if args.demo_dir is not None:
+        print(f"demo map ({args.demo_dir}) ...", flush=True)
+        doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats)
+    doc["synthetic"] = []
+    for size in args.sizes:
+        print(f"synthetic map, {int(size):,} points ...", flush=True)
+        doc["synthetic"].append(bench_synthetic(int(size), args.per_image, args.synthetic_queries,
+                                                int(args.brute_max), args.k[0], args.backends))
+    doc["wall_s"] = time.perf_counter() - t0
+    doc["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    write_outputs(args.out, doc)
+    print(f"bench_query: {doc['wall_s']:.0f} s -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
