@@ -3,7 +3,7 @@
 Like hloc's retrieval step, but over the map itself, offline: a tf-idf bag of visual words
 (Sivic & Zisserman 2003, "Video Google"; Nister & Stewenius 2006) whose vocabulary is a spherical
 k-means over the map's own per-point SIFT descriptors (the same trainer ``presist map`` uses for
-its retrieval pairs, ``mapping.sfm._kmeans``). A map image's word histogram counts the words of the
+its retrieval pairs, ``mapping.sfm._kmeans``), flat or as a two-level tree. A map image's word histogram counts the words of the
 3D points it observes; a query's counts the words of its features. The cosine similarity of the
 idf-weighted, L2-normalised histograms ranks the map images; the query is matched against the
 points the top ``k`` observe. Built once per map (at the first query) and held in memory.
@@ -38,15 +38,20 @@ class RetrievalConfig(DictConfig):
     num_words: int = 1024  # vocabulary size (fewer when the map has few points)
     train_size: int = 60000  # map descriptors sampled to train the vocabulary
     iters: int = 8  # k-means iterations
+    points_per_word: int = 30  # at least this many training descriptors per word (caps num_words on small maps)
+    levels: int = 1  # 1: flat vocabulary; 2: a two-level tree (sqrt(num_words) branches per level,
+    # Nister & Stewenius): a feature's word costs 2 sqrt(W) dot products instead of W
     min_matches: int = 30  # fewer correspondences (after pruning) than this: exact full-map fallback
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.method not in RETRIEVAL_METHODS:
             raise RetrievalConfigError(f"method: expected one of {RETRIEVAL_METHODS}, got {self.method!r}")
-        for name in ("k", "num_words", "train_size", "iters"):
+        for name in ("k", "num_words", "train_size", "iters", "points_per_word"):
             if int(getattr(self, name)) < 1:
                 raise RetrievalConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.levels not in (1, 2):
+            raise RetrievalConfigError(f"levels: 1 (flat) or 2 (two-level tree), got {self.levels}")
         if self.min_matches < 0:
             raise RetrievalConfigError(f"min_matches: must be >= 0, got {self.min_matches}")
 
@@ -59,14 +64,49 @@ def _nearest_word(x: np.ndarray, centers: np.ndarray, block: int = 65536) -> np.
     return out
 
 
+class Vocabulary:
+    """Visual words: a flat spherical k-means, or a two-level tree of them."""
+
+    def __init__(self, sample: np.ndarray, num_words: int, levels: int, iters: int, rng: np.random.Generator):
+        from mapping.sfm import _kmeans
+
+        if levels == 1:
+            self.coarse = np.ascontiguousarray(_kmeans(sample, num_words, iters=iters, rng=rng), np.float32)
+            self.fine: np.ndarray | None = None
+            self.size = len(self.coarse)
+            return
+        b = max(2, int(round(np.sqrt(num_words))))
+        self.coarse = np.ascontiguousarray(_kmeans(sample, min(b, len(sample)), iters=iters, rng=rng), np.float32)
+        a = _nearest_word(sample, self.coarse)
+        # Unused leaves stay zero: a zero centre never wins for non-negative SIFT rows.
+        self.fine = np.zeros((len(self.coarse), b, sample.shape[1]), np.float32)
+        for c in range(len(self.coarse)):
+            xs = sample[a == c]
+            if len(xs):
+                self.fine[c, : min(b, len(xs))] = _kmeans(xs, min(b, len(xs)), iters=iters, rng=rng)
+        self.size = len(self.coarse) * b
+
+    def assign(self, x: np.ndarray) -> np.ndarray:
+        c = _nearest_word(x, self.coarse)
+        if self.fine is None:
+            return c
+        b = self.fine.shape[1]
+        out = np.empty(len(x), np.int64)
+        order = np.argsort(c, kind="stable")
+        bounds = np.searchsorted(c[order], np.arange(len(self.coarse) + 1))
+        for j in range(len(self.coarse)):
+            sel = order[bounds[j] : bounds[j + 1]]
+            if len(sel):
+                out[sel] = j * b + _nearest_word(x[sel], self.fine[j])
+        return out
+
+
 class BowIndex:
     """tf-idf bag-of-words index of the map images; ``query`` ranks them, ``candidates`` unites
     the rows of the points the chosen images observe."""
 
     def __init__(self, desc: np.ndarray, image_rows: list[np.ndarray], conf: RetrievalConfig | dict[str, Any] | None = None):
         from scipy.sparse import csr_matrix
-
-        from mapping.sfm import _kmeans
 
         self.conf = RetrievalConfig.from_dict(conf)
         x = np.ascontiguousarray(desc, dtype=np.float32)
@@ -75,9 +115,10 @@ class BowIndex:
         n = len(x)
         sample = x if n <= self.conf.train_size else x[np.sort(rng.choice(n, self.conf.train_size, replace=False))]
         # Enough training points per word for k-means to mean something.
-        k = int(min(self.conf.num_words, max(8, len(sample) // 30), len(sample)))
-        self.centers = np.ascontiguousarray(_kmeans(sample, k, iters=self.conf.iters, rng=rng), dtype=np.float32)
-        self.words = _nearest_word(x, self.centers)  # word of every map point
+        k = int(min(self.conf.num_words, max(8, len(sample) // self.conf.points_per_word), len(sample)))
+        self.vocab = Vocabulary(sample, k, self.conf.levels, self.conf.iters, rng)
+        k = self.vocab.size
+        self.words = self.vocab.assign(x)  # word of every map point
         self.n_points = n
         self.n_images = len(image_rows)
         lens = np.array([len(r) for r in image_rows], np.int64)
@@ -100,7 +141,7 @@ class BowIndex:
         if not len(q) or not self.n_images:
             return np.zeros(self.n_images, np.float32)
         q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-12)
-        h = np.bincount(_nearest_word(q, self.centers), minlength=len(self.centers)).astype(np.float32) * self.idf
+        h = np.bincount(self.vocab.assign(q), minlength=self.vocab.size).astype(np.float32) * self.idf
         h /= max(float(np.linalg.norm(h)), 1e-12)
         return np.asarray(self.image_words @ h).ravel()
 

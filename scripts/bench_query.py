@@ -103,13 +103,16 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
             for im in queries:
                 kp, desc = feats[im.name]
                 Kq, dist, size = query_intrinsics(pmap, ds, im)
+                c0 = time.process_time()
                 r = loc.localize_features(im, kp, desc, Kq, dist, size)
+                r["cpu_s"] = time.process_time() - c0  # all threads of this process
                 if rep == repeats - 1:
                     per.append(r)
         mi = [r["match_info"] for r in per]
         out["rows"][label] = {
             "build_s": build,
             "time_ms": 1e3 * _mean([r["time_s"] for r in per]),
+            "cpu_ms": 1e3 * _mean([r["cpu_s"] for r in per]),
             "match_ms": 1e3 * _mean([r["time_match_s"] for r in per]),
             "retrieval_ms": 1e3 * (_mean([m.get("time_retrieval_s", 0.0) for m in mi]) or 0.0),
             "prune_ms": 1e3 * _mean([r["time_prune_s"] for r in per]),
@@ -195,9 +198,12 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
         tracemalloc.reset_peak()
         times: dict[str, list[float]] = {"match": [], "retrieval": [], "prune": [], "ransac": []}
         inl, found, fallbacks = [], [], 0
+        cpu = []
         for kp, desc, pick in qs:
+            c0 = time.process_time()
             st = mm.match(desc, t_q, w["bank"], pc)
             r = estimate_pose(kp[st.query_idx], w["xyz"][st.map_idx], K, None, RansacConfig(), "ours", SIZE, seed=0)
+            cpu.append(time.process_time() - c0)
             times["match"].append(st.time_match_s)
             times["retrieval"].append(st.info.get("time_retrieval_s", 0.0))
             times["prune"].append(st.time_prune_s)
@@ -210,7 +216,7 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
         tracemalloc.stop()
         ms = {key: 1e3 * float(np.mean(v)) for key, v in times.items()}
         res["rows"][label] = {
-            "build_s": build, "time_ms": ms["match"] + ms["prune"] + ms["ransac"], **{f"{k_}_ms": v for k_, v in ms.items()},
+            "build_s": build, "time_ms": ms["match"] + ms["prune"] + ms["ransac"], "cpu_ms": 1e3 * float(np.mean(cpu)), **{f"{k_}_ms": v for k_, v in ms.items()},
             "inlier_pct": 100 * float(np.mean(inl)), "correct_match_pct": 100 * float(np.mean(found)),
             "fallbacks": fallbacks, "peak_build_mb": peak_build / 2**20, "peak_query_mb": peak_q / 2**20,
         }
@@ -234,25 +240,26 @@ def write_outputs(out: Path, doc: dict[str, Any]) -> None:
         lines += [f"Demo map {d['map']}: {d['points']} points, {d['queries']} queries, "
                   f"{d['features_per_query']:.0f} features/query; "
                   f"load {d['load_before']} -> {d['load_after']}", "",
-                  "| pruning / candidates / backend | query ms | match | (retrieval) | prune | RANSAC | points searched "
-                  "| fallbacks | inl. % | Δ inl. vs full | iter. | localized |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| pruning / candidates / backend | query ms | CPU ms | match | (retrieval) | prune | RANSAC "
+                  "| points searched | fallbacks | inl. % | Δ inl. vs full | iter. | localized | t err |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
             ref = rows[label.split(" / ")[0] + " / full / numpy"]
-            lines.append(f"| {label} | {r['time_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
+            lines.append(f"| {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
                          f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
-                         f"{r['localized_pct']:.0f} % |")
+                         f"{r['localized_pct']:.0f} % | {r['t_err_m']:.3f} m |")
         lines.append("")
     if doc.get("synthetic"):
-        lines += ["| map points | images | method | query ms | match | (retrieval) | prune | RANSAC | correct matches % "
-                  "| build s | peak MB (build / queries) | load |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| map points | images | method | query ms | CPU ms | match | (retrieval) | prune | RANSAC "
+                  "| correct matches % | inl. % | build s | peak MB (build / queries) | load |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in doc["synthetic"]:
             for label, r in s["rows"].items():
-                lines.append(f"| {s['points']:,} | {s['images']} | {label} | {r['time_ms']:.1f} | {r['match_ms']:.1f} | "
+                lines.append(f"| {s['points']:,} | {s['images']} | {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | "
                              f"{r['retrieval_ms']:.1f} | {r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | "
-                             f"{r['correct_match_pct']:.1f} | {r['build_s']:.1f} | "
+                             f"{r['correct_match_pct']:.1f} | {r['inlier_pct']:.1f} | {r['build_s']:.1f} | "
                              f"{r['peak_build_mb']:.0f} / {r['peak_query_mb']:.0f} | {s['load']} |")
         lines.append("")
     lines.append(f"peak RSS of the benchmark process: {doc['peak_rss_mb']:.0f} MB")
@@ -302,17 +309,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--map", default="map_oracle", help="map inside --demo-dir (map_oracle)")
     p.add_argument("--queries", type=int, default=40, help="demo queries timed, spread over the days (40; 0: all)")
     p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
-    p.add_argument("--k", type=int, nargs="+", default=[10, 5], help="retrieved map images (demo: each; synthetic: the first)")
+    p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
     p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
     p.add_argument("--per-image", type=int, default=1500, help="synthetic: points each map image observes")
     p.add_argument("--synthetic-queries", type=int, default=5)
-    p.add_argument("--brute-max", type=float, default=1e5, help="brute force only up to this many points")
+    p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
+    p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
     args = p.parse_args(argv)
     import platform
 
     import torch
+
+    if args.threads > 0:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.threads)
+        torch.set_num_threads(args.threads)
 
     dev = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     doc: dict[str, Any] = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.get_num_threads()} threads, {dev}, "

@@ -113,10 +113,12 @@ def _image_world(rng: np.random.Generator, n_images: int = 30, per_image: int = 
     return ref, image_rows
 
 
-def test_bow_retrieval_finds_the_image_the_query_sees():
+@pytest.mark.parametrize("levels", [1, 2])
+def test_bow_retrieval_finds_the_image_the_query_sees(levels):
     rng = np.random.default_rng(4)
     ref, image_rows = _image_world(rng)
-    index = BowIndex(ref, image_rows, {"num_words": 64, "k": 3})
+    index = BowIndex(ref, image_rows, {"num_words": 64, "k": 3, "levels": levels})
+    assert index.vocab.size == 64 and index.words.max() < 64
     seen = image_rows[17][10:110]
     q = _unit(ref[seen] + 0.02 * rng.normal(size=(len(seen), 128)))
     images, scores = index.query(q)
@@ -174,5 +176,7 @@ def test_bad_options():
         MatchConfig(retrieval={"method": "netvlad"})
     with pytest.raises(RetrievalConfigError, match="k"):
         RetrievalConfig(k=0)
+    with pytest.raises(RetrievalConfigError, match="levels"):
+        RetrievalConfig(levels=3)
     with pytest.raises(RetrievalConfigError, match="unknown|known"):
         RetrievalConfig.from_dict({"kk": 3})
