@@ -81,6 +81,10 @@ def test_workers_give_the_serial_rows(tiny):
     par = localize(pmap, ds, conf, progress=False, feature_cache=root / "features", workers=2)
     assert [r["image"] for r in par] == [r["image"] for r in serial]
     assert _strip(par) == _strip(serial)
+    # The torch matcher in forked workers gives the numpy rows too.
+    tconf = {**conf, "match": {**conf["match"], "backend": "torch", "device": "cpu"}}
+    torch_par = localize(pmap, ds, tconf, progress=False, feature_cache=root / "features", workers=2)
+    assert _strip(torch_par) == _strip(serial)
 
 
 def test_cli_options(tiny, capsys):
