@@ -15,7 +15,8 @@ against (all of them, or the points seen by the ``k`` map images most similar to
 then drop matched points with low survival) or the candidates before matching (ratio test among the
 surviving points only). Pruning before matching over the whole map keeps one cached sub-matrix of
 the kept rows and masks (distance +inf) the rows that dropped out since it was gathered, so nothing
-is rebuilt per query; the mask is exact, so results equal a fresh search over the kept rows.
+is rebuilt per query; the mask is exact, so results equal a fresh search over the kept rows
+(a FLANN index skips the masked rows among its ``FLANN_MASK_KNN`` nearest: approximate, like FLANN).
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from persistence.config import DictConfig
 from .retrieval import RetrievalConfig
 
 METHODS = ("auto", "brute", "flann")
+FLANN_MASK_KNN = 8  # neighbours a masked FLANN search takes before dropping the masked ones
 BACKENDS = ("numpy", "torch")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -288,12 +290,24 @@ class DescriptorMatcher:
                 f"query descriptors have {q.shape[1]} dimensions, the map's have {self.ref.shape[1]}"
             )
         if self._flann is not None:
-            if keep is not None:
-                raise ValueError("a FLANN index cannot mask rows; build it over the kept rows")
             if not len(q):
                 return np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32)
-            idx, d2 = self._flann.knnSearch(q, 2, params={"checks": self.conf.flann_checks})
-            return idx.astype(np.int64), d2.astype(np.float32)
+            if keep is None:
+                idx, d2 = self._flann.knnSearch(q, 2, params={"checks": self.conf.flann_checks})
+                return idx.astype(np.int64), d2.astype(np.float32)
+            # A kd-forest cannot mask rows: take FLANN_MASK_KNN neighbours and keep the first two
+            # unmasked ones (inf where fewer are left; approximate, like FLANN itself).
+            kk = min(FLANN_MASK_KNN, len(self.ref))
+            idx, d2 = self._flann.knnSearch(q, kk, params={"checks": self.conf.flann_checks})
+            idx = idx.astype(np.int64)
+            d2 = np.where(keep[idx.clip(0, len(keep) - 1)] & (idx >= 0), d2, np.inf).astype(np.float32)
+            order = np.argsort(d2, axis=1, kind="stable")[:, :2]
+            out_i = np.take_along_axis(idx, order, 1)
+            out_d = np.take_along_axis(d2, order, 1)
+            if out_i.shape[1] < 2:
+                out_i = np.c_[out_i, np.zeros((len(q), 1), np.int64)]
+                out_d = np.c_[out_d, np.full((len(q), 1), np.inf, np.float32)]
+            return out_i, out_d
         assert self._exact is not None
         return self._exact.search(q, keep)
 
@@ -401,9 +415,6 @@ class MapMatcher:
                 sub_keep = keep[rows]
                 info["cache"] = "hit"
                 return rows, matcher, (None if sub_keep.all() else sub_keep)
-            if matcher.method == "flann" and np.array_equal(keep, in_rows):
-                info["cache"] = "hit"
-                return rows, matcher, None
         rows = np.flatnonzero(keep)
         matcher = self._sub_matcher(rows)
         self._pcache = (rows, matcher, keep.copy())

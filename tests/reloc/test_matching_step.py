@@ -90,6 +90,26 @@ def test_prune_before_matching_cache_is_exact_as_the_kept_set_changes():
     assert caches[3] == "gathered" and caches[4] == "gathered"
 
 
+def test_masked_flann_skips_the_masked_rows():
+    rng = np.random.default_rng(6)
+    ref, q, pick = _planted(rng, 3000, 200, 0)
+    keep = np.ones(3000, bool)
+    keep[pick[:50]] = False  # the targets of the first 50 queries have gone
+    m = DescriptorMatcher(ref, {"method": "flann"}).match(q, keep)
+    assert keep[m.map_idx].all()
+    hit = m.map_idx == pick[m.query_idx]
+    assert hit[m.query_idx >= 50].all() and len(m) >= 0.9 * 150
+    # In the matching step: one FLANN index, masked, reused while the kept set shrinks.
+    bank = _bank(rng, 3000)
+    mm = MapMatcher(ref, {"method": "auto", "flann_above": 1000})
+    pc = PruneConfig(threshold=0.25)
+    steps = [mm.match(q, t, bank, pc) for t in (4 * DAY, 4.05 * DAY)]
+    assert [s.info["cache"] for s in steps] == ["gathered", "hit"]
+    assert mm._pcache[1].method == "flann"
+    for t, st in zip((4 * DAY, 4.05 * DAY), steps):
+        assert prune(bank, t, st.map_idx, pc).keep.all()
+
+
 def test_prune_after_matching_keeps_the_full_map_ratio_test():
     rng = np.random.default_rng(3)
     ref, q, _ = _planted(rng, 800, 200, 50)
