@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -26,7 +27,7 @@ def _init_worker(threads: int) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(threads)  # BLAS (and OpenMP) pools of this process
-    if "torch" in __import__("sys").modules:
+    if "torch" in sys.modules:  # only when this run uses it (importing torch costs seconds)
         import torch
 
         torch.set_num_threads(threads)
