@@ -290,9 +290,10 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
             if label in d["rows"]:
                 ax.plot([d["points"]], [d["rows"][label]["time_ms"]], marker, ms=10, label=f"demo map: {label}")
     ax.axhline(150, color="grey", ls=":", lw=1)
-    ax.text(ax.get_xlim()[0], 150, " goal 1e6 points: 150 ms", fontsize=7, va="bottom", color="grey")
+    ax.text(0.01, 150, "goal 1e6 points: 150 ms", fontsize=7, va="bottom", color="grey",
+            transform=ax.get_yaxis_transform())
     ax.axhline(30, color="grey", ls=":", lw=1)
-    ax.text(ax.get_xlim()[0], 30, " goal demo: 30 ms", fontsize=7, va="bottom", color="grey")
+    ax.text(0.01, 30, "goal demo: 30 ms", fontsize=7, va="bottom", color="grey", transform=ax.get_yaxis_transform())
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("map points")
@@ -319,7 +320,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
     p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
+    p.add_argument("--replot", type=Path, metavar="JSON", help="only redraw tables and plot from a bench_query.json")
     args = p.parse_args(argv)
+    if args.replot is not None:
+        write_outputs(args.out, json.loads(args.replot.read_text()))
+        return 0
     import platform
 
     import torch
