@@ -47,7 +47,6 @@ from .localize import (
     query_intrinsics,
     select_queries,
 )
-from .matching import Matches
 
 PIXELS = ("opencv", "colmap")
 
@@ -238,34 +237,20 @@ def write_correspondences(path: str | os.PathLike, queries: Iterable[QueryCorres
 # ----------------------------------------------------------------------------- localizing
 
 
-class _FixedMatcher:
-    """Stands in for the descriptor matcher: the given correspondences are the matches."""
-
-    def __init__(self, map_rows: np.ndarray):
-        self.rows = np.asarray(map_rows, dtype=np.int64)
-
-    def match(self, query: np.ndarray) -> Matches:
-        n = len(self.rows)
-        return Matches(np.arange(n, dtype=np.int64), self.rows, np.zeros(n, dtype=np.float32))
-
-
 class CorrespondenceLocalizer(Localizer):
     """The Localizer's pruning -> RANSAC -> refinement -> evaluation path on given 2D–3D matches."""
 
     def localize_correspondences(self, ds: Any, im: Any, corr: QueryCorrespondences) -> dict[str, Any]:
-        if self.conf.prune.enabled and self.conf.prune.before_matching:
-            raise CorrespondenceError("--prune-before-matching does not apply to given correspondences "
-                                      "(they are pruned after matching, as they come)")
         if corr.time is not None and corr.time != im.time:
             im = dataclasses.replace(im, time=float(corr.time))
         rows = self.pmap.rows_of(corr.point3D_ids)  # unknown ids: MapError naming them
         K, dist, size = query_intrinsics(self.pmap, ds, im)
-        self._matcher = _FixedMatcher(rows)
+        self.given_rows = rows  # the given matches replace descriptor matching (pruned after, as they come)
         try:
-            # Descriptors are unused by the fixed matcher; one column keeps the shape checks happy.
+            # Descriptors are unused with given rows; one column keeps the shape checks happy.
             row = self.localize_features(im, corr.points2D, np.ones((len(rows), 1), np.float32), K, dist, size)
         finally:
-            self._matcher = None
+            self.given_rows = None
         row["time_features_s"] = None
         return row
 
@@ -407,6 +392,9 @@ def run_correspondences(args: Any, conf: LocalizeConfig) -> tuple[list[dict[str,
     """(rows, config) for ``presist localize`` when correspondences were given, else None (the SIFT path)."""
     if getattr(args, "correspondences", None) is None and getattr(args, "hloc", None) is None:
         return None
+    if getattr(args, "prune_before_matching", False):
+        raise CorrespondenceError("--prune-before-matching does not apply to given correspondences "
+                                  "(they are pruned as they come, after matching)")
     conf = correspondence_method(conf)
     rows = localize_correspondences_to_file(args.map, args.dataset, args.out, args.correspondences,
                                             tuple(args.hloc) if args.hloc else None, conf, args.images)

@@ -152,8 +152,8 @@ class Localizer:
         self.sift = self.conf.sift if self.conf.sift is not None else map_sift_conf(pmap)
         self.t_map = map_time(pmap)
         self.st_time = map_st_time(pmap)
-        self._matcher: DescriptorMatcher | None = None
         self._map_matcher: MapMatcher | None = None
+        self.given_rows: np.ndarray | None = None  # set per query by reloc.correspondences
 
     @property
     def matcher(self) -> DescriptorMatcher:
@@ -220,10 +220,21 @@ class Localizer:
         """Matching -> pruning -> RANSAC -> errors for one query's features (OpenCV pixels)."""
         conf = self.conf
         qdesc = descriptors_to_float(qdesc)  # same unit-L2 float rows as the map's
-        step = self.map_matcher.match(qdesc, im.time, self.pmap.bank, conf.prune)
-        q_idx, map_idx, n_matches, n_kept = step.query_idx, step.map_idx, step.n_matches, step.n_kept
-        t_match, t_prune = step.time_match_s, step.time_prune_s
-        matched = getattr(self.map_matcher, "last_matched", (q_idx, map_idx))  # for reloc.viz
+        if self.given_rows is not None:
+            # Another matcher's correspondences (reloc.correspondences): keypoint i <-> map row i,
+            # pruned as they come.
+            q_idx, map_idx = np.arange(len(self.given_rows), dtype=np.int64), self.given_rows
+            matched, n_matches, t_match, t_prune = (q_idx, map_idx), len(q_idx), 0.0, 0.0
+            info: dict[str, Any] = {"given": True}
+            if conf.prune.enabled:
+                pr = prune(self.pmap.bank, im.time, map_idx, conf.prune)
+                q_idx, map_idx, t_prune = q_idx[pr.keep], map_idx[pr.keep], pr.time_s
+            n_kept = len(q_idx)
+        else:
+            step = self.map_matcher.match(qdesc, im.time, self.pmap.bank, conf.prune)
+            q_idx, map_idx, n_matches, n_kept = step.query_idx, step.map_idx, step.n_matches, step.n_kept
+            t_match, t_prune, info = step.time_match_s, step.time_prune_s, step.info
+            matched = getattr(self.map_matcher, "last_matched", (q_idx, map_idx))  # for reloc.viz
 
         rconf = conf.ransac
         res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
@@ -262,8 +273,9 @@ class Localizer:
             "estimator": conf.estimator,
             "refine": rconf.refine,
             "threshold": conf.prune.threshold if conf.prune.enabled else None,
-            "prune_before_matching": bool(conf.prune.enabled and conf.prune.before_matching),
-            "match_info": {k: v for k, v in step.info.items() if k != "cache"},
+            "prune_before_matching": bool(conf.prune.enabled and conf.prune.before_matching
+                                          and self.given_rows is None),
+            "match_info": {k: v for k, v in info.items() if k != "cache"},
             "cam_from_map": pose,
         }
 

@@ -29,7 +29,8 @@ def main() -> int:
 
     args.work.mkdir(parents=True, exist_ok=True)
     pm, ds = PersistentMap.load(args.map), load(args.dataset)
-    conf = {"prune": {"threshold": args.threshold}}
+    # Given matches are pruned as they come: the reference prunes after matching too.
+    conf = {"prune": {"threshold": args.threshold, "before_matching": False}}
     t0 = time.perf_counter()
     ref = localize_to_file(pm, ds, args.work / "sift.jsonl", conf, progress=False,
                            feature_cache=args.work / "features")

@@ -87,9 +87,11 @@ def test_own_matches_fed_back_give_the_same_results(tiny, tmp_path, suffix):
     ds_dir, _, mapdir = tiny
     pm, ds = PersistentMap.load(mapdir), load(ds_dir)
     out = tmp_path / "results.jsonl"
-    ref = localize_to_file(pm, ds, out, {}, progress=False)
+    # Given matches are pruned as they come (after matching): compare with SIFT pruned after matching.
+    after = {"prune": {"before_matching": False}}
+    ref = localize_to_file(pm, ds, out, after, progress=False)
     corr = export_matches(pm, ds, tmp_path / f"corr.{suffix}")
-    got = localize_correspondences_to_file(pm, ds, out, corr, progress=False)
+    got = localize_correspondences_to_file(pm, ds, out, corr, conf=after, progress=False)
     assert [r["image"] for r in got] == [r["image"] for r in ref] and sum(r["success"] for r in ref) >= 3
     for a, b in zip(ref, got):
         assert {k: a[k] for k in SAME} == {k: b[k] for k in SAME}
