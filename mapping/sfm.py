@@ -13,13 +13,14 @@ matched, a finished model for the same images and matches) and skips it.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -31,8 +32,9 @@ from persistence.atomic import atomic_write_text
 from persistence.config import DictConfig
 from mapping.features import resolve_conf, sift_options
 
-MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
+MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial", "odometry")
 POSES = ("auto", "sfm", "known")
+ODOMETRY = ("auto", "off")
 
 
 class SfMError(RuntimeError):
@@ -50,7 +52,22 @@ class SfMConfig(DictConfig):
     # disagrees with the poses after the Sim3, triangulate with the poses instead (and say so).
     poses: str = "auto"
     auto_min_registered: float = 0.9  # fraction of the map images
-    auto_max_center_error: float = 0.05  # median centre error / extent of the true centres
+    # The --poses auto acceptance test (see check_sfm): the failing demo run of issue 13 had a
+    # bent model at 4.6 % median / 40 % max centre error and 3.9 / 11.4 deg rotation error;
+    # a good SfM model of the synthetic store is at 0.4 % / 3 % and 0.1 / 0.5 deg.
+    auto_max_center_error: float = 0.02  # median centre error / extent of the true centres
+    auto_max_center_error_max: float = 0.10  # worst camera centre / extent
+    auto_max_rotation_error_deg: float = 1.0  # median rotation error
+    auto_max_rotation_error_max_deg: float = 5.0  # worst rotation error
+    # odometry: DATASET/odometry.jsonl (mapping.odometry). auto: when every map image has an
+    # odometry pose, pairs come from it (matcher "odometry") and its centres are COLMAP
+    # position priors in bundle adjustment. off: ignore the file.
+    odometry: str = "auto"
+    # Deterministic: same database + options -> same model. COLMAP's multi-threaded bundle
+    # adjustment and registration are not reproducible run to run; one mapping thread is.
+    # Feature extraction and matching are per image / per pair (and seeded), so they keep
+    # num_threads.
+    deterministic: bool = True
     spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
     spatial_max_angle_deg: float = 75.0
     known_max_reproj_error: float = 4.0  # pixels
@@ -79,6 +96,8 @@ class SfMConfig(DictConfig):
             raise ValueError(f"matcher {self.matcher!r}: choose one of {', '.join(MATCHERS)}")
         if self.poses not in POSES:
             raise ValueError(f"poses {self.poses!r}: choose one of {', '.join(POSES)}")
+        if self.odometry not in ODOMETRY:
+            raise ValueError(f"odometry {self.odometry!r}: choose one of {', '.join(ODOMETRY)}")
 
 
 @dataclass
@@ -215,11 +234,13 @@ def extract(
 # ----------------------------------------------------------------------------- pairs
 
 
-def choose_matcher(config: SfMConfig, n: int) -> str:
+def choose_matcher(config: SfMConfig, n: int, has_odometry: bool = False) -> str:
     if config.matcher != "auto":
         return config.matcher
     if n <= config.exhaustive_max_images:
         return "exhaustive"
+    if has_odometry and config.poses != "known":
+        return "odometry"
     return "spatial" if config.poses == "known" else "sequential"
 
 
@@ -316,11 +337,18 @@ def retrieval_neighbours(images: Sequence[ImageRecord], config: SfMConfig) -> in
 
 
 def make_pairs(
-    images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path
+    images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path,
+    odometry: Mapping[str, Any] | None = None,
 ) -> list[tuple[str, str]]:
     order = [im.name for im in sorted(images, key=lambda r: (r.time, r.name))]
     if matcher == "exhaustive":
         return exhaustive_pairs(order)
+    if matcher == "odometry":
+        if odometry is None:
+            raise SfMError("the odometry matcher needs DATASET/odometry.jsonl (see mapping/odometry.py)")
+        # The noisy odometry poses, never the dataset's cam_from_world (ground truth).
+        odo_images = [replace(im, cam_from_world=odometry[im.name].cam_from_world) for im in images]
+        return spatial_pairs(odo_images, config.spatial_num_images, config.spatial_max_angle_deg)
     if matcher == "spatial":
         missing = [im.name for im in images if im.cam_from_world is None]
         if missing:
@@ -386,12 +414,25 @@ def match(
 # ----------------------------------------------------------------------------- mapping
 
 
-def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig) -> dict[str, Any]:
+def _odometry_digest(images: Sequence[ImageRecord], odometry: Mapping[str, Any] | None) -> str | None:
+    if odometry is None:
+        return None
+    h = hashlib.sha256()
+    for im in sorted(images, key=lambda r: r.name):
+        o = odometry[im.name]
+        h.update(im.name.encode() + np.asarray(o.cam_from_world, np.float64).tobytes() + repr(o.position_sigma_m).encode())
+    return h.hexdigest()[:16]
+
+
+def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig,
+                 odometry: Mapping[str, Any] | None = None) -> dict[str, Any]:
     with pycolmap.Database.open(db_path) as db:
         num_verified = int(db.num_verified_image_pairs())
         num_inliers = int(db.num_inlier_matches())
         cameras = {str(int(c.camera_id)): [float(v) for v in c.params] for c in db.read_all_cameras()}
     return {
+        "odometry": _odometry_digest(images, odometry),
+        "deterministic": config.deterministic,
         "cameras": cameras,
         "images": sorted(im.name for im in images),
         "num_verified_pairs": num_verified,
@@ -405,9 +446,30 @@ def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig
     }
 
 
-def _auto_key(images: Sequence[ImageRecord], work: Path, config: SfMConfig) -> dict[str, Any]:
-    return {**_mapping_key(images, work / "database.db", config), "poses": "auto",
-            "auto_min_registered": config.auto_min_registered, "auto_max_center_error": config.auto_max_center_error}
+def _auto_key(images: Sequence[ImageRecord], work: Path, config: SfMConfig,
+              odometry: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    return {**_mapping_key(images, work / "database.db", config, odometry), "poses": "auto",
+            "auto_min_registered": config.auto_min_registered, "auto_max_center_error": config.auto_max_center_error,
+            "auto_max_center_error_max": config.auto_max_center_error_max,
+            "auto_max_rotation_error_deg": config.auto_max_rotation_error_deg,
+            "auto_max_rotation_error_max_deg": config.auto_max_rotation_error_max_deg}
+
+
+def write_pose_priors(db_path: Path, images: Sequence[ImageRecord], odometry: Mapping[str, Any]) -> int:
+    """The odometry centres as COLMAP position priors (CARTESIAN, covariance sigma^2 I); replaces old ones."""
+    with pycolmap.Database.open(db_path) as db:
+        dbims = _db_images(db)
+        db.clear_pose_priors()
+        for im in images:
+            o = odometry[im.name]
+            prior = pycolmap.PosePrior(
+                corr_data_id=dbims[im.name].data_id,
+                position=np.asarray(o.center, dtype=np.float64),
+                position_covariance=np.eye(3) * float(o.position_sigma_m) ** 2,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
+            )
+            db.write_pose_prior(prior)
+        return int(db.num_pose_priors())
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -441,11 +503,17 @@ RELAXED_INIT = {
 
 
 def _pipeline_options(
-    ds: Dataset, images: Sequence[ImageRecord], camera_ids: Mapping[str, int], config: SfMConfig
+    ds: Dataset, images: Sequence[ImageRecord], camera_ids: Mapping[str, int], config: SfMConfig,
+    use_priors: bool = False,
 ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_num_matches = config.min_num_matches
-    opts.num_threads = config.num_threads
+    opts.num_threads = 1 if config.deterministic else config.num_threads
+    opts.mapper.num_threads = opts.num_threads
+    # Position priors from odometry: BA keeps camera centres near them (sigma from the
+    # covariance), so one wrong loop cannot bend the model; the model comes out in the
+    # odometry frame.
+    opts.use_prior_position = use_priors
     opts.random_seed = config.seed
     opts.mapper.random_seed = config.seed
     opts.triangulation.random_seed = config.seed
@@ -483,13 +551,14 @@ def reconstruct(
     config: SfMConfig,
     reused: list[str],
     notes: list[str] | None = None,
+    odometry: Mapping[str, Any] | None = None,
 ) -> tuple[pycolmap.Reconstruction, int]:
     """Incremental mapping; retried with a relaxed initialization (and other seeds) while
     fewer than ``config.retry_below_fraction`` of the images register."""
     db_path = work / "database.db"
     sparse = work / "sparse"
     done_path = sparse / "done.json"
-    key = {**_mapping_key(images, db_path, config), "poses": "sfm"}
+    key = {**_mapping_key(images, db_path, config, odometry), "poses": "sfm"}
     if done_path.exists():
         try:
             done = json.loads(done_path.read_text())
@@ -507,6 +576,8 @@ def reconstruct(
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir(parents=True)
+    if odometry is not None:
+        write_pose_priors(db_path, images, odometry)
 
     best: tuple[pycolmap.Reconstruction, int] | None = None
     best_attempt, best_dirs = "", []
@@ -516,7 +587,7 @@ def reconstruct(
         (f"relaxed-seed{config.seed + i}", RELAXED_INIT, config.seed + i) for i in range(config.mapping_retries)
     ]
     for attempt, overrides, seed in attempts:
-        opts = _pipeline_options(ds, images, camera_ids, config)
+        opts = _pipeline_options(ds, images, camera_ids, config, use_priors=odometry is not None)
         opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = seed
         for dotted, value in overrides.items():
             group, name = dotted.split(".")
@@ -630,16 +701,17 @@ def run_sfm(
     camera_ids = extract(ds, images, work, cfg, reused)
     timings["sift_s"] = time.perf_counter() - t
 
+    notes: list[str] = []
+    odometry = load_odometry_for(ds, images, cfg, notes)
     t = time.perf_counter()
-    matcher = choose_matcher(cfg, len(images))
-    pairs = make_pairs(images, matcher, cfg, work / "database.db")
+    matcher = choose_matcher(cfg, len(images), odometry is not None)
+    pairs = make_pairs(images, matcher, cfg, work / "database.db", odometry)
     timings["pairs_s"] = time.perf_counter() - t
     t = time.perf_counter()
     num_pairs = match(pairs, work, cfg, reused)
     timings["matching_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    notes: list[str] = []
     has_poses = all(im.cam_from_world is not None for im in images)
     poses, check = cfg.poses, None
     if poses == "auto":
@@ -647,8 +719,8 @@ def run_sfm(
         auto_path = work / "auto.json"
         prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
-            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
-        elif prev is not None and prev.get("key") == _auto_key(images, work, cfg):
+            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+        elif prev is not None and prev.get("key") == _auto_key(images, work, cfg, odometry):
             # The fallback's extra matches changed the database, so the SfM attempt's own
             # cache key no longer matches: reuse the decision instead of mapping again.
             check = prev["check"]
@@ -658,15 +730,9 @@ def run_sfm(
                          "map poses (--poses known)")
         else:
             try:
-                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
                 check = compare_with_poses(rec, images)
-                why = None
-                if check["registered_fraction"] < cfg.auto_min_registered:
-                    why = (f"registered {check['registered']}/{len(images)} images "
-                           f"(< {100 * cfg.auto_min_registered:.0f}%)")
-                elif check["center_error_median_rel"] > cfg.auto_max_center_error:
-                    why = (f"camera centres {100 * check['center_error_median_rel']:.1f}% of the extent off the "
-                           f"dataset's poses after the Sim3 (> {100 * cfg.auto_max_center_error:.0f}%)")
+                why = check_sfm(check, cfg, len(images))
             except SfMError as e:
                 why = f"failed ({e})"
                 check = {"error": str(e)}
@@ -681,14 +747,14 @@ def run_sfm(
                     dt = time.perf_counter() - t_match
                     timings["matching_s"] += dt
                     t += dt  # keep mapping_s for mapping
-                atomic_write_text(auto_path, json.dumps({"key": _auto_key(images, work, cfg), "check": check},
+                atomic_write_text(auto_path, json.dumps({"key": _auto_key(images, work, cfg, odometry), "check": check},
                                                         indent=1, default=float) + "\n")
     if poses == "known":
         rec, num_models = triangulate_known(ds, images, work, camera_ids, cfg, reused)
         if cfg.poses == "known":
             notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
     elif poses == "sfm" and cfg.poses == "sfm":
-        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
     timings["mapping_s"] = time.perf_counter() - t
     for line in reused:
         log(f"reused: {line}")
@@ -698,10 +764,64 @@ def run_sfm(
                      notes, poses, check)
 
 
+def load_odometry_for(ds: Dataset, images: Sequence[ImageRecord], config: SfMConfig,
+                      notes: list[str]) -> dict[str, Any] | None:
+    """DATASET/odometry.jsonl for the map images when config.odometry is auto and it covers them all."""
+    if config.odometry == "off":
+        return None
+    from mapping.odometry import OdometryError, read_odometry
+
+    try:
+        odo = read_odometry(ds.root)
+    except OdometryError as e:
+        raise SfMError(f"{e} (fix the file, or map with odometry off)") from None
+    if odo is None:
+        return None
+    missing = [im.name for im in images if im.name not in odo]
+    if missing:
+        notes.append(f"odometry.jsonl lacks {len(missing)} of {len(images)} map images (first {missing[0]}): "
+                     "not used (pairs and priors need every image)")
+        return None
+    sig = sorted({odo[im.name].position_sigma_m for im in images})
+    notes.append(f"odometry: {len(images)} map poses from odometry.jsonl (position sigma {sig[0]:g}"
+                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and position priors")
+    return {im.name: odo[im.name] for im in images}
+
+
+def check_sfm(check: Mapping[str, Any], config: SfMConfig, n_images: int) -> str | None:
+    """Why an SfM model fails the --poses auto test against the dataset's poses, or None.
+
+    A model is accepted when it registers >= auto_min_registered of the map images and, after
+    the Sim3, its camera centres are within auto_max_center_error (median) and
+    auto_max_center_error_max (worst) of the extent of the true centres and its rotations within
+    auto_max_rotation_error_deg (median) and auto_max_rotation_error_max_deg (worst). The median
+    alone passed a bent model (issue 13: 4.6 % median centre error against a 5 % threshold, while
+    its rotations were 3.9 deg off at the median and 11.4 deg at worst); a bend shows in the
+    rotations and the worst cameras first, and rotation errors above a degree put the map's
+    points (and every pose localized against them) visibly off.
+    """
+    reasons = []
+    if check["registered_fraction"] < config.auto_min_registered:
+        reasons.append(f"registered {check['registered']}/{n_images} images (< {100 * config.auto_min_registered:.0f}%)")
+    rel = check.get("center_error_median_rel", float("inf"))
+    if not math.isfinite(rel):
+        return "; ".join(reasons + ["no Sim3 to the dataset's poses could be fitted"])
+    limits = (
+        ("center_error_median_rel", config.auto_max_center_error, 100.0, "% of the extent", "median camera centre"),
+        ("center_error_max_rel", config.auto_max_center_error_max, 100.0, "% of the extent", "worst camera centre"),
+        ("rotation_error_median_deg", config.auto_max_rotation_error_deg, 1.0, " deg", "median rotation"),
+        ("rotation_error_max_deg", config.auto_max_rotation_error_max_deg, 1.0, " deg", "worst rotation"),
+    )
+    for key, limit, scale, unit, what in limits:
+        v = check.get(key)
+        if v is not None and v > limit:
+            reasons.append(f"{what} {scale * v:.2f}{unit} off the dataset's poses after the Sim3 "
+                           f"(> {scale * limit:g}{unit})")
+    return "; ".join(reasons) if reasons else None
+
+
 def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecord]) -> dict[str, Any]:
     """How an SfM model agrees with the images' given poses (after a Sim3)."""
-    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
-
     by_name = {im.name: im for im in images}
     est, gt = [], []
     for im in rec.images.values():
@@ -709,9 +829,19 @@ def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecor
         if im.has_pose and r is not None and r.cam_from_world is not None:
             est.append(np.asarray(im.cam_from_world().matrix()))
             gt.append(r.cam_from_world)
-    out: dict[str, Any] = {"registered": len(est), "registered_fraction": len(est) / max(1, len(images))}
-    all_gt = np.stack([r.cam_from_world for r in images if r.cam_from_world is not None])
-    centers = -np.einsum("nji,nj->ni", all_gt[:, :, :3], all_gt[:, :, 3])
+    all_gt = [r.cam_from_world for r in images if r.cam_from_world is not None]
+    return compare_poses(est, gt, all_gt, len(images))
+
+
+def compare_poses(est: Sequence[np.ndarray], gt: Sequence[np.ndarray], all_gt: Sequence[np.ndarray],
+                  n_images: int) -> dict[str, Any]:
+    """Registered cam_from_world poses ``est`` against their given poses ``gt`` after a Sim3:
+    centre errors (absolute and / extent of all given centres) and rotation errors, median and max."""
+    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
+
+    out: dict[str, Any] = {"registered": len(est), "registered_fraction": len(est) / max(1, n_images)}
+    G = np.stack(all_gt)
+    centers = -np.einsum("nji,nj->ni", G[:, :, :3], G[:, :, 3])
     extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
     out["gt_extent"] = extent
     try:
@@ -722,8 +852,10 @@ def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecor
         out["center_error_median_rel"] = float("inf")
         return out
     dc, dr = pose_errors([sim3.transform_pose(P) for P in est], gt)
-    out.update(center_error_median=float(np.median(dc)), rotation_error_median_deg=float(np.median(dr)),
-               center_error_median_rel=float(np.median(dc) / extent) if extent > 0 else 0.0)
+    out.update(center_error_median=float(np.median(dc)), center_error_max=float(np.max(dc)),
+               rotation_error_median_deg=float(np.median(dr)), rotation_error_max_deg=float(np.max(dr)),
+               center_error_median_rel=float(np.median(dc) / extent) if extent > 0 else 0.0,
+               center_error_max_rel=float(np.max(dc) / extent) if extent > 0 else 0.0)
     return out
 
 

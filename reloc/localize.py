@@ -109,6 +109,16 @@ def _fingerprint(pmap: Any) -> str:
     return f"{root}|{stamp}"
 
 
+def map_fields(pmap: Any) -> dict[str, Any]:
+    """The map a result came from and its alignment errors, so presist report can show them."""
+    from reloc.report import map_quality
+
+    root = getattr(pmap, "root", None)
+    meta = getattr(pmap, "meta", None) or {}
+    path = str(Path(root).resolve()) if root is not None else None
+    return {"map": path, "map_alignment": map_quality(meta.get("alignment"), meta.get("poses"), path)}
+
+
 def query_intrinsics(pmap: Any, ds: Any, im: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """(K, dist, (w, h)) of the query camera: the dataset's, else the map's refined camera."""
     cam = ds.cameras[im.camera]
@@ -189,6 +199,7 @@ class Localizer:
         K, dist, size = query_intrinsics(self.pmap, ds, im)
         row = self.localize_features(im, kp, qdesc, K, dist, size)
         row["time_features_s"] = t_feat
+        row.update(map_fields(self.pmap))
         return row
 
     def localize_features(

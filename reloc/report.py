@@ -6,6 +6,13 @@ correspondence at all or an estimator that does not count iterations, are left o
 ``t_err_m`` and ``r_err_deg`` are medians over the queries that were localized and have ground
 truth, ``localized`` is the fraction of queries with a pose, ``query_time_s`` the mean per-query
 time (matching + pruning + RANSAC) and ``st_time_s`` the map's S_T aggregation time.
+``iterations_median`` is the median beside the mean (a few hard queries set the mean).
+
+``map`` is the quality of the map the method's queries were localized against (``map_quality``):
+how it was posed (sfm / known) and its camera-centre and rotation errors against the ground
+truth after the Sim3, from the results lines' ``map_alignment`` (written by ``presist
+localize``) or else the ``map.json`` at their ``map`` path. A pose error can never be better
+than the map's own, so a bent map shows in the table next to the pose errors.
 """
 from __future__ import annotations
 
@@ -70,6 +77,32 @@ def _median(vals: list[float | None]) -> float | None:
     return float(np.median(v)) if v else None
 
 
+def map_quality(alignment: dict[str, Any] | None, poses: str | None = None,
+                path: str | None = None) -> dict[str, Any] | None:
+    """The few numbers of map.json's ``alignment`` a report shows (None without an alignment)."""
+    if not isinstance(alignment, dict) or not alignment.get("aligned"):
+        return None
+    keys = ("num_images", "center_error_median", "center_error_max", "center_error_median_rel",
+            "rotation_error_median_deg", "rotation_error_max_deg", "gt_extent")
+    return {"path": path, "poses": poses, **{k: alignment.get(k) for k in keys}}
+
+
+def _map_of(rs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    for r in rs:
+        q = r.get("map_alignment")
+        if isinstance(q, dict):
+            return q
+    for r in rs:
+        p = r.get("map")
+        if isinstance(p, str):
+            try:
+                meta = json.loads((Path(p) / "map.json").read_text())
+            except (OSError, json.JSONDecodeError):
+                continue
+            return map_quality(meta.get("alignment"), meta.get("poses"), p)
+    return None
+
+
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     by_method: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
@@ -82,6 +115,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "query_time_s": _mean([_num(r.get("time_s")) for r in rs]),
             "inlier_ratio": _mean([_num(r.get("inlier_ratio")) for r in rs]),
             "iterations": _mean([_num(r.get("iterations")) for r in rs]),
+            "iterations_median": _median([_num(r.get("iterations")) for r in rs]),
             "t_err_m": _median([_num(r.get("t_err")) for r in ok]),
             "r_err_deg": _median([_num(r.get("r_err_deg")) for r in ok]),
             "localized": len(ok) / len(rs) if rs else 0.0,
@@ -91,6 +125,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "time_match_s": _mean([_num(r.get("time_match_s")) for r in rs]),
             "time_prune_s": _mean([_num(r.get("time_prune_s")) for r in rs]),
             "time_ransac_s": _mean([_num(r.get("time_ransac_s")) for r in rs]),
+            "map": _map_of(rs),
         }
     per_query = sorted(rows, key=lambda r: (str(r["method"]), _num(r.get("time")) or 0.0, str(r["image"])))
     return {"methods": methods, "per_query": per_query}
@@ -100,7 +135,18 @@ def _fmt(v: float | None, spec: str, scale: float = 1.0) -> str:
     return "—" if v is None else format(v * scale, spec)
 
 
-COLUMNS = ("Filtering", "S_T time", "Query time", "Inl. %", "Iter.", "t", "R", "Localized", "Queries")
+COLUMNS = ("Filtering", "S_T time", "Query time", "Inl. %", "Iter.", "Iter. med.", "t", "R", "Localized", "Queries",
+           "Map c. med / max", "Map R med / max")
+
+
+def _map_cells(q: dict[str, Any] | None) -> list[str]:
+    if not q or q.get("center_error_median") is None:
+        return ["—", "—"]
+    c = f"{q['center_error_median']:.3f} / {q['center_error_max']:.3f}"
+    if q.get("center_error_median_rel") is not None:
+        c += f" ({100 * q['center_error_median_rel']:.2f} %)"
+    r = f"{q['rotation_error_median_deg']:.2f}° / {q['rotation_error_max_deg']:.2f}°"
+    return [c, r]
 
 
 def table_rows(methods: dict[str, Any]) -> list[list[str]]:
@@ -113,10 +159,12 @@ def table_rows(methods: dict[str, Any]) -> list[list[str]]:
                 _fmt(m["query_time_s"], ".1f", 1e3) + (" ms" if m["query_time_s"] is not None else ""),
                 _fmt(m["inlier_ratio"], ".2f", 100.0),
                 _fmt(m["iterations"], ".0f"),
+                _fmt(m.get("iterations_median"), ".0f"),
                 _fmt(m["t_err_m"], ".3f"),
                 _fmt(m["r_err_deg"], ".2f") + ("°" if m["r_err_deg"] is not None else ""),
                 _fmt(m["localized"], ".0f", 100.0) + " %",
                 str(m["n_queries"]),
+                *_map_cells(m.get("map")),
             ]
         )
     return out
@@ -202,9 +250,11 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike) -
         "",
         markdown_table(rep["methods"]),
         "",
-        "Inl. % and Iter. are means over queries; t (ground-truth units) and R are medians over the "
-        "localized queries; query time is matching + pruning + RANSAC per query; S_T time is the map's "
-        "survival aggregation time.",
+        "Inl. % and Iter. are means over queries, Iter. med. the median; t (ground-truth units) and R are "
+        "medians over the localized queries; query time is matching + pruning + RANSAC per query; S_T time "
+        "is the map's survival aggregation time. Map c. and Map R: the map's own camera-centre (ground-truth "
+        "units, and % of the extent of the map cameras) and rotation errors against the ground truth after "
+        "the Sim3, median / max: the floor under t and R.",
         "",
     ]
     md += [f"![{k}]({v})" for k, v in plots.items()]

@@ -246,6 +246,16 @@ def _tracks(pl: Plan) -> list[Track]:
     return out
 
 
+def write_synth_odometry(root: Path, shots: list[Shot], seed: int) -> Path:
+    """odometry.jsonl: the map poses with drift-free noise (mapping.odometry), from an rng of its own
+    so that every other file keeps its bytes."""
+    from mapping.odometry import noisy_odometry, write_odometry
+
+    maps = [s for s in shots if s.role == "map"]
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x0D0]))
+    return write_odometry(root, noisy_odometry([s.name for s in maps], [s.pose for s in maps], rng))
+
+
 def _prepare_out(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a directory; choose another OUT")
@@ -300,6 +310,7 @@ def generate(out: str | os.PathLike, preset: str = "default", seed: int = 0, for
             },
         }
         write_dataset(tmp, f"synth-store-{p.name}-seed{seed}", [cam], records, tracks, extra_meta=meta)
+        write_synth_odometry(tmp, shots, seed)
         if out.exists():
             old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f"{out.name}.old-"))
             os.replace(out, old / out.name)

@@ -44,6 +44,7 @@ def test_numbers_are_means_and_medians(results):
     none, oracle = rep["methods"]["none"], rep["methods"]["oracle"]
     assert none["inlier_ratio"] == pytest.approx(np.mean([0.30, 0.20, 0.05]))
     assert none["iterations"] == pytest.approx(np.mean([1000, 1500, 10000]))
+    assert none["iterations_median"] == pytest.approx(1500) and oracle["iterations_median"] == pytest.approx(300)
     # Errors: medians over localized queries only (the failure has none).
     assert none["t_err_m"] == pytest.approx(0.20) and none["r_err_deg"] == pytest.approx(2.0)
     assert none["localized"] == pytest.approx(2 / 3) and none["n_queries"] == 3
@@ -75,7 +76,7 @@ def test_files_and_plots_written_by_cli(tmp_path, results, capsys):
         "st_time_s", "query_time_s", "inlier_ratio", "iterations", "t_err_m", "r_err_deg", "localized", "n_queries"
     }
     md = (out / "report.md").read_text()
-    assert "| Filtering | S_T time | Query time | Inl. % | Iter. | t | R |" in md
+    assert "| Filtering | S_T time | Query time | Inl. % | Iter. | Iter. med. | t | R |" in md
     oracle_pct = format(100 * np.mean([0.50, 0.40, 0.35]), ".2f")
     assert "| oracle |" in md and f"| {oracle_pct} |" in md
     for name in ("inlier_ratio_vs_days.png", "iterations_vs_days.png"):
@@ -90,3 +91,36 @@ def test_bad_results_file_names_the_line(tmp_path):
         write_report([p], tmp_path / "r")
     with pytest.raises(ResultsFileError, match="no such results file"):
         read_results([tmp_path / "nope.jsonl"])
+
+
+ALIGN = {"aligned": True, "num_images": 100, "center_error_median": 0.46, "center_error_mean": 0.9,
+         "center_error_max": 4.0, "rotation_error_median_deg": 3.9, "rotation_error_max_deg": 11.4,
+         "gt_extent": 9.9, "center_error_median_rel": 0.046}
+
+
+def test_map_alignment_shown_from_rows_or_map_json(tmp_path, results):
+    """A bent map is visible in the report: from the lines' map_alignment, else the map.json at their map path."""
+    pa, pb, a, b = results
+    mapdir = tmp_path / "map_bent"
+    mapdir.mkdir()
+    (mapdir / "map.json").write_text(json.dumps({"alignment": ALIGN, "poses": "sfm"}))
+    pa.write_text("".join(json.dumps({**r, "map": str(mapdir)}) + "\n" for r in a))
+    good = {**ALIGN, "center_error_median": 0.012, "center_error_max": 0.05, "center_error_median_rel": 0.0012,
+            "rotation_error_median_deg": 0.05, "rotation_error_max_deg": 0.2}
+    from reloc.report import map_quality
+
+    q = map_quality(good, "sfm", "/somewhere")
+    pb.write_text("".join(json.dumps({**r, "map_alignment": q}) + "\n" for r in b))
+    rep = write_report([pa, pb], tmp_path / "rep")
+    none, oracle = rep["methods"]["none"]["map"], rep["methods"]["oracle"]["map"]
+    assert none["center_error_median"] == 0.46 and none["rotation_error_max_deg"] == 11.4 and none["path"] == str(mapdir)
+    assert oracle["rotation_error_median_deg"] == 0.05 and oracle["path"] == "/somewhere"
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| 0.460 / 4.000 (4.60 %) | 3.90° / 11.40° |" in md
+    assert "| 0.012 / 0.050 (0.12 %) | 0.05° / 0.20° |" in md
+    # no alignment anywhere (real photos without poses): dashes, not a crash
+    assert map_quality({"aligned": False, "reason": "no poses"}) is None
+    pb.write_text("".join(json.dumps(r) + "\n" for r in b))
+    rep = write_report([pb], tmp_path / "rep2")
+    assert rep["methods"]["oracle"]["map"] is None
+    assert "| — | — |" in (tmp_path / "rep2" / "report.md").read_text()
