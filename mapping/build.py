@@ -289,7 +289,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s = parser.add_argument_group("reconstruction")
     s.add_argument("--matcher", choices=MATCHERS, default="auto",
                    help="auto: exhaustive up to --exhaustive-max images, above it sequential (+ retrieval) "
-                        "(spatial with --poses known)")
+                        "(odometry: spatial pairs from DATASET/odometry.jsonl when it covers every map image; "
+                        "spatial with --poses known)")
     s.add_argument("--exhaustive-max", type=int, default=SfMConfig.exhaustive_max_images, metavar="N")
     s.add_argument("--overlap", type=int, default=SfMConfig.sequential_overlap, metavar="N",
                    help="sequential matcher: neighbours in time order")
@@ -300,7 +301,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="sfm: estimate poses; known: keep the dataset's map poses fixed and only triangulate "
                         "points (scenes SfM cannot disambiguate, e.g. repeated shelves); auto (default): sfm, "
                         "falling back to known when every map image has a pose and SfM fails, registers "
-                        "< 90%% or is > 5%% of the extent off them after the Sim3")
+                        "< 90%% or is off them after the Sim3 by > 2%% / 10%% of the extent (median / worst "
+                        "camera centre) or > 1 / 5 deg (median / worst rotation); the decision is in map.json "
+                        "sfm_check")
+    s.add_argument("--odometry", choices=("auto", "off"), default="auto",
+                   help="auto (default): when DATASET/odometry.jsonl has a pose for every map image, image pairs "
+                        "come from those poses and their centres are position priors in bundle adjustment")
+    s.add_argument("--no-deterministic", dest="deterministic", action="store_false",
+                   help="map with --num-threads threads (faster, but the model differs from run to run); "
+                        "default: one mapping thread, the same model every time")
     s.add_argument("--refine-intrinsics", action="store_true",
                    help="also refine intrinsics given in cameras.json (unknown ones are always refined)")
     s.add_argument("--max-features", type=int, default=None, metavar="N", help="SIFT features per image")
@@ -336,6 +345,8 @@ def run(args: argparse.Namespace) -> int:
                 refine_intrinsics=args.refine_intrinsics,
                 num_threads=args.num_threads,
                 seed=args.seed,
+                odometry=args.odometry,
+                deterministic=args.deterministic,
                 sift=sift,
             ),
         )
@@ -358,7 +369,8 @@ def run(args: argparse.Namespace) -> int:
         line += f" because SfM {chk['fallback_reason']}"
     elif al.get("aligned"):
         line += (f", centre error after Sim3 {al['center_error_median']:.3g} median / "
-                 f"{al['center_error_max']:.3g} max ({100 * (al['center_error_median_rel'] or 0):.2f}% of extent)")
+                 f"{al['center_error_max']:.3g} max ({100 * (al['center_error_median_rel'] or 0):.2f}% of extent), "
+                 f"rotation {al['rotation_error_median_deg']:.2f} / {al['rotation_error_max_deg']:.2f} deg")
     line += (f"; SIFT {tm['sift_s']:.1f} s, matching {tm['matching_s']:.1f} s, mapping {tm['mapping_s']:.1f} s, "
              f"S_T time {1000 * tm['S_T_s']:.1f} ms → {pmap.root}")
     print(line)

@@ -65,11 +65,20 @@ class SfMConfig(DictConfig):
     odometry: str = "auto"
     # Deterministic: same database + options -> same model. COLMAP's multi-threaded bundle
     # adjustment and registration are not reproducible run to run; one mapping thread is.
-    # Feature extraction and matching are per image / per pair (and seeded), so they keep
-    # num_threads.
+    # Matching is exact (brute force, not COLMAP's randomized index). Feature extraction and
+    # matching are per image / per pair (and seeded), so they keep num_threads.
     deterministic: bool = True
     spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
     spatial_max_angle_deg: float = 75.0
+    # Odometry check of verified pairs: the relative pose of a pair's inliers (essential matrix)
+    # must agree with the odometry's (1 deg noise per axis per camera: relative rotations are
+    # within 6 deg at 99 %). Copies of a product seen from another pass verify with a wrong
+    # relative pose and fold aisles onto each other; such pairs are dropped before mapping. Pairs
+    # within sequential_overlap steps of each other in time are not checked: one continuous walk
+    # sees the same shelf there, and their essential matrix is often ill-conditioned (a planar
+    # shelf face, a short baseline), so its rotation is no test of the matches.
+    odometry_max_rotation_deg: float = 6.0
+    odometry_max_direction_deg: float = 30.0  # translation direction, for baselines > 4 position sigmas
     known_max_reproj_error: float = 4.0  # pixels
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
@@ -348,7 +357,13 @@ def make_pairs(
             raise SfMError("the odometry matcher needs DATASET/odometry.jsonl (see mapping/odometry.py)")
         # The noisy odometry poses, never the dataset's cam_from_world (ground truth).
         odo_images = [replace(im, cam_from_world=odometry[im.name].cam_from_world) for im in images]
-        return spatial_pairs(odo_images, config.spatial_num_images, config.spatial_max_angle_deg)
+        spatial = spatial_pairs(odo_images, config.spatial_num_images, config.spatial_max_angle_deg)
+        # plus the sequential pairs (neighbours in time and the 2^j loop hints): at a turn the view
+        # direction changes faster than the spatial angle limit allows, and with spatial pairs
+        # alone the model broke in two there. Wrong loop pairs are what check_pairs_with_odometry
+        # removes.
+        near = {tuple(sorted(p)) for p in sequential_pairs(order, config.sequential_overlap)}
+        return sorted(set(spatial) | near)
     if matcher == "spatial":
         missing = [im.name for im in images if im.cam_from_world is None]
         if missing:
@@ -386,6 +401,9 @@ def match(
     mopts.use_gpu = False
     mopts.num_threads = config.num_threads
     mopts.sift.max_ratio = config.max_ratio
+    # COLMAP's CPU matcher otherwise searches an approximate index whose build is randomized
+    # (and shared by threads): the matches, and so the model, then change from run to run.
+    mopts.sift.cpu_brute_force_matcher = config.deterministic
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = config.min_num_matches
     vopts.ransac.random_seed = config.seed
@@ -409,6 +427,94 @@ def match(
     bar.close()
     atomic_write_text(pairs_file, "".join(f"{a} {b}\n" for a, b in pairs))
     return len(pairs)
+
+
+def _rot_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _relative_pose(c1: pycolmap.Camera, p1: np.ndarray, c2: pycolmap.Camera, p2: np.ndarray,
+                   seed: int) -> np.ndarray | None:
+    """cam2_from_cam1 (3x4, unit baseline) of a verified pair: essential matrix from its inliers
+    on normalized coordinates (OpenCV RANSAC), cheirality-checked decomposition."""
+    import cv2
+
+    if len(p1) < 8:
+        return None
+    x1 = np.asarray(c1.cam_from_img(p1), dtype=np.float64)
+    x2 = np.asarray(c2.cam_from_img(p2), dtype=np.float64)
+    f = float(c1.mean_focal_length())
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=2.0 / f)
+    if E is None or E.shape != (3, 3):
+        return None
+    n, R, t, _ = cv2.recoverPose(E, x1, x2, np.eye(3), mask=mask)
+    if n < 8:
+        return None
+    return np.hstack([R, t.reshape(3, 1)])
+
+
+def check_pairs_with_odometry(
+    work: Path, images: Sequence[ImageRecord], odometry: Mapping[str, Any], config: SfMConfig, reused: list[str]
+) -> dict[str, Any]:
+    """Drop verified pairs whose two-view relative pose disagrees with the odometry's.
+
+    Per verified pair: the relative pose of its inlier matches (``_relative_pose``) against
+    cam2_from_cam1 of the odometry poses; a pair
+    whose rotation differs by more than odometry_max_rotation_deg, or whose translation direction
+    differs by more than odometry_max_direction_deg where the odometry baseline is long enough to
+    define one, loses its two-view geometry (the raw matches stay). Idempotent: a rerun finds the
+    dropped pairs gone and keeps the rest. Returns counts (recorded in map.json's notes).
+    """
+    db_path = work / "database.db"
+    names = {im.name for im in images}
+    step = {im.name: i for i, im in enumerate(sorted(images, key=lambda r: (r.time, r.name)))}
+    kept = dropped = unchecked = 0
+    reasons: list[str] = []
+    with pycolmap.Database.open(db_path) as db:
+        dbims = {n: im for n, im in _db_images(db).items() if n in names}
+        by_id = {int(im.image_id): n for n, im in dbims.items()}
+        cams = {int(c.camera_id): c for c in db.read_all_cameras()}
+        kps: dict[int, np.ndarray] = {}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            id1, id2 = pycolmap.pair_id_to_image_pair(int(pid))
+            if int(id1) not in by_id or int(id2) not in by_id or len(g.inlier_matches) == 0:
+                continue
+            n1, n2 = by_id[int(id1)], by_id[int(id2)]
+            if abs(step[n1] - step[n2]) <= config.sequential_overlap:
+                unchecked += 1
+                continue
+            for i in (int(id1), int(id2)):
+                if i not in kps:
+                    kps[i] = np.asarray(db.read_keypoints(i)[:, :2], dtype=np.float64)
+            m = np.asarray(g.inlier_matches)
+            c1, c2 = cams[int(dbims[n1].camera_id)], cams[int(dbims[n2].camera_id)]
+            P = _relative_pose(c1, kps[int(id1)][m[:, 0]], c2, kps[int(id2)][m[:, 1]], config.seed)
+            if P is None:
+                unchecked += 1  # too few inliers or no essential matrix (e.g. a pure rotation): kept
+                continue
+            o1, o2 = odometry[n1].cam_from_world, odometry[n2].cam_from_world
+            R_odo = o2[:, :3] @ o1[:, :3].T
+            t_odo = o2[:, 3] - R_odo @ o1[:, 3]
+            why = None
+            dr = _rot_angle_deg(P[:, :3] @ R_odo.T)
+            sigma = max(odometry[n1].position_sigma_m, odometry[n2].position_sigma_m)
+            if dr > config.odometry_max_rotation_deg:
+                why = f"rotation {dr:.1f} deg off"
+            elif np.linalg.norm(t_odo) > 4 * sigma:  # else the odometry does not define a direction
+                cosang = float(P[:, 3] @ t_odo / (np.linalg.norm(P[:, 3]) * np.linalg.norm(t_odo)))
+                dt = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+                if dt > config.odometry_max_direction_deg:
+                    why = f"baseline direction {dt:.0f} deg off"
+            if why is None:
+                kept += 1
+                continue
+            dropped += 1
+            if len(reasons) < 5:
+                reasons.append(f"{n1} - {n2}: {why}")
+            db.delete_two_view_geometry(int(id1), int(id2))
+    return {"kept": kept, "dropped": dropped, "unchecked": unchecked, "examples": reasons}
 
 
 # ----------------------------------------------------------------------------- mapping
@@ -709,6 +815,11 @@ def run_sfm(
     timings["pairs_s"] = time.perf_counter() - t
     t = time.perf_counter()
     num_pairs = match(pairs, work, cfg, reused)
+    if odometry is not None:
+        chk = check_pairs_with_odometry(work, images, odometry, cfg, reused)
+        if chk["dropped"]:
+            notes.append(f"odometry check: dropped {chk['dropped']} of {chk['kept'] + chk['dropped']} verified pairs "
+                         f"whose relative pose disagrees with the odometry (e.g. {chk['examples'][0]})")
     timings["matching_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -147,7 +147,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="demo directory (default demo_out); a rerun resumes")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--preset", choices=("default", "tiny"), default="default",
+    parser.add_argument("--preset", choices=("default", "tiny", "busy"), default="default",
                         help="synthetic store size (tiny: a quick smoke run)")
 
 

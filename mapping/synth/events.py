@@ -126,6 +126,10 @@ class EventConfig:
     force_carts: int = 2  # minute-scale objects forced into the mapping walk's view
     force_baskets: int = 1
     force_shoppers: int = 2
+    # Restocking carts (busy preset): a cart loaded full (6 items) standing at a shelf face while
+    # staff refill it; context "cart". 0 (default) draws nothing, so other presets keep their bytes.
+    n_restock: float = 0.0
+    force_restock: int = 0
 
 
 @dataclass
@@ -295,7 +299,7 @@ def _roaming(
     store = world.store
     cat = store.catalogue
     items = sorted(cat)
-    half = {"cart": 0.45, "basket": 0.25, "person": 0.3}
+    half = {"cart": 0.45, "basket": 0.25, "person": 0.3, "restock": 0.45}
     taken: list[tuple[int, float, float, float, float]] = []  # (face, x, from, to, half length)
     lo, hi = store.x_start + 0.5, store.x_end - 0.5
 
@@ -312,13 +316,14 @@ def _roaming(
         b = a + life
         taken.append((face, x, a, b, half[kind]))
         slot = f"aisle.f{face}.x{x:.2f}"
-        if kind == "cart":
+        if kind in ("cart", "restock"):
             pos = np.array([x, f.y_face + out * 0.42, 0.0])
             yaw = (0.0 if rng.random() < 0.5 else math.pi) + rng.normal(0, 0.08)
             v = int(rng.integers(0, 12))
             c = world.add(kind="cart", label="shopping cart", context="cart", slot=slot, pos=pos, yaw=float(yaw),
                           placed=a, removed=b, appearance=f"cart-{v}", variant=v, forced=forced)
-            poses = store.cart_item_poses(pos, float(yaw), int(rng.integers(2, 6)), rng)
+            n_items = 6 if kind == "restock" else int(rng.integers(2, 6))
+            poses = store.cart_item_poses(pos, float(yaw), n_items, rng)
         elif kind == "basket":
             pos = np.array([x, f.y_face + out * 0.3, 0.0])
             yaw = float(rng.uniform(-0.4, 0.4))
@@ -346,6 +351,8 @@ def _roaming(
 
     kinds = (("cart", cfg.n_carts, cfg.force_carts), ("basket", cfg.n_baskets, cfg.force_baskets),
              ("person", cfg.n_shoppers, cfg.force_shoppers))
+    if cfg.n_restock > 0 or cfg.force_restock > 0:
+        kinds += (("restock", cfg.n_restock, cfg.force_restock),)
     # forced into the mapping walk's view: positions along the faces that the map cameras see
     cands = []
     for face in range(len(store.faces)):
@@ -365,6 +372,8 @@ def _roaming(
                     break
     # Poisson arrivals around every session, anywhere along the shelf faces
     for kind, mean_n, _ in kinds:
+        if mean_n <= 0:
+            continue
         ctx = CONTEXTS["shopper" if kind == "person" else "cart"]
         rate = mean_n / ctx.life.mean()
         lead = 8.0 * ctx.q75

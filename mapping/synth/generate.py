@@ -111,6 +111,15 @@ PRESETS: dict[str, Preset] = {
         320, 240, 250.0, n_map=8, query_sessions=((1, "am"), (3, "pm")), n_query=3, turns=False,
         events=EventConfig(n_carts=0.5, n_baskets=0.3, n_shoppers=0.5, force_carts=1, force_baskets=1, force_shoppers=1),
     ),
+    # The default store mapped during opening hours: 4x the carts, baskets and shoppers (a third
+    # of each forced into the mapping walk's view) and restocking carts,
+    # and a real store's texture budget (plain floor, walls and ceiling; see LayoutConfig).
+    "busy": Preset(
+        "busy", LayoutConfig(back_area=2.0, plain_structure=True), 640, 480, 500.0, n_map=100,
+        query_sessions=tuple((d, s) for d in range(1, 6) for s in ("am", "pm")), n_query=8,
+        events=EventConfig(n_carts=8.0, n_baskets=4.0, n_shoppers=8.0, force_carts=6, force_baskets=3,
+                           force_shoppers=6, n_restock=2.0, force_restock=2),
+    ),
 }
 SESSION_CLOCK = {"am": 9.0, "pm": 17.0}  # o'clock; the mapping session starts at 10:00 on day 0
 

@@ -294,6 +294,9 @@ class LayoutConfig:
     n_displays: int = 2
     n_corral: int = 3
     catalogue_per_label: int = 20
+    # Texture budget of a real store (busy preset): floor, walls and ceiling nearly plain, no wall
+    # posters or murals, so products carry most of the features. False keeps the default's bytes.
+    plain_structure: bool = False
 
 
 @dataclass
@@ -418,6 +421,8 @@ class Store:
         rng, A = self.rng, self.atlas_builder
         sx, sy, H = self.size_x, self.size_y, self.cfg.height
         b = MeshBuilder(A)
+        if self.cfg.plain_structure:
+            return self._plain_background(b)
         floor = A.add(tx.floor_texture(rng, int(sx * 100), int(sy * 100), 50))
         b.quad(np.array([(0, sy, 0), (sx, sy, 0), (sx, 0, 0), (0, 0, 0)]), Fit(floor))
         walls = [  # corners seen from inside the store: bottom-left, bottom-right, top-right, top-left
@@ -469,6 +474,28 @@ class Store:
         return MeshPart.concat([bg, ceil.build()])
 
     # -- shelf units -----------------------------------------------------------
+    def _plain_background(self, b: MeshBuilder) -> MeshPart:
+        """Floor, walls and ceiling of low-contrast paint (mottled, few SIFT features), nothing on the walls."""
+        rng, A = self.rng, self.atlas_builder
+        sx, sy, H = self.size_x, self.size_y, self.cfg.height
+        floor = A.add(tx.mottled(rng, int(sx * 40), int(sy * 40), (200, 194, 182), 0.03, blur=4.0))
+        b.quad(np.array([(0, sy, 0), (sx, sy, 0), (sx, 0, 0), (0, 0, 0)]), Fit(floor))
+        walls = (
+            np.array([(sx, 0, 0), (0, 0, 0), (0, 0, H), (sx, 0, H)]),
+            np.array([(sx, sy, 0), (sx, 0, 0), (sx, 0, H), (sx, sy, H)]),
+            np.array([(0, sy, 0), (sx, sy, 0), (sx, sy, H), (0, sy, H)]),
+            np.array([(0, 0, 0), (0, sy, 0), (0, sy, H), (0, 0, H)]),
+        )
+        for i, c in enumerate(walls):
+            base = ((215, 208, 190), (190, 205, 215), (214, 200, 200), (200, 214, 196))[i]
+            length = float(np.linalg.norm(c[1] - c[0]))
+            b.quad(c, Fit(A.add(tx.mottled(rng, int(length * 30), int(H * 30), base, 0.03, blur=4.0))))
+        bg = b.build()
+        ceil = MeshBuilder(A, flat=True)
+        reg = A.add(tx.mottled(rng, int(sx * 20), int(sy * 20), (205, 205, 200), 0.02, blur=4.0))
+        ceil.quad(np.array([(0, 0, H), (sx, 0, H), (sx, sy, H), (0, sy, H)]), Fit(reg))
+        return MeshPart.concat([bg, ceil.build()])
+
     def _face_frame(self, face: ShelfFace) -> tuple[float, float]:
         """(yaw of products on that face, direction from the face plane into the shelf along y)."""
         return (math.pi if face.side > 0 else 0.0), -float(face.side)

@@ -1,0 +1,33 @@
+"""Same dataset + options -> the same model: a second SfM in a fresh work dir gives the same poses
+and points, bit for bit (one mapping thread, seeded COLMAP; SIFT and matching are per image / pair)."""
+from __future__ import annotations
+
+import numpy as np
+
+from mapping.sfm import SfMConfig, _pipeline_options, run_sfm
+
+
+def _model(rec) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
+    xyz = np.array(sorted(tuple(p.xyz) for p in rec.points3D.values()))
+    return poses, xyz
+
+
+def test_fresh_rebuild_is_bitwise_identical(fox_sfm, tmp_path) -> None:
+    ds, _, first = fox_sfm
+    again = run_sfm(ds, ds.by_role("map"), tmp_path / "again.work", log=lambda s: None)
+    p1, x1 = _model(first.reconstruction)
+    p2, x2 = _model(again.reconstruction)
+    assert sorted(p1) == sorted(p2) and len(p1) >= 10
+    for name in p1:
+        assert np.array_equal(p1[name], p2[name]), name
+    assert x1.shape == x2.shape and np.array_equal(x1, x2)
+
+
+def test_deterministic_means_one_mapping_thread(fox_sfm) -> None:
+    ds, _, _ = fox_sfm
+    images = ds.by_role("map")
+    ids = {c: 1 for c in {im.camera for im in images}}
+    assert _pipeline_options(ds, images, ids, SfMConfig()).num_threads == 1
+    assert _pipeline_options(ds, images, ids, SfMConfig()).mapper.num_threads == 1
+    assert _pipeline_options(ds, images, ids, SfMConfig(deterministic=False, num_threads=-1)).num_threads == -1
