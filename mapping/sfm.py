@@ -65,9 +65,13 @@ class SfMConfig(DictConfig):
     odometry: str = "auto"
     # Deterministic: same database + options -> same model. COLMAP's multi-threaded bundle
     # adjustment and registration are not reproducible run to run; one mapping thread is.
-    # Matching is exact (brute force, not COLMAP's randomized index). Feature extraction and
-    # matching are per image / per pair (and seeded), so they keep num_threads.
+    # Feature extraction and matching are per image / per pair (and seeded), so they keep
+    # num_threads.
     deterministic: bool = True
+    # Exact nearest neighbours in matching (brute force) instead of COLMAP's approximate CPU index,
+    # whose randomized build can change the matches between runs. Slower: about 2 s per pair of
+    # 8k-feature images on a loaded 2-core machine.
+    exact_matching: bool = True
     spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
     spatial_max_angle_deg: float = 75.0
     # Odometry check of verified pairs: the relative pose of a pair's inliers (essential matrix)
@@ -79,6 +83,15 @@ class SfMConfig(DictConfig):
     # shelf face, a short baseline), so its rotation is no test of the matches.
     odometry_max_rotation_deg: float = 6.0
     odometry_max_direction_deg: float = 30.0  # translation direction, for baselines > 4 position sigmas
+    # With odometry, registration is relaxed (where the walk turns on the spot, the next image
+    # sees few triangulated points and the default 30 inliers / 25 % split the model in two) and
+    # every registered image is then checked against its odometry pose after a Sim3 of the model
+    # to the odometry: images whose rotation is off by more than odometry_max_rotation_deg or whose
+    # centre is off by more than odometry_max_center_sigmas position sigmas are deregistered.
+    odometry_abs_pose_min_num_inliers: int = 15
+    odometry_abs_pose_min_inlier_ratio: float = 0.1
+    odometry_max_reg_trials: int = 10
+    odometry_max_center_sigmas: float = 20.0
     known_max_reproj_error: float = 4.0  # pixels
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
@@ -403,7 +416,7 @@ def match(
     mopts.sift.max_ratio = config.max_ratio
     # COLMAP's CPU matcher otherwise searches an approximate index whose build is randomized
     # (and shared by threads): the matches, and so the model, then change from run to run.
-    mopts.sift.cpu_brute_force_matcher = config.deterministic
+    mopts.sift.cpu_brute_force_matcher = config.exact_matching
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = config.min_num_matches
     vopts.ransac.random_seed = config.seed
@@ -620,6 +633,10 @@ def _pipeline_options(
     # covariance), so one wrong loop cannot bend the model; the model comes out in the
     # odometry frame.
     opts.use_prior_position = use_priors
+    if use_priors:
+        opts.mapper.abs_pose_min_num_inliers = config.odometry_abs_pose_min_num_inliers
+        opts.mapper.abs_pose_min_inlier_ratio = config.odometry_abs_pose_min_inlier_ratio
+        opts.mapper.max_reg_trials = config.odometry_max_reg_trials
     opts.random_seed = config.seed
     opts.mapper.random_seed = config.seed
     opts.triangulation.random_seed = config.seed
@@ -831,6 +848,8 @@ def run_sfm(
         prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
             rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+            if odometry is not None:
+                rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
         elif prev is not None and prev.get("key") == _auto_key(images, work, cfg, odometry):
             # The fallback's extra matches changed the database, so the SfM attempt's own
             # cache key no longer matches: reuse the decision instead of mapping again.
@@ -842,6 +861,8 @@ def run_sfm(
         else:
             try:
                 rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+                if odometry is not None:
+                    rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
                 check = compare_with_poses(rec, images)
                 why = check_sfm(check, cfg, len(images))
             except SfMError as e:
@@ -866,6 +887,8 @@ def run_sfm(
             notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
     elif poses == "sfm" and cfg.poses == "sfm":
         rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+        if odometry is not None:
+            rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
     timings["mapping_s"] = time.perf_counter() - t
     for line in reused:
         log(f"reused: {line}")
@@ -873,6 +896,34 @@ def run_sfm(
         log(line)
     return SfMResult(rec, work / "database.db", dict(camera_ids), matcher, num_pairs, timings, reused, num_models,
                      notes, poses, check)
+
+
+def drop_inconsistent_with_odometry(
+    rec: pycolmap.Reconstruction, odometry: Mapping[str, Any], config: SfMConfig, notes: list[str]
+) -> pycolmap.Reconstruction:
+    """Deregister images whose SfM pose disagrees with their odometry pose (see SfMConfig)."""
+    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
+
+    regs = sorted((im for im in rec.images.values() if im.has_pose and im.name in odometry), key=lambda i: i.name)
+    if len(regs) < 3:
+        return rec
+    est = np.stack([np.asarray(im.cam_from_world().matrix()) for im in regs])
+    odo = np.stack([odometry[im.name].cam_from_world for im in regs])
+    try:
+        sim3 = fit_sim3_to_poses(est, odo)
+    except Sim3Error:
+        return rec
+    dc, dr = pose_errors([sim3.transform_pose(P) for P in est], odo)
+    sig = np.array([odometry[im.name].position_sigma_m for im in regs])
+    bad = (dr > config.odometry_max_rotation_deg) | (dc > config.odometry_max_center_sigmas * sig)
+    for im in (im for im, b in zip(regs, bad) if b):
+        rec.deregister_frame(im.frame_id)
+    if bad.any():
+        worst = regs[int(np.argmax(np.where(bad, dr, -1.0)))].name
+        notes.append(f"odometry check: deregistered {int(bad.sum())} image(s) whose SfM pose is off their odometry "
+                     f"(> {config.odometry_max_rotation_deg:g} deg or > {config.odometry_max_center_sigmas:g} "
+                     f"sigma; worst {worst}, {dr[bad].max():.1f} deg)")
+    return rec
 
 
 def load_odometry_for(ds: Dataset, images: Sequence[ImageRecord], config: SfMConfig,
