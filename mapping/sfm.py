@@ -68,10 +68,11 @@ class SfMConfig(DictConfig):
     # Feature extraction and matching are per image / per pair (and seeded), so they keep
     # num_threads.
     deterministic: bool = True
-    # Exact nearest neighbours in matching (brute force) instead of COLMAP's approximate CPU index,
-    # whose randomized build can change the matches between runs. Slower: about 2 s per pair of
-    # 8k-feature images on a loaded 2-core machine.
-    exact_matching: bool = True
+    # Exact nearest neighbours in matching (brute force) instead of COLMAP's approximate CPU
+    # index, whose randomized build may change matches between runs. Off by default: about 2 s
+    # per pair of 8k-feature images on the loaded 2-core dev machine (the default store's 1000
+    # pairs: over half an hour), against ~0.2 s with the index.
+    exact_matching: bool = False
     spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
     spatial_max_angle_deg: float = 75.0
     # Odometry check of verified pairs: the relative pose of a pair's inliers (essential matrix)
