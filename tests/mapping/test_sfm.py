@@ -274,7 +274,7 @@ def test_auto_poses_fall_back_to_known_when_sfm_disagrees(fox_sfm, tmp_path):
     mine = tmp_path / "work"
     shutil.copytree(work, mine)
     res = run_sfm(ds, ds.by_role("map"), mine, {"auto_max_center_error": 0.0}, log=lambda s: None)
-    assert res.poses == "known" and "camera centres" in res.sfm_check["fallback_reason"]
+    assert res.poses == "known" and "median camera centre" in res.sfm_check["fallback_reason"]
     assert any("model already reconstructed" in r for r in res.reused)  # the SfM attempt was reused
     im = next(iter(res.reconstruction.images.values()))
     np.testing.assert_allclose(np.asarray(im.cam_from_world().matrix()), ds.image(im.name).cam_from_world, atol=1e-6)
