@@ -17,7 +17,7 @@ def _model(rec) -> tuple[dict[str, np.ndarray], np.ndarray]:
     return poses, xyz
 
 
-def test_fresh_rebuild_is_bitwise_identical(fox_sfm, tmp_path) -> None:
+def test_fresh_rebuild_is_within_the_bound(fox_sfm, tmp_path) -> None:
     ds, _, first = fox_sfm
     again = run_sfm(ds, ds.by_role("map"), tmp_path / "again.work", log=lambda s: None)
     p1, x1 = _model(first.reconstruction)
