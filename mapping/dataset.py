@@ -10,6 +10,8 @@ DATASET/
   masks/<name>.json {"instances": [{"id", "label", "track"}]}
   tracks.jsonl     {"track", "label", "context", "first_seen", "last_seen_present",
                     "first_seen_absent" | null, "true_q25", "true_q75"}          (optional)
+  odometry.jsonl   {"image", "prior_cam_from_world": 3x4, "position_sigma_m", "rotation_sigma_deg"}
+                   approximate map poses for SfM (optional; read by mapping.odometry, not here)
 ```
 Every problem found is collected and reported at once as ``file:line: field: problem``.
 """
