@@ -13,13 +13,14 @@ matched, a finished model for the same images and matches) and skips it.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -31,8 +32,9 @@ from persistence.atomic import atomic_write_text
 from persistence.config import DictConfig
 from mapping.features import resolve_conf, sift_options
 
-MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial")
+MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial", "odometry")
 POSES = ("auto", "sfm", "known")
+ODOMETRY = ("auto", "off")
 
 
 class SfMError(RuntimeError):
@@ -50,9 +52,47 @@ class SfMConfig(DictConfig):
     # disagrees with the poses after the Sim3, triangulate with the poses instead (and say so).
     poses: str = "auto"
     auto_min_registered: float = 0.9  # fraction of the map images
-    auto_max_center_error: float = 0.05  # median centre error / extent of the true centres
+    # The --poses auto acceptance test (see check_sfm): the failing demo run of issue 13 had a
+    # bent model at 4.6 % median / 40 % max centre error and 3.9 / 11.4 deg rotation error;
+    # a good SfM model of the synthetic store is at 0.4 % / 3 % and 0.1 / 0.5 deg.
+    auto_max_center_error: float = 0.02  # median centre error / extent of the true centres
+    auto_max_center_error_max: float = 0.10  # worst camera centre / extent
+    auto_max_rotation_error_deg: float = 1.0  # median rotation error
+    auto_max_rotation_error_max_deg: float = 5.0  # worst rotation error
+    # odometry: DATASET/odometry.jsonl (mapping.odometry). auto: when every map image has an
+    # odometry pose, pairs come from it (matcher "odometry") and its centres are COLMAP
+    # position priors in bundle adjustment. off: ignore the file.
+    odometry: str = "auto"
+    # Deterministic: same database + options -> same model. COLMAP's multi-threaded bundle
+    # adjustment and registration are not reproducible run to run; one mapping thread is.
+    # Feature extraction and matching are per image / per pair (and seeded), so they keep
+    # num_threads.
+    deterministic: bool = True
+    # Exact nearest neighbours in matching (brute force) instead of COLMAP's approximate CPU
+    # index, whose randomized build may change matches between runs. Off by default: about 2 s
+    # per pair of 8k-feature images on the loaded 2-core dev machine (the default store's 1000
+    # pairs: over half an hour), against ~0.2 s with the index.
+    exact_matching: bool = False
     spatial_num_images: int = 12  # spatial matcher: nearest cameras looking the same way
     spatial_max_angle_deg: float = 75.0
+    # Odometry check of verified pairs: the relative pose of a pair's inliers (essential matrix)
+    # must agree with the odometry's (1 deg noise per axis per camera: relative rotations are
+    # within 6 deg at 99 %). Copies of a product seen from another pass verify with a wrong
+    # relative pose and fold aisles onto each other; such pairs are dropped before mapping. Pairs
+    # within sequential_overlap steps of each other in time are not checked: one continuous walk
+    # sees the same shelf there, and their essential matrix is often ill-conditioned (a planar
+    # shelf face, a short baseline), so its rotation is no test of the matches.
+    odometry_max_rotation_deg: float = 6.0
+    odometry_max_direction_deg: float = 30.0  # translation direction, for baselines > 4 position sigmas
+    # With odometry, registration is relaxed (where the walk turns on the spot, the next image
+    # sees few triangulated points and the default 30 inliers / 25 % split the model in two) and
+    # every registered image is then checked against its odometry pose after a Sim3 of the model
+    # to the odometry: images whose rotation is off by more than odometry_max_rotation_deg or whose
+    # centre is off by more than odometry_max_center_sigmas position sigmas are deregistered.
+    odometry_abs_pose_min_num_inliers: int = 15
+    odometry_abs_pose_min_inlier_ratio: float = 0.1
+    odometry_max_reg_trials: int = 10
+    odometry_max_center_sigmas: float = 20.0
     known_max_reproj_error: float = 4.0  # pixels
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
@@ -79,6 +119,8 @@ class SfMConfig(DictConfig):
             raise ValueError(f"matcher {self.matcher!r}: choose one of {', '.join(MATCHERS)}")
         if self.poses not in POSES:
             raise ValueError(f"poses {self.poses!r}: choose one of {', '.join(POSES)}")
+        if self.odometry not in ODOMETRY:
+            raise ValueError(f"odometry {self.odometry!r}: choose one of {', '.join(ODOMETRY)}")
 
 
 @dataclass
@@ -215,11 +257,13 @@ def extract(
 # ----------------------------------------------------------------------------- pairs
 
 
-def choose_matcher(config: SfMConfig, n: int) -> str:
+def choose_matcher(config: SfMConfig, n: int, has_odometry: bool = False) -> str:
     if config.matcher != "auto":
         return config.matcher
     if n <= config.exhaustive_max_images:
         return "exhaustive"
+    if has_odometry and config.poses != "known":
+        return "odometry"
     return "spatial" if config.poses == "known" else "sequential"
 
 
@@ -316,11 +360,24 @@ def retrieval_neighbours(images: Sequence[ImageRecord], config: SfMConfig) -> in
 
 
 def make_pairs(
-    images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path
+    images: Sequence[ImageRecord], matcher: str, config: SfMConfig, db_path: Path,
+    odometry: Mapping[str, Any] | None = None,
 ) -> list[tuple[str, str]]:
     order = [im.name for im in sorted(images, key=lambda r: (r.time, r.name))]
     if matcher == "exhaustive":
         return exhaustive_pairs(order)
+    if matcher == "odometry":
+        if odometry is None:
+            raise SfMError("the odometry matcher needs DATASET/odometry.jsonl (see mapping/odometry.py)")
+        # The noisy odometry poses, never the dataset's cam_from_world (ground truth).
+        odo_images = [replace(im, cam_from_world=odometry[im.name].cam_from_world) for im in images]
+        spatial = spatial_pairs(odo_images, config.spatial_num_images, config.spatial_max_angle_deg)
+        # plus the sequential pairs (neighbours in time and the 2^j loop hints): at a turn the view
+        # direction changes faster than the spatial angle limit allows, and with spatial pairs
+        # alone the model broke in two there. Wrong loop pairs are what check_pairs_with_odometry
+        # removes.
+        near = {tuple(sorted(p)) for p in sequential_pairs(order, config.sequential_overlap)}
+        return sorted(set(spatial) | near)
     if matcher == "spatial":
         missing = [im.name for im in images if im.cam_from_world is None]
         if missing:
@@ -358,6 +415,9 @@ def match(
     mopts.use_gpu = False
     mopts.num_threads = config.num_threads
     mopts.sift.max_ratio = config.max_ratio
+    # COLMAP's CPU matcher otherwise searches an approximate index whose build is randomized
+    # (and shared by threads): the matches, and so the model, then change from run to run.
+    mopts.sift.cpu_brute_force_matcher = config.exact_matching
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.min_num_inliers = config.min_num_matches
     vopts.ransac.random_seed = config.seed
@@ -383,15 +443,116 @@ def match(
     return len(pairs)
 
 
+def _rot_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _relative_pose(c1: pycolmap.Camera, p1: np.ndarray, c2: pycolmap.Camera, p2: np.ndarray,
+                   seed: int) -> np.ndarray | None:
+    """cam2_from_cam1 (3x4, unit baseline) of a verified pair: essential matrix from its inliers
+    on normalized coordinates (OpenCV RANSAC), cheirality-checked decomposition."""
+    import cv2
+
+    if len(p1) < 8:
+        return None
+    x1 = np.asarray(c1.cam_from_img(p1), dtype=np.float64)
+    x2 = np.asarray(c2.cam_from_img(p2), dtype=np.float64)
+    f = float(c1.mean_focal_length())
+    cv2.setRNGSeed(seed)
+    E, mask = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=2.0 / f)
+    if E is None or E.shape != (3, 3):
+        return None
+    n, R, t, _ = cv2.recoverPose(E, x1, x2, np.eye(3), mask=mask)
+    if n < 8:
+        return None
+    return np.hstack([R, t.reshape(3, 1)])
+
+
+def check_pairs_with_odometry(
+    work: Path, images: Sequence[ImageRecord], odometry: Mapping[str, Any], config: SfMConfig, reused: list[str]
+) -> dict[str, Any]:
+    """Drop verified pairs whose two-view relative pose disagrees with the odometry's.
+
+    Per verified pair: the relative pose of its inlier matches (``_relative_pose``) against
+    cam2_from_cam1 of the odometry poses; a pair
+    whose rotation differs by more than odometry_max_rotation_deg, or whose translation direction
+    differs by more than odometry_max_direction_deg where the odometry baseline is long enough to
+    define one, loses its two-view geometry (the raw matches stay). Idempotent: a rerun finds the
+    dropped pairs gone and keeps the rest. Returns counts (recorded in map.json's notes).
+    """
+    db_path = work / "database.db"
+    names = {im.name for im in images}
+    step = {im.name: i for i, im in enumerate(sorted(images, key=lambda r: (r.time, r.name)))}
+    kept = dropped = unchecked = 0
+    reasons: list[str] = []
+    with pycolmap.Database.open(db_path) as db:
+        dbims = {n: im for n, im in _db_images(db).items() if n in names}
+        by_id = {int(im.image_id): n for n, im in dbims.items()}
+        cams = {int(c.camera_id): c for c in db.read_all_cameras()}
+        kps: dict[int, np.ndarray] = {}
+        pair_ids, geoms = db.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            id1, id2 = pycolmap.pair_id_to_image_pair(int(pid))
+            if int(id1) not in by_id or int(id2) not in by_id or len(g.inlier_matches) == 0:
+                continue
+            n1, n2 = by_id[int(id1)], by_id[int(id2)]
+            if abs(step[n1] - step[n2]) <= config.sequential_overlap:
+                unchecked += 1
+                continue
+            for i in (int(id1), int(id2)):
+                if i not in kps:
+                    kps[i] = np.asarray(db.read_keypoints(i)[:, :2], dtype=np.float64)
+            m = np.asarray(g.inlier_matches)
+            c1, c2 = cams[int(dbims[n1].camera_id)], cams[int(dbims[n2].camera_id)]
+            P = _relative_pose(c1, kps[int(id1)][m[:, 0]], c2, kps[int(id2)][m[:, 1]], config.seed)
+            if P is None:
+                unchecked += 1  # too few inliers or no essential matrix (e.g. a pure rotation): kept
+                continue
+            o1, o2 = odometry[n1].cam_from_world, odometry[n2].cam_from_world
+            R_odo = o2[:, :3] @ o1[:, :3].T
+            t_odo = o2[:, 3] - R_odo @ o1[:, 3]
+            why = None
+            dr = _rot_angle_deg(P[:, :3] @ R_odo.T)
+            sigma = max(odometry[n1].position_sigma_m, odometry[n2].position_sigma_m)
+            if dr > config.odometry_max_rotation_deg:
+                why = f"rotation {dr:.1f} deg off"
+            elif np.linalg.norm(t_odo) > 4 * sigma:  # else the odometry does not define a direction
+                cosang = float(P[:, 3] @ t_odo / (np.linalg.norm(P[:, 3]) * np.linalg.norm(t_odo)))
+                dt = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+                if dt > config.odometry_max_direction_deg:
+                    why = f"baseline direction {dt:.0f} deg off"
+            if why is None:
+                kept += 1
+                continue
+            dropped += 1
+            if len(reasons) < 5:
+                reasons.append(f"{n1} - {n2}: {why}")
+            db.delete_two_view_geometry(int(id1), int(id2))
+    return {"kept": kept, "dropped": dropped, "unchecked": unchecked, "examples": reasons}
+
+
 # ----------------------------------------------------------------------------- mapping
 
 
-def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig) -> dict[str, Any]:
+def _odometry_digest(images: Sequence[ImageRecord], odometry: Mapping[str, Any] | None) -> str | None:
+    if odometry is None:
+        return None
+    h = hashlib.sha256()
+    for im in sorted(images, key=lambda r: r.name):
+        o = odometry[im.name]
+        h.update(im.name.encode() + np.asarray(o.cam_from_world, np.float64).tobytes() + repr(o.position_sigma_m).encode())
+    return h.hexdigest()[:16]
+
+
+def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig,
+                 odometry: Mapping[str, Any] | None = None) -> dict[str, Any]:
     with pycolmap.Database.open(db_path) as db:
         num_verified = int(db.num_verified_image_pairs())
         num_inliers = int(db.num_inlier_matches())
         cameras = {str(int(c.camera_id)): [float(v) for v in c.params] for c in db.read_all_cameras()}
     return {
+        "odometry": _odometry_digest(images, odometry),
+        "deterministic": config.deterministic,
         "cameras": cameras,
         "images": sorted(im.name for im in images),
         "num_verified_pairs": num_verified,
@@ -405,9 +566,30 @@ def _mapping_key(images: Sequence[ImageRecord], db_path: Path, config: SfMConfig
     }
 
 
-def _auto_key(images: Sequence[ImageRecord], work: Path, config: SfMConfig) -> dict[str, Any]:
-    return {**_mapping_key(images, work / "database.db", config), "poses": "auto",
-            "auto_min_registered": config.auto_min_registered, "auto_max_center_error": config.auto_max_center_error}
+def _auto_key(images: Sequence[ImageRecord], work: Path, config: SfMConfig,
+              odometry: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    return {**_mapping_key(images, work / "database.db", config, odometry), "poses": "auto",
+            "auto_min_registered": config.auto_min_registered, "auto_max_center_error": config.auto_max_center_error,
+            "auto_max_center_error_max": config.auto_max_center_error_max,
+            "auto_max_rotation_error_deg": config.auto_max_rotation_error_deg,
+            "auto_max_rotation_error_max_deg": config.auto_max_rotation_error_max_deg}
+
+
+def write_pose_priors(db_path: Path, images: Sequence[ImageRecord], odometry: Mapping[str, Any]) -> int:
+    """The odometry centres as COLMAP position priors (CARTESIAN, covariance sigma^2 I); replaces old ones."""
+    with pycolmap.Database.open(db_path) as db:
+        dbims = _db_images(db)
+        db.clear_pose_priors()
+        for im in images:
+            o = odometry[im.name]
+            prior = pycolmap.PosePrior(
+                corr_data_id=dbims[im.name].data_id,
+                position=np.asarray(o.center, dtype=np.float64),
+                position_covariance=np.eye(3) * float(o.position_sigma_m) ** 2,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
+            )
+            db.write_pose_prior(prior)
+        return int(db.num_pose_priors())
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -441,11 +623,21 @@ RELAXED_INIT = {
 
 
 def _pipeline_options(
-    ds: Dataset, images: Sequence[ImageRecord], camera_ids: Mapping[str, int], config: SfMConfig
+    ds: Dataset, images: Sequence[ImageRecord], camera_ids: Mapping[str, int], config: SfMConfig,
+    use_priors: bool = False,
 ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_num_matches = config.min_num_matches
-    opts.num_threads = config.num_threads
+    opts.num_threads = 1 if config.deterministic else config.num_threads
+    opts.mapper.num_threads = opts.num_threads
+    # Position priors from odometry: BA keeps camera centres near them (sigma from the
+    # covariance), so one wrong loop cannot bend the model; the model comes out in the
+    # odometry frame.
+    opts.use_prior_position = use_priors
+    if use_priors:
+        opts.mapper.abs_pose_min_num_inliers = config.odometry_abs_pose_min_num_inliers
+        opts.mapper.abs_pose_min_inlier_ratio = config.odometry_abs_pose_min_inlier_ratio
+        opts.mapper.max_reg_trials = config.odometry_max_reg_trials
     opts.random_seed = config.seed
     opts.mapper.random_seed = config.seed
     opts.triangulation.random_seed = config.seed
@@ -496,13 +688,14 @@ def reconstruct(
     config: SfMConfig,
     reused: list[str],
     notes: list[str] | None = None,
+    odometry: Mapping[str, Any] | None = None,
 ) -> tuple[pycolmap.Reconstruction, int]:
     """Incremental mapping; retried with a relaxed initialization (and other seeds) while
     fewer than ``config.retry_below_fraction`` of the images register."""
     db_path = work / "database.db"
     sparse = work / "sparse"
     done_path = sparse / "done.json"
-    key = {**_mapping_key(images, db_path, config), "poses": "sfm"}
+    key = {**_mapping_key(images, db_path, config, odometry), "poses": "sfm"}
     done, dirs = _done_record(sparse, key)
     if done.get("key") == key and done.get("failed"):
         reused.append(f"mapping already tried ({sparse})")
@@ -515,6 +708,8 @@ def reconstruct(
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir(parents=True)
+    if odometry is not None:
+        write_pose_priors(db_path, images, odometry)
 
     best: tuple[pycolmap.Reconstruction, int] | None = None
     best_attempt, best_dirs = "", []
@@ -524,7 +719,7 @@ def reconstruct(
         (f"relaxed-seed{config.seed + i}", RELAXED_INIT, config.seed + i) for i in range(config.mapping_retries)
     ]
     for attempt, overrides, seed in attempts:
-        opts = _pipeline_options(ds, images, camera_ids, config)
+        opts = _pipeline_options(ds, images, camera_ids, config, use_priors=odometry is not None)
         opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = seed
         for dotted, value in overrides.items():
             group, name = dotted.split(".")
@@ -633,16 +828,22 @@ def run_sfm(
     camera_ids = extract(ds, images, work, cfg, reused)
     timings["sift_s"] = time.perf_counter() - t
 
+    notes: list[str] = []
+    odometry = load_odometry_for(ds, images, cfg, notes)
     t = time.perf_counter()
-    matcher = choose_matcher(cfg, len(images))
-    pairs = make_pairs(images, matcher, cfg, work / "database.db")
+    matcher = choose_matcher(cfg, len(images), odometry is not None)
+    pairs = make_pairs(images, matcher, cfg, work / "database.db", odometry)
     timings["pairs_s"] = time.perf_counter() - t
     t = time.perf_counter()
     num_pairs = match(pairs, work, cfg, reused)
+    if odometry is not None:
+        chk = check_pairs_with_odometry(work, images, odometry, cfg, reused)
+        if chk["dropped"]:
+            notes.append(f"odometry check: dropped {chk['dropped']} of {chk['kept'] + chk['dropped']} verified pairs "
+                         f"whose relative pose disagrees with the odometry (e.g. {chk['examples'][0]})")
     timings["matching_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    notes: list[str] = []
     has_poses = all(im.cam_from_world is not None for im in images)
     poses, check = cfg.poses, None
     if poses == "auto":
@@ -650,8 +851,10 @@ def run_sfm(
         auto_path = work / "auto.json"
         prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
-            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
-        elif prev is not None and prev.get("key") == _auto_key(images, work, cfg):
+            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+            if odometry is not None:
+                rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+        elif prev is not None and prev.get("key") == _auto_key(images, work, cfg, odometry):
             # The fallback's extra matches changed the database, so the SfM attempt's own
             # cache key no longer matches: reuse the decision instead of mapping again.
             check = prev["check"]
@@ -661,15 +864,11 @@ def run_sfm(
                          "map poses (--poses known)")
         else:
             try:
-                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+                if odometry is not None:
+                    rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
                 check = compare_with_poses(rec, images)
-                why = None
-                if check["registered_fraction"] < cfg.auto_min_registered:
-                    why = (f"registered {check['registered']}/{len(images)} images "
-                           f"(< {100 * cfg.auto_min_registered:.0f}%)")
-                elif check["center_error_median_rel"] > cfg.auto_max_center_error:
-                    why = (f"camera centres {100 * check['center_error_median_rel']:.1f}% of the extent off the "
-                           f"dataset's poses after the Sim3 (> {100 * cfg.auto_max_center_error:.0f}%)")
+                why = check_sfm(check, cfg, len(images))
             except SfMError as e:
                 why = f"failed ({e})"
                 check = {"error": str(e)}
@@ -684,14 +883,16 @@ def run_sfm(
                     dt = time.perf_counter() - t_match
                     timings["matching_s"] += dt
                     t += dt  # keep mapping_s for mapping
-                atomic_write_text(auto_path, json.dumps({"key": _auto_key(images, work, cfg), "check": check},
+                atomic_write_text(auto_path, json.dumps({"key": _auto_key(images, work, cfg, odometry), "check": check},
                                                         indent=1, default=float) + "\n")
     if poses == "known":
         rec, num_models = triangulate_known(ds, images, work, camera_ids, cfg, reused)
         if cfg.poses == "known":
             notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
     elif poses == "sfm" and cfg.poses == "sfm":
-        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes)
+        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
+        if odometry is not None:
+            rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
     timings["mapping_s"] = time.perf_counter() - t
     for line in reused:
         log(f"reused: {line}")
@@ -701,10 +902,92 @@ def run_sfm(
                      notes, poses, check)
 
 
-def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecord]) -> dict[str, Any]:
-    """How an SfM model agrees with the images' given poses (after a Sim3)."""
+def drop_inconsistent_with_odometry(
+    rec: pycolmap.Reconstruction, odometry: Mapping[str, Any], config: SfMConfig, notes: list[str]
+) -> pycolmap.Reconstruction:
+    """Deregister images whose SfM pose disagrees with their odometry pose (see SfMConfig)."""
     from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
 
+    regs = sorted((im for im in rec.images.values() if im.has_pose and im.name in odometry), key=lambda i: i.name)
+    if len(regs) < 3:
+        return rec
+    est = np.stack([np.asarray(im.cam_from_world().matrix()) for im in regs])
+    odo = np.stack([odometry[im.name].cam_from_world for im in regs])
+    try:
+        sim3 = fit_sim3_to_poses(est, odo)
+    except Sim3Error:
+        return rec
+    dc, dr = pose_errors([sim3.transform_pose(P) for P in est], odo)
+    sig = np.array([odometry[im.name].position_sigma_m for im in regs])
+    bad = (dr > config.odometry_max_rotation_deg) | (dc > config.odometry_max_center_sigmas * sig)
+    for im in (im for im, b in zip(regs, bad) if b):
+        rec.deregister_frame(im.frame_id)
+    if bad.any():
+        worst = regs[int(np.argmax(np.where(bad, dr, -1.0)))].name
+        notes.append(f"odometry check: deregistered {int(bad.sum())} image(s) whose SfM pose is off their odometry "
+                     f"(> {config.odometry_max_rotation_deg:g} deg or > {config.odometry_max_center_sigmas:g} "
+                     f"sigma; worst {worst}, {dr[bad].max():.1f} deg)")
+    return rec
+
+
+def load_odometry_for(ds: Dataset, images: Sequence[ImageRecord], config: SfMConfig,
+                      notes: list[str]) -> dict[str, Any] | None:
+    """DATASET/odometry.jsonl for the map images when config.odometry is auto and it covers them all."""
+    if config.odometry == "off":
+        return None
+    from mapping.odometry import OdometryError, read_odometry
+
+    try:
+        odo = read_odometry(ds.root)
+    except OdometryError as e:
+        raise SfMError(f"{e} (fix the file, or map with odometry off)") from None
+    if odo is None:
+        return None
+    missing = [im.name for im in images if im.name not in odo]
+    if missing:
+        notes.append(f"odometry.jsonl lacks {len(missing)} of {len(images)} map images (first {missing[0]}): "
+                     "not used (pairs and priors need every image)")
+        return None
+    sig = sorted({odo[im.name].position_sigma_m for im in images})
+    notes.append(f"odometry: {len(images)} map poses from odometry.jsonl (position sigma {sig[0]:g}"
+                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and position priors")
+    return {im.name: odo[im.name] for im in images}
+
+
+def check_sfm(check: Mapping[str, Any], config: SfMConfig, n_images: int) -> str | None:
+    """Why an SfM model fails the --poses auto test against the dataset's poses, or None.
+
+    A model is accepted when it registers >= auto_min_registered of the map images and, after
+    the Sim3, its camera centres are within auto_max_center_error (median) and
+    auto_max_center_error_max (worst) of the extent of the true centres and its rotations within
+    auto_max_rotation_error_deg (median) and auto_max_rotation_error_max_deg (worst). The median
+    alone passed a bent model (issue 13: 4.6 % median centre error against a 5 % threshold, while
+    its rotations were 3.9 deg off at the median and 11.4 deg at worst); a bend shows in the
+    rotations and the worst cameras first, and rotation errors above a degree put the map's
+    points (and every pose localized against them) visibly off.
+    """
+    reasons = []
+    if check["registered_fraction"] < config.auto_min_registered:
+        reasons.append(f"registered {check['registered']}/{n_images} images (< {100 * config.auto_min_registered:.0f}%)")
+    rel = check.get("center_error_median_rel", float("inf"))
+    if not math.isfinite(rel):
+        return "; ".join(reasons + ["no Sim3 to the dataset's poses could be fitted"])
+    limits = (
+        ("center_error_median_rel", config.auto_max_center_error, 100.0, "% of the extent", "median camera centre"),
+        ("center_error_max_rel", config.auto_max_center_error_max, 100.0, "% of the extent", "worst camera centre"),
+        ("rotation_error_median_deg", config.auto_max_rotation_error_deg, 1.0, " deg", "median rotation"),
+        ("rotation_error_max_deg", config.auto_max_rotation_error_max_deg, 1.0, " deg", "worst rotation"),
+    )
+    for key, limit, scale, unit, what in limits:
+        v = check.get(key)
+        if v is not None and v > limit:
+            reasons.append(f"{what} {scale * v:.2f}{unit} off the dataset's poses after the Sim3 "
+                           f"(> {scale * limit:g}{unit})")
+    return "; ".join(reasons) if reasons else None
+
+
+def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecord]) -> dict[str, Any]:
+    """How an SfM model agrees with the images' given poses (after a Sim3)."""
     by_name = {im.name: im for im in images}
     est, gt = [], []
     for im in rec.images.values():
@@ -712,9 +995,19 @@ def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecor
         if im.has_pose and r is not None and r.cam_from_world is not None:
             est.append(np.asarray(im.cam_from_world().matrix()))
             gt.append(r.cam_from_world)
-    out: dict[str, Any] = {"registered": len(est), "registered_fraction": len(est) / max(1, len(images))}
-    all_gt = np.stack([r.cam_from_world for r in images if r.cam_from_world is not None])
-    centers = -np.einsum("nji,nj->ni", all_gt[:, :, :3], all_gt[:, :, 3])
+    all_gt = [r.cam_from_world for r in images if r.cam_from_world is not None]
+    return compare_poses(est, gt, all_gt, len(images))
+
+
+def compare_poses(est: Sequence[np.ndarray], gt: Sequence[np.ndarray], all_gt: Sequence[np.ndarray],
+                  n_images: int) -> dict[str, Any]:
+    """Registered cam_from_world poses ``est`` against their given poses ``gt`` after a Sim3:
+    centre errors (absolute and / extent of all given centres) and rotation errors, median and max."""
+    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
+
+    out: dict[str, Any] = {"registered": len(est), "registered_fraction": len(est) / max(1, n_images)}
+    G = np.stack(all_gt)
+    centers = -np.einsum("nji,nj->ni", G[:, :, :3], G[:, :, 3])
     extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
     out["gt_extent"] = extent
     try:
@@ -725,8 +1018,10 @@ def compare_with_poses(rec: pycolmap.Reconstruction, images: Sequence[ImageRecor
         out["center_error_median_rel"] = float("inf")
         return out
     dc, dr = pose_errors([sim3.transform_pose(P) for P in est], gt)
-    out.update(center_error_median=float(np.median(dc)), rotation_error_median_deg=float(np.median(dr)),
-               center_error_median_rel=float(np.median(dc) / extent) if extent > 0 else 0.0)
+    out.update(center_error_median=float(np.median(dc)), center_error_max=float(np.max(dc)),
+               rotation_error_median_deg=float(np.median(dr)), rotation_error_max_deg=float(np.max(dr)),
+               center_error_median_rel=float(np.median(dc) / extent) if extent > 0 else 0.0,
+               center_error_max_rel=float(np.max(dc) / extent) if extent > 0 else 0.0)
     return out
 
 
