@@ -49,7 +49,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mapping.association import BACKGROUND_Q25, BACKGROUND_Q75, Observations, associate, mean_descriptors
+from mapping.association import (
+    BACKGROUND_Q25,
+    BACKGROUND_Q75,
+    Observations,
+    associate,
+    mean_descriptors,
+    observations_from_reconstruction,
+)
 from mapping.dataset import CAMERA_MODELS, Camera, Dataset, DatasetError, ImageRecord, Instance
 from mapping.persistent_map import PersistentMap
 from persistence.config import DictConfig
@@ -112,37 +119,7 @@ def observations_from_model(rec: Any, image_names: Sequence[str]) -> Observation
     :func:`mapping.association.observations_from_reconstruction` reads from a database, so the
     association that follows is the same.
     """
-    names = list(image_names)
-    row_of_name = {n: i for i, n in enumerate(names)}
-    pids = np.fromiter(rec.points3D.keys(), dtype=np.int64, count=rec.num_points3D())
-    pids.sort()
-    n = len(pids)
-    xyz = np.empty((n, 3))
-    lens = np.empty(n, dtype=np.int64)
-    iid_l: list[int] = []
-    p2d_l: list[int] = []
-    for i, pid in enumerate(pids.tolist()):
-        p = rec.points3D[pid]
-        xyz[i] = p.xyz
-        els = p.track.elements
-        lens[i] = len(els)
-        for el in els:
-            iid_l.append(el.image_id)
-            p2d_l.append(el.point2D_idx)
-    point_idx = np.repeat(np.arange(n, dtype=np.int64), lens)
-    iids = np.asarray(iid_l, dtype=np.int64)
-    p2d = np.asarray(p2d_l, dtype=np.int64)
-    row_of_iid = {int(iid): row_of_name.get(im.name, -1) for iid, im in rec.images.items()}
-    image_idx = np.fromiter((row_of_iid.get(int(i), -1) for i in iids), dtype=np.int64, count=len(iids))
-    keep = image_idx >= 0
-    point_idx, image_idx, p2d, iids = point_idx[keep], image_idx[keep], p2d[keep], iids[keep]
-    xy = np.zeros((len(point_idx), 2))
-    for iid in np.unique(iids).tolist():
-        rows = np.flatnonzero(iids == iid)
-        pts = rec.images[iid].points2D
-        all_xy = np.array([pt.xy for pt in pts], dtype=np.float64).reshape(-1, 2)
-        xy[rows] = all_xy[p2d[rows]]
-    return Observations(pids, xyz, names, point_idx, image_idx, p2d, xy)
+    return observations_from_reconstruction(rec, None, image_names)
 
 
 def dataset_camera(cid: int, cam: Any) -> Camera:
