@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from persistence.atomic import atomic_write_text
+from persistence.jsonl import read_jsonl_objects
 
 FILENAME = "odometry.jsonl"
 POSITION_SIGMA_M = 0.05
@@ -98,16 +99,12 @@ def read_odometry(root: str | os.PathLike) -> dict[str, OdometryPose] | None:
     if not path.is_file():
         return None
     out: dict[str, OdometryPose] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
+    problems: list[str] = []
+    rows = read_jsonl_objects(path, str(path), problems)
+    if problems:
+        raise OdometryError("; ".join(problems))
+    for lineno, d in rows:
         where = f"{path}:{lineno}"
-        try:
-            d = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise OdometryError(f"{where}: not valid JSON ({e.msg})") from None
-        if not isinstance(d, dict):
-            raise OdometryError(f"{where}: expected an object with image, prior_cam_from_world, position_sigma_m")
         name = d.get("image")
         if not isinstance(name, str) or not name:
             raise OdometryError(f"{where}: image: missing or not a string (the image's name as in images.jsonl)")

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from persistence.jsonl import read_jsonl_objects
+
 from .localize import (
     LocalizeConfig,
     LocalizeError,
@@ -168,16 +170,12 @@ def read_correspondences(path: str | os.PathLike) -> dict[str, QueryCorresponden
             t = None if times is None or not np.isfinite(times[q]) else float(times[q])
             out[name] = QueryCorrespondences(name, pts[sl], ids[sl].astype(np.int64), t)
         return out
-    for i, line in enumerate(p.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
+    problems: list[str] = []
+    rows = read_jsonl_objects(p, str(p), problems)
+    if problems:
+        raise CorrespondenceError("; ".join(problems))
+    for i, row in rows:
         where = f"{p}:{i}"
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise CorrespondenceError(f"{where}: not valid JSON ({e})") from None
-        if not isinstance(row, dict):
-            raise CorrespondenceError(f"{where}: expected an object with image, points2D, point3D_ids")
         unknown = sorted(set(row) - {"image", "time", "points2D", "point3D_ids", "pixels"})
         if unknown:
             raise CorrespondenceError(f"{where}: unknown fields {unknown} (image, time, points2D, point3D_ids, pixels)")
