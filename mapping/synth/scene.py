@@ -338,6 +338,23 @@ class Aisle:
     faces: tuple[int, int]  # (face at lower y, face at higher y)
 
 
+WALL_COLOURS = ((215, 208, 190), (190, 205, 215), (214, 200, 200), (200, 214, 196))  # base paint per wall
+
+
+def _floor_quad(sx: float, sy: float) -> np.ndarray:
+    return np.array([(0, sy, 0), (sx, sy, 0), (sx, 0, 0), (0, 0, 0)])
+
+
+def _wall_quads(sx: float, sy: float, H: float) -> list[np.ndarray]:
+    """The four walls' corners seen from inside the store: bottom-left, bottom-right, top-right, top-left."""
+    return [
+        np.array([(sx, 0, 0), (0, 0, 0), (0, 0, H), (sx, 0, H)]),
+        np.array([(sx, sy, 0), (sx, 0, 0), (sx, 0, H), (sx, sy, H)]),
+        np.array([(0, sy, 0), (sx, sy, 0), (sx, sy, H), (0, sy, H)]),
+        np.array([(0, 0, 0), (0, sy, 0), (0, sy, H), (0, 0, H)]),
+    ]
+
+
 class Store:
     """Static store: atlas, background mesh (floor, walls, ceiling, posters), fixtures, slots."""
 
@@ -424,15 +441,9 @@ class Store:
         if self.cfg.plain_structure:
             return self._plain_background(b)
         floor = A.add(tx.floor_texture(rng, int(sx * 100), int(sy * 100), 50))
-        b.quad(np.array([(0, sy, 0), (sx, sy, 0), (sx, 0, 0), (0, 0, 0)]), Fit(floor))
-        walls = [  # corners seen from inside the store: bottom-left, bottom-right, top-right, top-left
-            np.array([(sx, 0, 0), (0, 0, 0), (0, 0, H), (sx, 0, H)]),
-            np.array([(sx, sy, 0), (sx, 0, 0), (sx, 0, H), (sx, sy, H)]),
-            np.array([(0, sy, 0), (sx, sy, 0), (sx, sy, H), (0, sy, H)]),
-            np.array([(0, 0, 0), (0, sy, 0), (0, sy, H), (0, 0, H)]),
-        ]
-        for i, c in enumerate(walls):
-            base = ((215, 208, 190), (190, 205, 215), (214, 200, 200), (200, 214, 196))[i]
+        b.quad(_floor_quad(sx, sy), Fit(floor))
+        for i, c in enumerate(_wall_quads(sx, sy, H)):
+            base = WALL_COLOURS[i]
             length = float(np.linalg.norm(c[1] - c[0]))
             reg = A.add(tx.wall_texture(rng, int(length * 80), int(H * 80), base, 80))  # unique: no repeats along a wall
             b.quad(c, Fit(reg))
@@ -479,15 +490,9 @@ class Store:
         rng, A = self.rng, self.atlas_builder
         sx, sy, H = self.size_x, self.size_y, self.cfg.height
         floor = A.add(tx.mottled(rng, int(sx * 40), int(sy * 40), (200, 194, 182), 0.03, blur=4.0))
-        b.quad(np.array([(0, sy, 0), (sx, sy, 0), (sx, 0, 0), (0, 0, 0)]), Fit(floor))
-        walls = (
-            np.array([(sx, 0, 0), (0, 0, 0), (0, 0, H), (sx, 0, H)]),
-            np.array([(sx, sy, 0), (sx, 0, 0), (sx, 0, H), (sx, sy, H)]),
-            np.array([(0, sy, 0), (sx, sy, 0), (sx, sy, H), (0, sy, H)]),
-            np.array([(0, 0, 0), (0, sy, 0), (0, sy, H), (0, 0, H)]),
-        )
-        for i, c in enumerate(walls):
-            base = ((215, 208, 190), (190, 205, 215), (214, 200, 200), (200, 214, 196))[i]
+        b.quad(_floor_quad(sx, sy), Fit(floor))
+        for i, c in enumerate(_wall_quads(sx, sy, H)):
+            base = WALL_COLOURS[i]
             length = float(np.linalg.norm(c[1] - c[0]))
             b.quad(c, Fit(A.add(tx.mottled(rng, int(length * 30), int(H * 30), base, 0.03, blur=4.0))))
         bg = b.build()
