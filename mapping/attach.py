@@ -59,6 +59,7 @@ from mapping.association import (
 )
 from mapping.dataset import CAMERA_MODELS, Camera, Dataset, DatasetError, ImageRecord, Instance
 from mapping.persistent_map import PersistentMap
+from mapping.priors import duration_arg
 from persistence.config import DictConfig
 
 
@@ -638,12 +639,6 @@ def attach(
 # ----------------------------------------------------------------------------- CLI
 
 
-def _duration(text: str) -> float:
-    from mapping.priors import _duration as parse
-
-    return parse(text)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sparse", metavar="SPARSE_DIR", help="COLMAP model folder (text or binary; COLMAP, hloc, pycolmap)")
     parser.add_argument("--out", required=True, metavar="MAPDIR", help="output map folder")
@@ -660,9 +655,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--source", nargs=argparse.REMAINDER, metavar="SOURCE ...",
                    help="run `presist priors SOURCE` on the masks; everything after it is that source's options, "
                         "so put it last (e.g. --source table --table T.json)")
-    p.add_argument("--background-q25", type=_duration, default=BACKGROUND_Q25, metavar="DURATION",
+    p.add_argument("--background-q25", type=duration_arg, default=BACKGROUND_Q25, metavar="DURATION",
                    help="prior of points on no mask (default 30 days)")
-    p.add_argument("--background-q75", type=_duration, default=BACKGROUND_Q75, metavar="DURATION",
+    p.add_argument("--background-q75", type=duration_arg, default=BACKGROUND_Q75, metavar="DURATION",
                    help="(default 1 year)")
     p.add_argument("--p-miss", type=float, default=AttachConfig.p_miss)
     p.add_argument("--p-false", type=float, default=AttachConfig.p_false)

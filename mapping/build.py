@@ -28,6 +28,7 @@ from mapping.association import (
 )
 from mapping.dataset import Dataset, DatasetError, load
 from mapping.persistent_map import PersistentMap
+from mapping.priors import duration_arg
 from mapping.sfm import MATCHERS, SfMConfig, SfMError, config_dict, run_sfm
 from mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
 from persistence.config import DictConfig
@@ -287,12 +288,6 @@ def build_map(
 # ----------------------------------------------------------------------------- CLI
 
 
-def _duration(text: str) -> float:
-    from mapping.priors import _duration as parse
-
-    return parse(text)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", metavar="DATASET", help="presist dataset folder")
     parser.add_argument("--priors", metavar="PRIORS_JSONL", help="per-mask priors from `presist priors`")
@@ -328,9 +323,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--num-threads", type=int, default=-1)
     s.add_argument("--seed", type=int, default=0)
     p = parser.add_argument_group("persistence")
-    p.add_argument("--background-q25", type=_duration, default=BACKGROUND_Q25, metavar="DURATION",
+    p.add_argument("--background-q25", type=duration_arg, default=BACKGROUND_Q25, metavar="DURATION",
                    help="prior of points on no mask (default 30 days)")
-    p.add_argument("--background-q75", type=_duration, default=BACKGROUND_Q75, metavar="DURATION",
+    p.add_argument("--background-q75", type=duration_arg, default=BACKGROUND_Q75, metavar="DURATION",
                    help="(default 1 year)")
     p.add_argument("--p-miss", type=float, default=MapConfig.p_miss)
     p.add_argument("--p-false", type=float, default=MapConfig.p_false)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from mapping.dataset import Dataset, DatasetError, load
+from mapping.priors import duration_arg
 from persistence.atomic import atomic_write_bytes, atomic_write_text
 from persistence.config import DictConfig
 from persistence.evaluation import balanced_sample, bootstrap_sd, filter_predictions, log_horizons, presence_labels, score, score_groups
@@ -324,12 +325,6 @@ def plot_curves(doc: dict[str, Any], out: Path) -> None:
         atomic_write_bytes(out / fname, buf.getvalue())
 
 
-def _duration(text: str) -> float:
-    from mapping.priors import _duration as parse
-
-    return parse(text)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", metavar="DATASET", help="presist dataset with tracks.jsonl (ground truth)")
     parser.add_argument("--priors", nargs="+", required=True, metavar="PRIORS_JSONL",
@@ -340,9 +335,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-queries", type=int, default=EvalConfig.n_queries, help="masks to sample (default: 1000)")
     parser.add_argument("--seed", type=int, default=EvalConfig.seed, help="sampling seed (default: 0)")
     parser.add_argument("--horizons", type=int, default=EvalConfig.n_horizons, help="number of horizons (default: 20)")
-    parser.add_argument("--horizon-min", type=_duration, metavar="DURATION",
+    parser.add_argument("--horizon-min", type=duration_arg, metavar="DURATION",
                         help="shortest horizon (default: the shortest true_q25 in tracks.jsonl)")
-    parser.add_argument("--horizon-max", type=_duration, metavar="DURATION",
+    parser.add_argument("--horizon-max", type=duration_arg, metavar="DURATION",
                         help="longest horizon (default: the span of the image times)")
     parser.add_argument("--labels", choices=LABELS, default=EvalConfig.labels,
                         help="bounds (default): from last_seen_present / first_seen_absent, the window between "

@@ -29,7 +29,8 @@ BUILTIN = ("table", "constant", "oracle", "oracle-context")
 ROLES = ("map", "query", "all")
 
 
-def _duration(text: str) -> float:
+def duration_arg(text: str) -> float:
+    """argparse type for durations: seconds or with a unit ('10 min', '2 days'); positive."""
     from persistence.lang.durations import DurationError, parse_duration
 
     try:
@@ -75,9 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="class table JSON (default: the one shipped in persistence/data/class_table.json)")
     c = sub.add_parser("constant", help="the same q25/q75 for every mask")
     _common(c)
-    c.add_argument("--q25", type=_duration, required=True, metavar="DURATION",
+    c.add_argument("--q25", type=duration_arg, required=True, metavar="DURATION",
                    help="seconds, or with a unit: 600, '10 min', '2 days'")
-    c.add_argument("--q75", type=_duration, required=True, metavar="DURATION")
+    c.add_argument("--q75", type=duration_arg, required=True, metavar="DURATION")
     o = sub.add_parser("oracle", help="each object's true remaining-life quantiles at its image's time "
                        "(from tracks.jsonl placed + weibull_k/weibull_lambda; upper bound, synthetic data)")
     _common(o)
