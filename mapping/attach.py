@@ -61,6 +61,7 @@ from mapping.dataset import CAMERA_MODELS, Camera, Dataset, DatasetError, ImageR
 from mapping.persistent_map import PersistentMap
 from mapping.priors import duration_arg
 from persistence.config import DictConfig
+from persistence.jsonl import read_jsonl_objects
 
 
 class AttachError(ValueError):
@@ -168,14 +169,12 @@ def read_times(path: str | os.PathLike) -> dict[str, float]:
     out: dict[str, float] = {}
     text = p.read_text()
     if p.suffix.lower() in (".jsonl", ".json"):
-        for i, line in enumerate(text.splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise AttachError(f"{p}:{i}: not valid JSON ({e})") from None
-            if not isinstance(row, dict) or not isinstance(row.get("name"), str) or "time" not in row:
+        problems: list[str] = []
+        rows = read_jsonl_objects(p, str(p), problems)
+        if problems:
+            raise AttachError("; ".join(problems))
+        for i, row in rows:
+            if not isinstance(row.get("name"), str) or "time" not in row:
                 raise AttachError(f'{p}:{i}: expected {{"name": "<image>", "time": <seconds or ISO date>}}')
             if row["name"] in out:
                 raise AttachError(f"{p}:{i}: name {row['name']!r} listed twice")
