@@ -12,7 +12,7 @@ from mapping import PersistentMap
 from mapping import dataset as D
 from mapping.attach import AttachError, attach, exif_time, read_times
 from reloc.cli import main
-from tests.plugin_tiny import tiny_map
+from tests.tiny_map import tiny_map
 
 BANK = ("point_ids", "xyz", "q25", "q75", "votes", "k", "lam", "t0", "log_lik", "log_ratio", "last_time", "n_obs")
 

@@ -14,17 +14,7 @@ from persistence.priors_file import read_priors
 from persistence.vis import VisConfig, VisError, VisModel, load_checkpoint, train
 from persistence.vis.train import _batch_loss, state_path
 from reloc import cli
-from tests.persistence.test_vis import MICRO
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a machine shared with other jobs, spinning OpenMP threads make these
-    small models 10x slower (measured); the results do not depend on it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+from tests.persistence.test_vis import MICRO, _one_thread  # noqa: F401  (autouse: one torch thread here too)
 
 TRAIN = {"lr": 3e-3, "batch_size": 64, "masks_per_image": 32, "instances_per_epoch": 640, "epochs": 4,
          "patience": 10, "val_fraction": 0.0, "warmup_steps": 1, "seed": 0}

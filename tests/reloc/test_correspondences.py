@@ -22,7 +22,7 @@ from reloc.correspondences import (
     write_correspondences,
 )
 from reloc.localize import localize_to_file
-from tests.plugin_tiny import tiny_map
+from tests.tiny_map import tiny_map
 
 SAME = ("image", "n_matches", "n_kept", "n_inliers", "iterations", "success", "cam_from_map",
         "t_err", "r_err_deg", "inlier_ratio")

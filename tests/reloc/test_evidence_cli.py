@@ -11,7 +11,7 @@ from reloc.cli import main
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    synth = pytest.importorskip("mapping.synth")
+    from mapping import synth
     from mapping.build import build_map
     from mapping.dataset import load
     from mapping.sfm import quiet_colmap

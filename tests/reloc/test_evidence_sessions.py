@@ -9,7 +9,7 @@ from reloc.cli import main
 
 
 def test_later_session_map_images_add_misses(tmp_path):
-    synth = pytest.importorskip("mapping.synth")
+    from mapping import synth
     from mapping.build import build_map
     from mapping.dataset import load
     from mapping.sfm import quiet_colmap

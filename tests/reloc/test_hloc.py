@@ -22,7 +22,7 @@ from mapping.hloc_io import (
 from reloc.cli import main
 from reloc.correspondences import export_matches, filter_correspondences, read_correspondences
 from reloc.hloc import make_persistence_localizer
-from tests.plugin_tiny import tiny_map
+from tests.tiny_map import tiny_map
 
 h5py = pytest.importorskip("h5py")
 

@@ -16,18 +16,11 @@ TIMING = ("time_s", "time_match_s", "time_prune_s", "time_ransac_s", "time_featu
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    synth = pytest.importorskip("mapping.synth")
-    from mapping.build import build_map
-    from mapping.sfm import quiet_colmap
-    from reloc.cli import main as cli
+    from mapping import PersistentMap
+    from tests.tiny_map import tiny_map
 
-    quiet_colmap(False)
-    root = tmp_path_factory.mktemp("tiny_speed")
-    ds_dir = synth.generate(root / "store", preset="tiny", seed=0)
-    priors = root / "priors.jsonl"
-    assert cli(["priors", "oracle", str(ds_dir), "--out", str(priors)]) == 0
-    pmap = build_map(ds_dir, root / "map", priors, log=lambda s: None)
-    return root, load(ds_dir), pmap
+    ds_dir, _, map_dir = tiny_map(tmp_path_factory)  # shared, read-only: outputs go into root
+    return tmp_path_factory.mktemp("tiny_speed"), load(ds_dir), PersistentMap.load(map_dir)
 
 
 def _strip(rows):

@@ -25,19 +25,11 @@ def tiny_map(tmp_path_factory: pytest.TempPathFactory) -> TinyMap:
     key = str(tmp_path_factory.getbasetemp())
     if key in _CACHE:
         return _CACHE[key]
-    from mapping.build import build_map
-    from mapping.sfm import quiet_colmap
-    from mapping.synth import generate
     from reloc import cli
+    from tests.tiny_map import tiny_map as shared_map
 
-    quiet_colmap(False)
+    ds, _, map_dir = shared_map(tmp_path_factory)  # read-only; the drawings go into our own root
     root = tmp_path_factory.mktemp("viz_tiny")
-    ds = root / "dataset"
-    generate(ds, preset="tiny", seed=0)
-    priors = root / "priors_oracle.jsonl"
-    assert cli.main(["priors", "oracle", str(ds), "--out", str(priors)]) == 0
-    map_dir = root / "map_oracle"
-    build_map(ds, map_dir, priors, {"sfm": {"seed": 0}}, log=lambda s: None)
     results = {}
     for name, extra in (("none", ["--no-prune"]), ("oracle", [])):
         out = root / "results" / f"{name}.jsonl"
