@@ -57,10 +57,10 @@ from mapping.association import (
     mean_descriptors,
     observations_from_reconstruction,
 )
+from mapping.build import PriorConfig
 from mapping.dataset import CAMERA_MODELS, Camera, Dataset, DatasetError, ImageRecord, Instance
 from mapping.persistent_map import PersistentMap
 from mapping.priors import duration_arg
-from persistence.config import DictConfig
 from persistence.jsonl import read_jsonl_objects
 
 
@@ -69,23 +69,11 @@ class AttachError(ValueError):
 
 
 @dataclass
-class AttachConfig(DictConfig):
+class AttachConfig(PriorConfig):
+    """Background prior and filter initialisation, as ``presist map``'s (:class:`PriorConfig`)."""
+
     _error: ClassVar[type[Exception]] = AttachError
     _what: ClassVar[str] = "attach option"
-
-    background_q25: float = BACKGROUND_Q25
-    background_q75: float = BACKGROUND_Q75
-    p_miss: float = 0.2  # as presist map's MapConfig: the same filter init for the same model
-    p_false: float = 0.05
-
-    def __post_init__(self) -> None:
-        if not 0 < self.background_q25 < self.background_q75:
-            raise AttachError(f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, "
-                              f"{self.background_q75}")
-        for name in ("p_miss", "p_false"):
-            v = getattr(self, name)
-            if not 0 < v < 1:
-                raise AttachError(f"{name}: must be in (0, 1), got {v}")
 
 
 # ----------------------------------------------------------------------------- the model

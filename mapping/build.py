@@ -39,26 +39,41 @@ class BuildError(ValueError):
 
 
 @dataclass
-class MapConfig(DictConfig):
-    _error: ClassVar[type[Exception]] = BuildError
-    _what: ClassVar[str] = "map option"
+class PriorConfig(DictConfig):
+    """The background prior and the filter initialisation, shared by ``presist map`` and
+    ``presist attach`` (the same model gets the same filters either way)."""
 
+    _error: ClassVar[type[Exception]] = BuildError
     background_q25: float = BACKGROUND_Q25
     background_q75: float = BACKGROUND_Q75
     p_miss: float = 0.2  # filter init: one detection per distinct map observation time
     p_false: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not 0 < self.background_q25 < self.background_q75:
+            raise self._error(
+                f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, {self.background_q75}"
+            )
+        self._check_rates("p_miss", "p_false")
+
+    def _check_rates(self, *names: str) -> None:
+        for name in names:
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise self._error(f"{name}: must be in (0, 1), got {v}")
+
+
+@dataclass
+class MapConfig(PriorConfig):
+    _error: ClassVar[type[Exception]] = BuildError
+    _what: ClassVar[str] = "map option"
+
     p_miss_unseen: float = 0.8  # multi-session maps: a later map image that should have seen a point and did not
     sfm: SfMConfig = field(default_factory=SfMConfig)
 
     def __post_init__(self) -> None:
-        if not 0 < self.background_q25 < self.background_q75:
-            raise BuildError(
-                f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, {self.background_q75}"
-            )
-        for name in ("p_miss", "p_false", "p_miss_unseen"):
-            v = getattr(self, name)
-            if not 0 < v < 1:
-                raise BuildError(f"{name}: must be in (0, 1), got {v}")
+        super().__post_init__()
+        self._check_rates("p_miss_unseen")
 
 
 def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str, int], tuple[float, float, float | None]], dict[str, Any]]:
