@@ -242,6 +242,7 @@ class CorrespondenceLocalizer(Localizer):
         if corr.time is not None and corr.time != im.time:
             im = dataclasses.replace(im, time=float(corr.time))
         rows = self.pmap.rows_of(corr.point3D_ids)  # unknown ids: MapError naming them
+        self.ensure_truth(ds)
         K, dist, size = query_intrinsics(self.pmap, ds, im)
         self.given_rows = rows  # the given matches replace descriptor matching (pruned after, as they come)
         try:

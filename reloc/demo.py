@@ -2,7 +2,7 @@
 
 ```
 OUT/
-  demo.json              preset, seed and the stages already finished (a rerun skips them)
+  demo.json              preset, seed, poses and the stages already finished (a rerun skips them)
   dataset/               the synthetic store (presist synth)
   priors_table.jsonl     class-only table prior        priors_oracle.jsonl  true per-track prior
   priors_vis.jsonl       PreSIST-Vis (shipped offline checkpoint; vis_model/ when it must train one)
@@ -20,6 +20,8 @@ Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points
 both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true
 remaining-life prior (`priors oracle`), ``vis`` = pruning with PreSIST-Vis priors (the offline
 random-init model, trained on other seeds).
+Every results line carries the ground-truth ``departed`` shares (reloc.departed; the store is
+synthetic), and ``report/gain.md`` their means per day.
 """
 from __future__ import annotations
 
@@ -40,17 +42,19 @@ class DemoError(ValueError):
 
 
 class _State:
-    def __init__(self, out: Path, preset: str, seed: int):
+    def __init__(self, out: Path, preset: str, seed: int, poses: str = "auto"):
         self.path = out / "demo.json"
-        self.doc: dict[str, Any] = {"preset": preset, "seed": seed, "done": {}}
+        self.doc: dict[str, Any] = {"preset": preset, "seed": seed, "poses": poses, "done": {}}
         if self.path.exists():
             old = json.loads(self.path.read_text())
-            if (old.get("preset"), old.get("seed")) != (preset, seed):
+            # A demo.json from before --poses existed was mapped with "auto".
+            have = (old.get("preset"), old.get("seed"), old.get("poses", "auto"))
+            if have != (preset, seed, poses):
                 raise DemoError(
-                    f"{out} holds a demo with preset {old.get('preset')!r}, seed {old.get('seed')}; "
-                    f"use another --out or delete it to run preset {preset!r}, seed {seed}"
+                    f"{out} holds a demo with preset {have[0]!r}, seed {have[1]}, poses {have[2]!r}; "
+                    f"use another --out or delete it to run preset {preset!r}, seed {seed}, poses {poses!r}"
                 )
-            self.doc = old
+            self.doc = {**old, "poses": poses}
 
     def done(self, stage: str) -> bool:
         return stage in self.doc["done"]
@@ -81,8 +85,11 @@ def _cli(argv: list[str]) -> None:
 
 
 def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: bool = False,
-             log=print) -> dict[str, Any]:
-    """Run (or resume) the whole pipeline in ``out``; returns the report dict."""
+             log=print, poses: str = "auto") -> dict[str, Any]:
+    """Run (or resume) the whole pipeline in ``out``; returns the report dict.
+
+    ``poses``: the maps' ``sfm.poses`` (auto: SfM, falling back to the dataset's poses when its
+    check fails; known: triangulate from the dataset's poses, so pose errors are the localizer's)."""
     from mapping.build import build_map
     from mapping.synth import generate
 
@@ -93,7 +100,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    state = _State(out, preset, seed)
+    state = _State(out, preset, seed, poses)
     ds_dir = out / "dataset"
     work = out / "sfm_work"
     priors = {src: out / f"priors_{src}.jsonl" for src in ("table", "oracle", "vis")}
@@ -112,7 +119,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
         _cli(["priors", "vis", str(ds_dir), "--checkpoint", str(ckpt), "--out", str(priors["vis"]), "--threads", "1"])
 
     _stage(state, "priors_vis", [priors["vis"]], vis_priors, log)
-    map_conf = {"sfm": {"seed": seed}}
+    map_conf = {"sfm": {"seed": seed, "poses": poses}}
     for src in ("table", "oracle", "vis"):
         # Same work dir: the second map reuses the first one's reconstruction.
         _stage(state, f"map_{src}", [maps[src] / "map.json"],
@@ -140,7 +147,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
         "vis": (maps["vis"], PruneConfig(threshold=0.25)),
     }
     for method, (map_dir, prune) in plans.items():
-        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed))
+        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed), departed=True)
 
         def go(map_dir=map_dir, conf=conf, method=method) -> None:
             results[method].parent.mkdir(parents=True, exist_ok=True)
@@ -151,7 +158,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
     from reloc.viz import draw_extremes
 
     for method, (map_dir, prune) in plans.items():  # cheap (4 queries each); redraws only what changed
-        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed))
+        conf = LocalizeConfig(name=method, seed=seed, prune=prune, ransac=RansacConfig(seed=seed), departed=True)
         rows = [r for r in map(json.loads, filter(str.strip, results[method].read_text().splitlines()))
                 if r.get("method") == method]
         draw_extremes(map_dir, ds_dir, results[method], conf, rows, 2, feature_cache=out / "query_features",
@@ -178,12 +185,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="demo directory (default demo_out); a rerun resumes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", choices=("default", "tiny", "busy"), default="default",
-                        help="synthetic store size (tiny: a quick smoke run)")
+                        help="synthetic store (tiny: a quick smoke run; busy: opening hours, see presist synth)")
+    parser.add_argument("--poses", choices=("auto", "sfm", "known"), default="auto",
+                        help="map poses, as presist map --poses (auto: SfM, the dataset's poses when its check "
+                             "fails; known: the dataset's poses, so that pose errors are the localizer's own)")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        run_demo(args.out, args.preset, args.seed, verbose=bool(getattr(args, "verbose", False)))
+        run_demo(args.out, args.preset, args.seed, verbose=bool(getattr(args, "verbose", False)), poses=args.poses)
     except DemoError as e:
         print(f"presist demo: {e}", file=sys.stderr)
         return 2

@@ -8,7 +8,10 @@ exactly the points whose object has left by the query time (ground truth, labell
 Gain table: per day (round(days since map)), each method's mean inlier ratio and RANSAC
 iterations, and the share of the achievable gain it captures,
 ``share = (method - none) / (existence - none)`` (for iterations with the sign of a decrease);
-undefined (—) when existence gains nothing on that day.
+undefined (—) when existence gains nothing on that day. With the ground-truth ``departed`` field
+of the results lines (reloc.departed; the demo's synthetic store), also each method's mean share
+of correspondences on objects gone by the query time: of those given to RANSAC (after pruning)
+and of its inliers, with the mean count of such correspondences per query.
 """
 from __future__ import annotations
 
@@ -44,7 +47,8 @@ def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
     cache = out / "query_features"
     for src in ("table", "oracle"):
         method = f"{src}+evidence"
-        conf = LocalizeConfig(name=method, seed=seed, prune=PruneConfig(threshold=0.25), ransac=RansacConfig(seed=seed))
+        conf = LocalizeConfig(name=method, seed=seed, prune=PruneConfig(threshold=0.25), ransac=RansacConfig(seed=seed),
+                              departed=True)
 
         def go(src: str = src, conf: LocalizeConfig = conf, method: str = method) -> None:
             results[method].parent.mkdir(parents=True, exist_ok=True)
@@ -56,7 +60,8 @@ def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
     def go_existence() -> None:
         ds = load(ds_dir)
         pmap = existence_map(PersistentMap.load(maps["table"]), ds)
-        conf = LocalizeConfig(name="existence", seed=seed, prune=PruneConfig(threshold=0.5), ransac=RansacConfig(seed=seed))
+        conf = LocalizeConfig(name="existence", seed=seed, prune=PruneConfig(threshold=0.5), ransac=RansacConfig(seed=seed),
+                              departed=True)
         localize_to_file(pmap, ds, results["existence"], conf, feature_cache=cache)
 
     stage("localize_existence", [results["existence"]], go_existence)
@@ -91,14 +96,19 @@ def gain_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
         groups[key][str(r["method"])].append(r)
         groups["all"][str(r["method"])].append(r)
 
-    def mean(rs: list[dict[str, Any]], k: str) -> float | None:
-        v = [float(r[k]) for r in rs if isinstance(r.get(k), (int, float))]
+    def mean(rs: list[dict[str, Any]], k: str, sub: str | None = None) -> float | None:
+        vals = [r.get(k) for r in rs] if sub is None else [(r.get(k) or {}).get(sub) for r in rs]
+        v = [float(x) for x in vals if isinstance(x, (int, float))]
         return float(np.mean(v)) if v else None
 
     out: dict[str, Any] = {}
     for g, by_m in groups.items():
         stats = {m: {"inlier_ratio": mean(rs, "inlier_ratio"), "iterations": mean(rs, "iterations"),
-                     "n": len(rs)} for m, rs in by_m.items()}
+                     "n": len(rs),
+                     # Means over the queries with a defined share (a query without inliers has none).
+                     "departed_kept": mean(rs, "departed", "kept"),
+                     "departed_inliers": mean(rs, "departed", "inliers"),
+                     "departed_n_kept": mean(rs, "departed", "n_kept")} for m, rs in by_m.items()}
         none, best = stats.get("none"), stats.get("existence")
         for m, s in stats.items():
             s["share_inliers"] = _share(s["inlier_ratio"], none and none["inlier_ratio"], best and best["inlier_ratio"])
@@ -126,6 +136,13 @@ def gain_markdown(table: dict[str, Any]) -> str:
         cells = [f"{f(table[d][m]['iterations'], '.0f')} ({f(table[d][m]['share_iterations'], '.0%')})"
                  if m in table[d] else "" for m in methods]
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    if any(s.get("departed_kept") is not None for stats in table.values() for s in stats.values()):
+        lines += ["", "Correspondences on objects gone by the query time (ground truth), % of those given to "
+                  "RANSAC / % of its inliers (mean count per query):", "", head, "|" + "---|" * (len(methods) + 1)]
+        for d in days:
+            cells = [f"{f(table[d][m]['departed_kept'], '.1f', 100)} / {f(table[d][m]['departed_inliers'], '.1f', 100)} "
+                     f"({f(table[d][m]['departed_n_kept'], '.0f')})" if m in table[d] else "" for m in methods]
+            lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -53,6 +53,9 @@ class LocalizeConfig(DictConfig):
     match: MatchConfig = field(default_factory=MatchConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
     sift: dict[str, Any] | None = None  # None: the map's SIFT options (meta), else these
+    # Ground truth (synthetic stores, tracks.jsonl): add each query's share of correspondences on
+    # objects gone by the query time to its line (reloc.departed). A measurement, not a method.
+    departed: bool = False
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -70,6 +73,8 @@ class LocalizeConfig(DictConfig):
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["name"] = self.method
+        if not d["departed"]:  # so that runs without it keep the config_id (resume) they had before it
+            del d["departed"]
         return d
 
 
@@ -164,6 +169,15 @@ class Localizer:
         self.st_time = map_st_time(pmap)
         self._map_matcher: MapMatcher | None = None
         self.given_rows: np.ndarray | None = None  # set per query by reloc.correspondences
+        # Ground truth per map point (reloc.evidence.PointTruth) for the ``departed`` field; set
+        # from the dataset by localize_one / localize when conf.departed.
+        self.truth: Any = None
+
+    def ensure_truth(self, ds: Any) -> None:
+        if self.conf.departed and self.truth is None:
+            from .evidence import point_truth
+
+            self.truth = point_truth(self.pmap, ds)
 
     @property
     def matcher(self) -> DescriptorMatcher:
@@ -210,6 +224,7 @@ class Localizer:
         return kp, desc
 
     def localize_one(self, ds: Any, im: Any) -> dict[str, Any]:
+        self.ensure_truth(ds)
         t0 = time.perf_counter()
         kp, qdesc = self.features(ds, im.name)
         t_feat = time.perf_counter() - t0
@@ -260,6 +275,11 @@ class Localizer:
         if res.success:
             t_err, r_err = query_errors(res.cam_from_world, im.cam_from_world, getattr(self.pmap, "sim3", None))
         pose = None if res.cam_from_world is None else np.round(res.cam_from_world, 9).tolist()
+        extra: dict[str, Any] = {}
+        if self.truth is not None:
+            from .departed import departed_fields
+
+            extra["departed"] = departed_fields(self.truth, im.time, matched[1], map_idx, self.last_inlier_rows)
         return {
             "image": im.name,
             "session": im.session,
@@ -288,6 +308,7 @@ class Localizer:
                                           and self.given_rows is None),
             "match_info": {k: v for k, v in info.items() if k != "cache"},
             "cam_from_map": pose,
+            **extra,
         }
 
 
@@ -330,6 +351,7 @@ def localize(
     quiet_colmap(verbose)  # COLMAP's SIFT logs at INFO
     loc = Localizer(pmap, conf, feature_cache)
     loc.require_descriptors()  # before any SIFT work
+    loc.ensure_truth(dataset)  # once, before any worker forks
     queries = [im for im in select_queries(dataset, images) if not skip or im.name not in skip]
     out = []
     disable = None if progress is None else not progress
@@ -492,6 +514,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample-size", type=int, default=RansacConfig.sample_size,
                         help=f"EPnP minimal sample size ({RansacConfig.sample_size})")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")
+    parser.add_argument("--departed", action="store_true",
+                        help="synthetic stores (tracks.jsonl): add to each line the share of its correspondences "
+                             "(matched, kept, RANSAC inliers) on objects gone by the query time (ground truth)")
     from .correspondences import add_correspondence_arguments
 
     add_correspondence_arguments(parser)  # --correspondences FILE, --hloc FEATURES MATCHES PAIRS
@@ -508,6 +533,7 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
         name=args.name,
         estimator=args.estimator,
         seed=args.seed,
+        departed=bool(getattr(args, "departed", False)),
         prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
                           before_matching=not args.prune_after_matching),
         match=MatchConfig(ratio=args.ratio, method=args.matcher, backend=args.backend, device=args.device,

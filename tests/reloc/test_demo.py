@@ -35,6 +35,16 @@ def test_demo_writes_report_for_three_methods(demo):
         assert json.loads((out / f"eval_map_{src}" / "eval_map.json").read_text())["evidence"]["n"] > 0
     gain = json.loads((out / "report" / "gain.json").read_text())
     assert gain["all"]["existence"]["share_inliers"] in (1.0, None)
+    # Ground truth of the synthetic store on every line: the share of correspondences on objects
+    # gone by the query time; the existence row keeps none of them, and the true prior fewer than
+    # no pruning (in sum: pruning before matching re-runs the ratio test among the survivors).
+    assert all("departed" in r for r in on_disk["per_query"])
+    assert all(r["departed"]["n_kept"] == 0 for r in on_disk["per_query"] if r["method"] == "existence")
+    dep = {m: sum(r["departed"]["n_kept"] for r in on_disk["per_query"] if r["method"] == m)
+           for m in ("none", "oracle")}
+    assert dep["none"] > 0 and dep["oracle"] <= dep["none"]
+    assert gain["all"]["none"]["departed_kept"] > 0 == gain["all"]["existence"]["departed_kept"]
+    assert "gone by the query time" in (out / "report" / "gain.md").read_text()
     for f in ("report.md", "inlier_ratio_vs_days.png", "iterations_vs_days.png"):
         assert (out / "report" / f).stat().st_size > 0
     assert any("Inl. %" in line for line in logs)
