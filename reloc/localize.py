@@ -593,8 +593,14 @@ def run(args: argparse.Namespace) -> int:
     ratio = f"{np.mean(ratios) * 100:.1f} %" if ratios else "—"
     its = f"{np.mean(iters):.0f}" if iters else "—"
     err = f"{np.median(terr):.3f}" if terr else "—"
+    dep = ""
+    kept = [r["departed"]["kept"] for r in rows if (r.get("departed") or {}).get("kept") is not None]
+    inl = [r["departed"]["inliers"] for r in rows if (r.get("departed") or {}).get("inliers") is not None]
+    if kept:
+        dep = (f", on departed objects (ground truth) {np.mean(kept) * 100:.1f} % of the correspondences"
+               + (f" and {np.mean(inl) * 100:.1f} % of the inliers" if inl else ""))
     print(f"localize [{conf.method}]: {ok}/{n} localized, inlier ratio {ratio}, iterations {its}, "
-          f"median t err {err} -> {args.out}")
+          f"median t err {err}{dep} -> {args.out}")
     return 0
 
 

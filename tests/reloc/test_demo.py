@@ -78,6 +78,10 @@ def test_demo_refuses_a_different_preset_in_the_same_dir(demo):
     out, *_ = demo
     with pytest.raises(DemoError, match="preset"):
         run_demo(out, preset="default", seed=0)
+    # The map poses are part of the demo too (the tiny demo ran with the default, auto).
+    assert json.loads((out / "demo.json").read_text())["poses"] == "auto"
+    with pytest.raises(DemoError, match="poses 'auto'.*poses 'known'"):
+        run_demo(out, preset="tiny", seed=0, poses="known")
 
 
 def test_analyze_pruning_labels_every_correspondence(demo, capsys):

@@ -56,7 +56,7 @@ def tiny(tmp_path_factory):
     return tiny_map(tmp_path_factory)
 
 
-def test_localize_departed_flag_adds_the_field_and_keeps_the_old_config_id(tiny, tmp_path):
+def test_localize_departed_flag_adds_the_field_and_keeps_the_old_config_id(tiny, tmp_path, capsys):
     from mapping import PersistentMap
     from mapping.dataset import load
     from reloc.cli import main
@@ -66,6 +66,7 @@ def test_localize_departed_flag_adds_the_field_and_keeps_the_old_config_id(tiny,
     ds_dir, _, map_dir = tiny
     out = tmp_path / "res.jsonl"
     assert main(["localize", str(map_dir), str(ds_dir), "--out", str(out), "--no-prune", "--departed"]) == 0
+    assert "on departed objects (ground truth)" in capsys.readouterr().out
     rows = [json.loads(x) for x in out.read_text().splitlines()]
     ds, pmap = load(ds_dir), PersistentMap.load(map_dir)
     truth = point_truth(pmap, ds)
