@@ -36,6 +36,7 @@ import hashlib
 import json
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -57,9 +58,27 @@ class EvidenceError(ValueError):
 # ----------------------------------------------------------------------------- detection model
 
 
+DETECTORS = ("guided", "inlier")
+
+# The calibration of the old detector (detection = inlier of the final pose only): `presist
+# calibrate --detector inlier` on the default synthetic store, seed 1 (a store the demo, seed 0,
+# does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
+# expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
+INLIER_P_MISS = [[0.6243, 0.7882, 0.7342], [0.8689, 0.9454, 0.9757], [0.928, 0.9876, 0.9959]]
+INLIER_P_FALSE = 0.0743
+
+
 @dataclass
 class DetectionModel(DictConfig):
-    """P_M per (angle, distance-ratio) bin of the nearest map view; one P_F.
+    """The detector (what counts as a detection) and its rates: P_M per (angle, distance-ratio)
+    bin of the nearest map view, one P_F.
+
+    ``detector``: ``"guided"`` = an inlier of the final pose, or **re-found** after the pose: the
+    query keypoint within ``radius_px`` of the point's projection whose descriptor is nearest to
+    the point's, if that L2 distance (unit descriptors) is <= ``max_distance``; ``"inlier"`` = an
+    inlier only (the old definition: SIFT's global ratio test and the pruning decide, so a present
+    point was missed 62-99 % of the time). The rates are only valid for the detector (and
+    thresholds) they were calibrated with, so all of it is one model.
 
     Bins: ``angle_edges`` in degrees and ``scale_edges`` over max(r, 1/r) of the distance
     ratio; values beyond the last edge use the last bin. ``p_miss`` is a scalar or a
@@ -71,17 +90,43 @@ class DetectionModel(DictConfig):
 
     angle_edges: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 30.0])
     scale_edges: list[float] = field(default_factory=lambda: [1.0, 1.25, 1.6, 2.0])
-    # Default: `presist calibrate` on the default synthetic store, seed 1 (a store the demo, seed 0,
-    # does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
-    # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
+    # Default: the guided detector's calibration (`presist calibrate`) on the default synthetic
+    # store, seed 1 (see README "The evidence loop"). Rows: 0-10, 10-20, 20-30 deg; columns:
+    # ratio 1-1.25-1.6-2.
     p_miss: Any = field(default_factory=lambda: [[0.6243, 0.7882, 0.7342],
                                                  [0.8689, 0.9454, 0.9757],
                                                  [0.928, 0.9876, 0.9959]])
     p_false: float = 0.0743
     source: str = "built-in: presist calibrate on the default synthetic store, seed 1"
     counts: dict[str, Any] | None = None  # calibration sample sizes
+    detector: str = "guided"
+    # The search window: the RANSAC inlier threshold (RansacConfig.max_error_px), i.e. as far off
+    # as an inlier of the same pose may be.
+    radius_px: float = 8.0
+    max_distance: float = 0.5  # calibrated (presist calibrate picks it, see calibrate())
+
+    @classmethod
+    def from_dict(cls, d: Any) -> DetectionModel:
+        # A stored model from before the guided detector (no "detector" field: map.json,
+        # --detection-model files, log headers) was calibrated for inliers only.
+        if isinstance(d, dict) and "detector" not in d and "p_miss" in d:
+            d = {**d, "detector": "inlier"}
+        return super().from_dict(d)
+
+    @classmethod
+    def inlier_default(cls) -> DetectionModel:
+        """The built-in calibration of the old detector (detection = inlier only)."""
+        return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier",
+                   source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise EvidenceError(f"detection model: detector must be one of {DETECTORS}, got {self.detector!r}")
+        if not self.radius_px > 0:
+            raise EvidenceError(f"detection model: radius_px must be > 0 pixels, got {self.radius_px}")
+        if not 0 < self.max_distance <= 2:
+            raise EvidenceError(f"detection model: max_distance must be in (0, 2] (L2 between unit descriptors), "
+                                f"got {self.max_distance}")
         for name in ("angle_edges", "scale_edges"):
             e = np.asarray(getattr(self, name), dtype=np.float64)
             if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
@@ -159,18 +204,63 @@ class QueryEvidence:
     p_false: float
 
 
+def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
+                    radius_px: float, k: int = 32) -> np.ndarray:
+    """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
+    within ``radius_px`` of ``uv`` (inf: no keypoint there).
+
+    ``map_desc`` (n, D) / ``qdesc`` (M, D) unit-L2 float rows; ``uv`` (n, 2), ``kp`` (M, 2) OpenCV
+    pixels. The ``k`` spatially nearest keypoints are searched (a cKDTree over the keypoints);
+    at SIFT densities of ~1 000 keypoints per VGA image a window of 8 px rarely holds more."""
+    n = len(uv)
+    out = np.full(n, np.inf)
+    if n == 0 or len(kp) == 0:
+        return out
+    from scipy.spatial import cKDTree
+
+    k = min(int(k), len(kp))
+    dd, ii = cKDTree(np.asarray(kp, dtype=np.float64)[:, :2]).query(np.asarray(uv, dtype=np.float64), k=k,
+                                                                     distance_upper_bound=float(radius_px))
+    dd, ii = dd.reshape(n, k), ii.reshape(n, k)
+    near = np.isfinite(dd)  # missing neighbours come back as inf / index len(kp)
+    cols = np.unique(ii[near])
+    if cols.size == 0:
+        return out
+    # Dot products only against the keypoints that are in some window (one small matrix product).
+    dots = np.asarray(map_desc, dtype=np.float32) @ np.asarray(qdesc, dtype=np.float32)[cols].T
+    pos = np.searchsorted(cols, np.where(near, ii, cols[0]))
+    d = np.sqrt(np.maximum(2.0 - 2.0 * np.take_along_axis(dots, pos, axis=1).astype(np.float64), 0.0))
+    d[~near] = np.inf
+    return d.min(axis=1)
+
+
 def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                    size: tuple[int, int], inlier_rows: np.ndarray, model: DetectionModel,
                    vis_conf: VisibilityConfig | dict[str, Any] | None = None,
-                   testable: np.ndarray | None = None) -> QueryEvidence:
-    """Detections (inliers) and misses (expected visible, not inliers) of one localized query.
+                   testable: np.ndarray | None = None, kp: np.ndarray | None = None,
+                   qdesc: np.ndarray | None = None, map_desc: np.ndarray | None = None) -> QueryEvidence:
+    """Detections and misses (expected visible, not detected) of one localized query.
 
-    ``testable`` (bool per point): points that could have become inliers at all; a point the
-    query's survival pruning dropped had no chance, so it gets no miss (else a pruned point
-    would only ever collect misses and sink for good)."""
+    ``model.detector == "inlier"``: detection = inlier of the final pose; ``testable`` (bool per
+    point): points that could have become inliers at all; a point the query's survival pruning
+    dropped had no chance, so it gets no miss (else a pruned point would only ever collect misses
+    and sink for good).
+
+    ``"guided"``: also every expected-visible point re-found near its projection (``kp``, ``qdesc``:
+    the query's keypoints and unit-L2 descriptors; ``map_desc``: the map's, all rows; see
+    :class:`DetectionModel`). The search looks at every map point, pruned or not, so a pruned point
+    has its chance too and ``testable`` is not used."""
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
+    if model.detector == "guided":
+        if kp is None or qdesc is None or map_desc is None:
+            raise EvidenceError("the guided detector needs the query's keypoints and descriptors and the map's "
+                                "descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
+        cand = np.flatnonzero(vis.expected & ~det)
+        dwin = window_distance(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
+        det[cand[dwin <= model.max_distance]] = True
+        testable = None
     d_rows = np.flatnonzero(det)
     miss = vis.expected & ~det
     if testable is not None:
@@ -403,6 +493,7 @@ class EvidenceUpdater:
 
         if im.name in self.log.done:
             return  # its record is in the log (a resumed run): counted once, already in the bank
+        t_start = time.perf_counter()
         ev = None
         pose = getattr(loc, "last_pose", None)
         if row.get("success") and pose is not None:
@@ -412,8 +503,10 @@ class EvidenceUpdater:
             if prune_conf is not None and prune_conf.enabled:
                 # The bank is still the one this query was pruned with.
                 testable = self.pmap.bank.predict_clamped(float(im.time)) >= prune_conf.threshold
+            feats = getattr(loc, "last_match", None) or {}
             ev = query_evidence(self.pmap, self.views, np.asarray(pose), K, dist, size,
-                                loc.last_inlier_rows, self.model, self.vis_conf, testable)
+                                loc.last_inlier_rows, self.model, self.vis_conf, testable,
+                                kp=feats.get("kp"), qdesc=feats.get("qdesc"), map_desc=getattr(loc, "desc", None))
         rec = make_record(self.pmap, im, ev)
         self.log.check_order(rec)
         # Bank first (it validates everything before changing anything), then the log: a record
@@ -421,6 +514,9 @@ class EvidenceUpdater:
         apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path} (query {im.name})")
         self.log.append(rec)
         self.n_new += 1
+        # The evidence step's own cost (visibility, re-detection, filter update, fsynced log line);
+        # not part of the row's time_s (it runs after the pose).
+        row["time_evidence_s"] = time.perf_counter() - t_start
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -520,26 +616,37 @@ def existence_map(pmap: Any, ds: Any) -> Any:
 
 def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str | os.PathLike | None = None,
               vis_conf: VisibilityConfig | dict[str, Any] | None = None, base: DetectionModel | None = None,
-              min_count: int = 50, progress: bool | None = None) -> DetectionModel:
-    """P_M per bin = share of present, expected-visible points that are not inliers; P_F = share
-    of departed, expected-visible points that are inliers, over the dataset's queries localized
+              min_count: int = 50, progress: bool | None = None, detector: str | None = None,
+              max_distance: float | None = None) -> DetectionModel:
+    """P_M per bin = share of present, expected-visible points that are not detected; P_F = share
+    of departed, expected-visible points that are detected, over the dataset's queries localized
     without pruning (ground truth from tracks.jsonl). Bins with < ``min_count`` samples take the
-    overall rate."""
+    overall rate.
+
+    ``detector`` (default: ``base``'s): ``"inlier"`` or ``"guided"``. For ``"guided"`` without a
+    given ``max_distance`` the descriptor threshold is calibrated too: the one (on a 0.02 grid)
+    that maximizes Youden's J = (1 - P_M) - P_F over all expected-visible pairs, i.e. the best
+    separation of present from departed points; ``counts["curve"]`` holds P_M / P_F over the
+    grid and ``counts["no_keypoint_present"]`` per bin the share of present points with no query
+    keypoint in the window at all (they can never be re-found: the floor of P_M)."""
     from tqdm import tqdm
 
     from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
     from reloc.pruning import PruneConfig
 
     base = base or DetectionModel()
+    detector = detector or base.detector
+    if detector not in DETECTORS:
+        raise EvidenceError(f"calibrate: detector must be one of {DETECTORS}, got {detector!r}")
     conf = LocalizeConfig.from_dict(localize_conf)
     conf = LocalizeConfig.from_dict({**conf.to_dict(), "prune": PruneConfig(enabled=False)})
     truth = point_truth(pmap, ds)
     loc = Localizer(pmap, conf, feature_cache)
     views = map_views(pmap.reconstruction, pmap.point_ids)
     shape = (len(base.angle_edges) - 1, len(base.scale_edges) - 1)
-    n_vis = np.zeros(shape, np.int64)
-    n_miss = np.zeros(shape, np.int64)
-    gone_vis = gone_det = 0
+    # Per expected-visible (point, query) pair: bin, present?, and the detection distance
+    # (0 for an inlier, else the nearest descriptor in the window, inf: no keypoint in it).
+    bins_all, present_all, dist_all = [], [], []
     n_q = 0
     disable = None if progress is None else not progress
     for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
@@ -549,30 +656,54 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         n_q += 1
         K, dist, size = query_intrinsics(pmap, ds, im)
         vis = visibility(pmap.xyz, views, np.asarray(loc.last_pose), K, dist, size, vis_conf)
-        det = np.zeros(len(pmap.xyz), bool)
-        det[loc.last_inlier_rows] = True
-        present = truth.present(im.time)
-        e = vis.expected
-        ai, si = base.bins(vis.angle_deg, vis.scale)
-        sel = e & present
-        np.add.at(n_vis, (ai[sel], si[sel]), 1)
-        sel_m = sel & ~det
-        np.add.at(n_miss, (ai[sel_m], si[sel_m]), 1)
-        gone_vis += int((e & ~present).sum())
-        gone_det += int((e & ~present & det).sum())
-    if n_vis.sum() == 0:
+        e = np.flatnonzero(vis.expected)
+        d = np.full(e.size, np.inf)
+        inl = np.isin(e, loc.last_inlier_rows)
+        d[inl] = 0.0
+        if detector == "guided":
+            c = e[~inl]
+            d[~inl] = window_distance(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
+                                      base.radius_px)
+        ai, si = base.bins(vis.angle_deg[e], vis.scale[e])
+        bins_all.append(ai * shape[1] + si)
+        present_all.append(truth.present(im.time)[e])
+        dist_all.append(d)
+    if n_q == 0 or sum(b.size for b in bins_all) == 0:
         raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
+    b, pres, d = np.concatenate(bins_all), np.concatenate(present_all), np.concatenate(dist_all)
+    counts: dict[str, Any] = {}
+    if detector == "guided":
+        if max_distance is None:
+            grid = np.round(np.arange(0.1, 1.01, 0.02), 2)
+            p_m = np.array([(d[pres] > g).mean() if pres.any() else 1.0 for g in grid])
+            p_f = np.array([(d[~pres] <= g).mean() if (~pres).any() else 0.0 for g in grid])
+            max_distance = float(grid[int(np.argmax((1 - p_m) - p_f))])
+            counts["curve"] = {"max_distance": grid.tolist(), "p_miss": np.round(p_m, 4).tolist(),
+                               "p_false": np.round(p_f, 4).tolist()}
+        detected = d <= max_distance
+        nokp = np.bincount(b[pres & np.isinf(d)], minlength=int(np.prod(shape))).reshape(shape)
+    else:
+        detected = d == 0.0
+    n_vis = np.bincount(b[pres], minlength=int(np.prod(shape))).reshape(shape)
+    n_miss = np.bincount(b[pres & ~detected], minlength=int(np.prod(shape))).reshape(shape)
+    gone_vis, gone_det = int((~pres).sum()), int((~pres & detected).sum())
     overall = (n_miss.sum() + 1) / (n_vis.sum() + 2)
     table = np.where(n_vis >= min_count, (n_miss + 1) / (n_vis + 2), overall)
     p_false = (gone_det + 1) / (gone_vis + 2)
+    if detector == "guided":
+        counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
+    extra = {"detector": detector, "radius_px": base.radius_px,
+             "max_distance": float(max_distance if max_distance is not None else base.max_distance)}
     return DetectionModel(
         angle_edges=list(base.angle_edges), scale_edges=list(base.scale_edges),
         p_miss=np.round(np.clip(table, _RATE_LO, _RATE_HI), 4).tolist(),
         p_false=float(np.round(np.clip(p_false, _RATE_LO, _RATE_HI), 4)),
-        source=f"calibrated on {ds.root} ({ds.name}), {n_q} localized queries, ground truth tracks.jsonl",
+        source=f"calibrated on {ds.root} ({ds.name}), {n_q} localized queries, ground truth tracks.jsonl, "
+               f"detector {detector}",
         counts={"visible_present": n_vis.tolist(), "missed_present": n_miss.tolist(),
                 "visible_departed": gone_vis, "inlier_departed": gone_det, "p_miss_overall": float(overall),
-                "queries": n_q},
+                "queries": n_q, **counts},
+        **extra,
     )
 
 
@@ -595,6 +726,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
     parser.add_argument("--min-count", type=int, default=50, help="bins with fewer samples take the overall rate (50)")
+    parser.add_argument("--detector", choices=DETECTORS, default="guided",
+                        help="guided (default): inlier or re-found near the projection; inlier: inliers only (the old one)")
+    parser.add_argument("--max-distance", type=float, metavar="D",
+                        help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -603,7 +738,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         pmap = PersistentMap.load(args.map)
-        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count)
+        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
+                          detector=args.detector, max_distance=args.max_distance)
     except (DatasetError, EvidenceError, ValueError) as e:
         print(f"presist calibrate: {e}", file=sys.stderr)
         return 2
@@ -615,7 +751,8 @@ def run(args: argparse.Namespace) -> int:
     if args.write_map:
         write_model_to_map(args.map, model)
     c = model.counts or {}
-    print(f"calibrate: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
+    print(f"calibrate [{model.detector}" + (f", max_distance {model.max_distance:g}" if model.detector == "guided" else "")
+          + f"]: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
           f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points inliers) "
           f"over {c.get('queries')} queries" + (f" -> {args.out}" if args.out else "") +
           (f", stored in {args.map}/map.json" if args.write_map else ""))

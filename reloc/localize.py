@@ -252,7 +252,7 @@ class Localizer:
                             seed=query_seed(conf.seed, im.name))
         t_ransac = res.time_s
         # The fate of every match (pruned / RANSAC outlier / inlier), read by reloc.viz drawings.
-        self.last_match = {"kp": kp, "matched": matched, "kept": (q_idx, map_idx), "result": res}
+        self.last_match = {"kp": kp, "qdesc": qdesc, "matched": matched, "kept": (q_idx, map_idx), "result": res}
         # For the evidence loop (reloc.evidence): the final pose and the map rows of its inliers.
         self.last_pose, self.last_inlier_rows = res.cam_from_world, map_idx[res.inlier_mask]
         ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)

@@ -30,6 +30,9 @@ CAM = Camera("cam", "PINHOLE", W, H, [F, F, W / 2, H / 2])
 K = CAM.K()
 DS = SimpleNamespace(cameras={"cam": CAM})
 P_M, P_F = 0.7, 0.05
+# The old detector (detection = inlier of the final pose): the loop's bookkeeping tests below use it
+# with hand-picked inliers; the guided re-detection has its own tests at the end.
+INLIER = {"detector": "inlier"}
 
 
 def _pose(cx: float) -> np.ndarray:
@@ -80,7 +83,7 @@ def _closed_form(k: float, lam: float, times: list[float], t: float, pm: float, 
 
 def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path):
     pmap, views = world
-    model = DetectionModel(p_miss=P_M, p_false=P_F)
+    model = DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)
     up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
     target = 30  # a wall point in the middle, seen head-on
     others = [i for i in range(len(pmap.xyz)) if i != target]
@@ -104,7 +107,7 @@ def test_occluded_point_gets_no_miss_and_bad_views_none_either(world):
     vis = visibility(pmap.xyz, views, _pose(0.0), K, None, (W, H))
     assert vis.in_image[hidden] and vis.occluded[hidden] and not vis.expected[hidden]
     assert vis.expected[front]
-    ev = query_evidence(pmap, views, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel())
+    ev = query_evidence(pmap, views, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel(**INLIER))
     assert hidden not in ev.rows and front in ev.rows
     # A view 60 degrees off every map view: nothing is expected, so nothing is missed.
     R = np.array([[0.5, 0, -np.sqrt(3) / 2], [0, 1, 0], [np.sqrt(3) / 2, 0, 0.5]])
@@ -117,7 +120,7 @@ def test_occluded_point_gets_no_miss_and_bad_views_none_either(world):
 def test_replayed_log_gives_the_identical_bank(world, tmp_path):
     pmap, views = world
     original = pmap.bank.copy()
-    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), views=views)
     rng = np.random.default_rng(0)
     for j in range(6):
         inl = rng.choice(len(pmap.xyz), 20, replace=False)
@@ -131,7 +134,7 @@ def test_replayed_log_gives_the_identical_bank(world, tmp_path):
 
 
 def _run(pmap, views, log, queries, stop_after=None):
-    up = EvidenceUpdater(pmap, log, DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    up = EvidenceUpdater(pmap, log, DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), views=views)
     for j, (name, t, inl) in enumerate(queries):
         if stop_after is not None and j >= stop_after:
             break
@@ -167,7 +170,7 @@ def test_resume_after_a_kill_counts_nothing_twice(world, tmp_path, kill):
 
 def test_time_going_backwards_is_an_error_and_changes_nothing(world, tmp_path):
     pmap, views = world
-    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", views=views)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(**INLIER), views=views)
     up.after_query(_loc([0, 1]), DS, _query("late", 3 * DAY), {"success": True})
     before = pmap.bank.to_arrays()
     with pytest.raises(EvidenceError, match="time order"):
@@ -209,7 +212,7 @@ def test_detection_model_bins_and_validation():
 
 def test_points_dropped_by_pruning_get_no_miss(world, tmp_path):
     pmap, views = world
-    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F), views=views)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), views=views)
     rows = np.arange(10)
     pmap.bank.update(rows, False, 1.9 * DAY, 0.01, 0.5)  # strong misses: these points fall below 0.25
     assert (pmap.bank.predict_clamped(2 * DAY, rows) < 0.25).all()
@@ -237,3 +240,116 @@ def test_gain_table_reports_the_share_of_the_achievable_gain_per_day():
     assert t["1"]["none"]["share_inliers"] == 0.0 and t["1"]["existence"]["share_inliers"] == 1.0
     md = gain_markdown(t)
     assert "| 1 | 60.0 (0%) | 70.0 (100%) | 65.0 (50%) |" in md and "-0%" not in md
+
+
+# ----------------------------------------------------------------------------- guided re-detection
+
+
+def _unit(rng, n):
+    d = rng.normal(size=(n, 128))
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _guided_loc(pmap, inlier_rows, kp, qdesc, cx=0.0):
+    loc = _loc(inlier_rows, cx)
+    loc.last_match = {"kp": np.asarray(kp, np.float64).reshape(-1, 2), "qdesc": np.asarray(qdesc, np.float32).reshape(-1, 128)}
+    loc.desc = pmap.map_desc
+    return loc
+
+
+@pytest.fixture()
+def guided(world):
+    """The wall map with distinct unit descriptors, and a query at the map pose: keypoints 3 px off
+    the projections of chosen points."""
+    pmap, views = world
+    rng = np.random.default_rng(7)
+    pmap.map_desc = _unit(rng, len(pmap.xyz))
+    vis = visibility(pmap.xyz, views, _pose(0.0), K, None, (W, H))
+    return pmap, views, vis, rng
+
+
+def test_guided_refound_point_is_a_detection_and_a_changed_descriptor_a_miss(guided, tmp_path):
+    pmap, views, vis, rng = guided
+    model = DetectionModel(p_miss=P_M, p_false=P_F, detector="guided", radius_px=8.0, max_distance=0.5)
+    same, changed, far = 30, 31, 32  # three expected-visible wall points
+    assert vis.expected[[same, changed, far]].all()
+    noisy = pmap.map_desc[same] + 0.01 * _unit(rng, 1)[0]  # the same feature, slightly different
+    kp = [vis.uv[same] + [3.0, 0.0], vis.uv[changed] + [0.0, 3.0], vis.uv[far] + [20.0, 0.0]]
+    qdesc = [noisy / np.linalg.norm(noisy), _unit(rng, 1)[0], pmap.map_desc[far]]  # `far`: right descriptor, 20 px off
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    up.after_query(_guided_loc(pmap, [0], kp, qdesc), DS, _query("q", DAY), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records[0]
+    ids = pmap.point_ids
+    assert int(ids[0]) in rec["detected"]  # an inlier is a detection as before
+    assert int(ids[same]) in rec["detected"]  # not an inlier, but re-found near its projection
+    assert int(ids[changed]) in rec["missed"]  # a keypoint is there, but another descriptor
+    assert int(ids[far]) in rec["missed"]  # outside the window: not searched that far
+    # The same query with the old detector: the re-found point is a miss.
+    up2 = EvidenceUpdater(replace(pmap, bank=pmap.bank.copy()), tmp_path / "ev_inlier.jsonl",
+                          DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), views=views)
+    up2.after_query(_guided_loc(pmap, [0], kp, qdesc), DS, _query("q", DAY), {"success": True})
+    assert int(ids[same]) in read_log(tmp_path / "ev_inlier.jsonl").records[0]["missed"]
+
+
+def test_guided_occluded_point_gets_nothing_even_with_its_descriptor_in_the_image(guided):
+    pmap, views, vis, rng = guided
+    hidden, front = len(pmap.xyz) - 1, len(pmap.xyz) - 2
+    assert vis.occluded[hidden] and np.allclose(vis.uv[hidden], vis.uv[front])
+    model = DetectionModel(detector="guided", max_distance=0.5)
+    kp = [vis.uv[hidden] + [1.0, 1.0]]
+    ev = query_evidence(pmap, views, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), model,
+                        kp=np.asarray(kp), qdesc=pmap.map_desc[[hidden]], map_desc=pmap.map_desc)
+    assert hidden not in ev.rows  # occluded: neither detected nor missed
+    assert front in ev.rows[~ev.detected]  # the point in front is there to be seen, and its descriptor is not
+
+
+def test_guided_pruned_points_can_be_refound(guided, tmp_path):
+    pmap, views, vis, rng = guided
+    rows = np.arange(10)
+    pmap.bank.update(rows, False, 1.9 * DAY, 0.01, 0.5)
+    assert (pmap.bank.predict_clamped(2 * DAY, rows) < 0.25).all()
+    model = DetectionModel(p_miss=P_M, p_false=P_F, detector="guided", max_distance=0.5)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    exp = rows[vis.expected[rows]]
+    assert exp.size >= 5
+    loc = _guided_loc(pmap, [20, 21], vis.uv[exp[:3]], pmap.map_desc[exp[:3]])
+    loc.conf = SimpleNamespace(prune=SimpleNamespace(enabled=True, threshold=0.25))
+    before = pmap.bank.predict_clamped(2 * DAY, exp)
+    up.after_query(loc, DS, _query("q", 2 * DAY), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records[0]
+    # Pruned, so never matched, yet re-found (detections) or searched and not found (misses).
+    assert set(pmap.point_ids[exp[:3]].tolist()) <= set(rec["detected"])
+    assert set(pmap.point_ids[exp[3:]].tolist()) <= set(rec["missed"])
+    after = pmap.bank.predict_clamped(2 * DAY, exp)
+    assert (after[:3] > before[:3]).all() and (after[3:] < before[3:]).all()
+
+
+def test_window_distance_is_the_nearest_descriptor_inside_the_radius():
+    from reloc.evidence import window_distance
+
+    rng = np.random.default_rng(3)
+    md = _unit(rng, 3)
+    kp = np.array([[10.0, 10.0], [12.0, 10.0], [100.0, 100.0]])
+    qd = np.stack([_unit(rng, 1)[0], md[0], md[1]])
+    d = window_distance(np.array([[11.0, 10.0], [50.0, 50.0], [101.0, 100.0]]), md, kp, qd, radius_px=5.0)
+    assert d[0] == pytest.approx(0.0, abs=1e-3)  # of the two keypoints in the window, the matching one
+    assert np.isinf(d[1])  # no keypoint within 5 px
+    want = np.linalg.norm(md[2] - md[1])
+    assert d[2] == pytest.approx(want, rel=1e-5)  # one keypoint, another point's descriptor
+    assert window_distance(np.zeros((2, 2)), md[:2], np.zeros((0, 2)), np.zeros((0, 128)), 5.0).tolist() == [np.inf] * 2
+
+
+def test_detection_model_detector_field_and_old_stored_models():
+    with pytest.raises(EvidenceError, match="detector must be one of"):
+        DetectionModel(detector="magic")
+    with pytest.raises(EvidenceError, match="max_distance"):
+        DetectionModel(max_distance=0.0)
+    # A model stored before the guided detector (no "detector" field) was calibrated on inliers.
+    old = DetectionModel.inlier_default().to_dict()
+    for k in ("detector", "radius_px", "max_distance"):
+        old.pop(k)
+    assert DetectionModel.from_dict(old).detector == "inlier"
+    assert DetectionModel().detector == "guided"
+    with pytest.raises(EvidenceError, match="needs the query's keypoints"):
+        query_evidence(SimpleNamespace(xyz=np.zeros((1, 3))), MapViews(np.zeros(0, int), np.zeros(0, int), np.zeros(0, int),
+                       [], np.zeros((0, 3))), _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel())
