@@ -47,7 +47,10 @@ from mapping.visibility import MapViews, VisibilityConfig, map_views, visibility
 from persistence.config import DictConfig
 
 LOG_FORMAT = "presist.evidence"
-LOG_VERSION = 1
+# 2: a record may carry one P_F per observation (p_false_detected / p_false_missed), which a
+# version-1 reader would ignore; version-1 logs (one p_false per record) are still read.
+LOG_VERSION = 2
+READ_VERSIONS = (1, 2)
 _RATE_LO, _RATE_HI = 1e-3, 0.999
 
 
@@ -58,7 +61,7 @@ class EvidenceError(ValueError):
 # ----------------------------------------------------------------------------- detection model
 
 
-DETECTORS = ("guided", "inlier")
+DETECTORS = ("graded", "guided", "inlier")
 
 # The calibration of the old detector (detection = inlier of the final pose only): `presist
 # calibrate --detector inlier` on the default synthetic store, seed 1 (a store the demo, seed 0,
@@ -104,6 +107,13 @@ class DetectionModel(DictConfig):
     # as an inlier of the same pose may be.
     radius_px: float = 8.0
     max_distance: float = 0.5  # calibrated (presist calibrate picks it, see calibrate())
+    # detector "graded": the outcome of the guided search is one of inlier / re-found at a
+    # descriptor distance in [0, e0), [e0, e1), ... / nearest beyond the last edge / no keypoint
+    # in the window, and each outcome has its own calibrated likelihoods
+    # P(outcome | present) and P(outcome | departed) per (angle, scale) bin: ``p_outcome`` =
+    # {"present": [outcome][angle][scale], "departed": [...]}.
+    distance_edges: list[float] = field(default_factory=lambda: [0.3, 0.45, 0.6, 0.8])
+    p_outcome: dict[str, Any] | None = None
 
     @classmethod
     def from_dict(cls, d: Any) -> DetectionModel:
@@ -127,6 +137,21 @@ class DetectionModel(DictConfig):
         if not 0 < self.max_distance <= 2:
             raise EvidenceError(f"detection model: max_distance must be in (0, 2] (L2 between unit descriptors), "
                                 f"got {self.max_distance}")
+        e = np.asarray(self.distance_edges, dtype=np.float64)
+        if e.ndim != 1 or e.size < 1 or np.any(np.diff(e) <= 0) or e[0] <= 0:
+            raise EvidenceError(f"detection model: distance_edges must be increasing positive numbers, got {self.distance_edges!r}")
+        if self.detector == "graded":
+            want = (self.n_outcomes, len(self.angle_edges) - 1, len(self.scale_edges) - 1)
+            po = self.p_outcome
+            if not isinstance(po, dict) or set(po) != {"present", "departed"}:
+                raise EvidenceError("detection model: detector 'graded' needs p_outcome = {\"present\": ..., "
+                                    "\"departed\": ...} (write one with presist calibrate --detector graded)")
+            for k, v in po.items():
+                a = np.asarray(v, dtype=np.float64)
+                if a.shape != want or not np.all((a > 0) & (a < 1)):
+                    raise EvidenceError(f"detection model: p_outcome[{k!r}] must be a {want} table of rates in (0, 1) "
+                                        f"(outcome x angle bin x scale bin), got shape {a.shape}")
+
         for name in ("angle_edges", "scale_edges"):
             e = np.asarray(getattr(self, name), dtype=np.float64)
             if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
@@ -139,6 +164,19 @@ class DetectionModel(DictConfig):
         for name, v in (("p_miss", pm), ("p_false", np.asarray(self.p_false, dtype=np.float64))):
             if not np.all((v > 0) & (v < 1)):
                 raise EvidenceError(f"detection model: {name} must be in (0, 1), got {v.tolist()!r}")
+
+    @property
+    def n_outcomes(self) -> int:
+        return len(self.distance_edges) + 3  # inlier, the distance bins, beyond the last edge, no keypoint
+
+    def outcomes(self, inlier: np.ndarray, distance: np.ndarray) -> np.ndarray:
+        """Outcome index: 0 inlier, 1.. re-found with distance below each edge, then beyond the
+        last edge, last: no keypoint in the window (distance inf)."""
+        d = np.asarray(distance, dtype=np.float64)
+        out = 1 + np.searchsorted(np.asarray(self.distance_edges, np.float64), d, side="right")
+        out[~np.isfinite(d)] = self.n_outcomes - 1
+        out[np.asarray(inlier, bool)] = 0
+        return out
 
     def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
         pm = np.asarray(self.p_miss, dtype=np.float64)
@@ -201,7 +239,7 @@ class QueryEvidence:
     rows: np.ndarray  # map rows observed (detected first, then missed)
     detected: np.ndarray  # bool per row
     p_miss: np.ndarray
-    p_false: float
+    p_false: float | np.ndarray  # one rate, or one per row (detector "graded")
 
 
 def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
@@ -253,12 +291,14 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
-    if model.detector == "guided":
+    if model.detector in ("guided", "graded"):
         if kp is None or qdesc is None or map_desc is None:
-            raise EvidenceError("the guided detector needs the query's keypoints and descriptors and the map's "
-                                "descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
+            raise EvidenceError(f"the {model.detector} detector needs the query's keypoints and descriptors and the "
+                                "map's descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
         cand = np.flatnonzero(vis.expected & ~det)
         dwin = window_distance(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
+        if model.detector == "graded":
+            return _graded(model, vis, np.flatnonzero(det), cand, dwin)
         det[cand[dwin <= model.max_distance]] = True
         testable = None
     d_rows = np.flatnonzero(det)
@@ -270,6 +310,25 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     pm = np.clip(model.p_miss_at(vis.angle_deg[rows], vis.scale[rows]), _RATE_LO, _RATE_HI)
     flags = np.concatenate([np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)])
     return QueryEvidence(rows, flags, pm, float(np.clip(model.p_false, _RATE_LO, _RATE_HI)))
+
+
+def _graded(model: DetectionModel, vis: Any, inl_rows: np.ndarray, cand: np.ndarray, dwin: np.ndarray) -> QueryEvidence:
+    """Every inlier and every searched point with its outcome's likelihoods L1 = P(outcome | present),
+    L0 = P(outcome | departed), written exactly as the filter reads an observation: a detection
+    with P_M = 1 - L1, P_F = L0 where L1 >= L0 (the outcome speaks for the point), else a miss
+    with P_M = L1, P_F = 1 - L0."""
+    rows = np.concatenate([inl_rows, cand])
+    out = model.outcomes(np.r_[np.ones(inl_rows.size, bool), np.zeros(cand.size, bool)],
+                         np.r_[np.zeros(inl_rows.size), dwin])
+    ai, si = model.bins(vis.angle_deg[rows], vis.scale[rows])
+    l1 = np.asarray(model.p_outcome["present"], np.float64)[out, ai, si]
+    l0 = np.asarray(model.p_outcome["departed"], np.float64)[out, ai, si]
+    det = l1 >= l0
+    order = np.r_[np.flatnonzero(det), np.flatnonzero(~det)]  # detected first, as the record lists them
+    rows, det, l1, l0 = rows[order], det[order], l1[order], l0[order]
+    pm = np.clip(np.where(det, 1.0 - l1, l1), _RATE_LO, _RATE_HI)
+    pf = np.clip(np.where(det, l0, 1.0 - l0), _RATE_LO, _RATE_HI)
+    return QueryEvidence(rows, det, pm, pf)
 
 
 # ----------------------------------------------------------------------------- the log
@@ -314,8 +373,8 @@ def read_log(path: str | os.PathLike) -> LogContents:
         if header is None:
             if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
                 raise EvidenceError(f"{p}:1: not a presist evidence log (no header with format {LOG_FORMAT!r})")
-            if doc.get("version") != LOG_VERSION:
-                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {LOG_VERSION}")
+            if doc.get("version") not in READ_VERSIONS:
+                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {READ_VERSIONS}")
             header = doc
             continue
         if not (isinstance(doc, dict) and doc.get("kind") == "query"):
@@ -325,6 +384,11 @@ def read_log(path: str | os.PathLike) -> LogContents:
                 raise EvidenceError(f"{p}:{i + 1}: query record without field {key!r}")
         if len(doc["p_miss_detected"]) != len(doc["detected"]) or len(doc["p_miss_missed"]) != len(doc["missed"]):
             raise EvidenceError(f"{p}:{i + 1}: p_miss_detected/p_miss_missed must match detected/missed in length")
+        if ("p_false_detected" in doc) != ("p_false_missed" in doc) or (
+                "p_false_detected" in doc and (len(doc["p_false_detected"]) != len(doc["detected"])
+                                               or len(doc["p_false_missed"]) != len(doc["missed"]))):
+            raise EvidenceError(f"{p}:{i + 1}: p_false_detected/p_false_missed must both be there and match "
+                                "detected/missed in length")
         doc["_line"] = i + 1
         records.append(doc)
     return LogContents(header, records, torn_at)
@@ -369,8 +433,11 @@ def apply_record(bank: Any, pmap: Any, rec: dict[str, Any], where: str = "") -> 
     det = np.zeros(ids.size, dtype=bool)
     det[: len(rec["detected"])] = True
     pm = np.asarray(list(rec["p_miss_detected"]) + list(rec["p_miss_missed"]), dtype=np.float64)
+    pf = rec["p_false"]
+    if "p_false_detected" in rec:
+        pf = np.asarray(list(rec["p_false_detected"]) + list(rec["p_false_missed"]), dtype=np.float64)
     try:
-        bank.update(rows, det, float(rec["time"]), pm, rec["p_false"])
+        bank.update(rows, det, float(rec["time"]), pm, pf)
     except ValueError as e:
         raise EvidenceError(
             f"{where}: record of {rec.get('image')!r} at t={rec['time']} cannot be applied: {e}. "
@@ -467,9 +534,13 @@ def make_record(pmap: Any, im: Any, ev: QueryEvidence | None) -> dict[str, Any]:
         return rec
     ids = np.asarray(pmap.point_ids, dtype=np.int64)[ev.rows]
     pm = np.round(ev.p_miss, 5)
+    pf = np.asarray(ev.p_false, dtype=np.float64)
     rec.update(detected=ids[ev.detected].tolist(), missed=ids[~ev.detected].tolist(),
                p_miss_detected=pm[ev.detected].tolist(), p_miss_missed=pm[~ev.detected].tolist(),
-               p_false=round(ev.p_false, 5))
+               p_false=round(float(pf.mean()) if pf.size else 0.05, 5))
+    if pf.ndim:  # one P_F per observation (detector "graded"); p_false above is then only their mean
+        pf = np.round(pf, 5)
+        rec.update(p_false_detected=pf[ev.detected].tolist(), p_false_missed=pf[~ev.detected].tolist())
     return rec
 
 
@@ -646,7 +717,7 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
     shape = (len(base.angle_edges) - 1, len(base.scale_edges) - 1)
     # Per expected-visible (point, query) pair: bin, present?, and the detection distance
     # (0 for an inlier, else the nearest descriptor in the window, inf: no keypoint in it).
-    bins_all, present_all, dist_all = [], [], []
+    bins_all, present_all, dist_all, inl_all = [], [], [], []
     n_q = 0
     disable = None if progress is None else not progress
     for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
@@ -660,7 +731,7 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         d = np.full(e.size, np.inf)
         inl = np.isin(e, loc.last_inlier_rows)
         d[inl] = 0.0
-        if detector == "guided":
+        if detector in ("guided", "graded"):
             c = e[~inl]
             d[~inl] = window_distance(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
                                       base.radius_px)
@@ -668,11 +739,30 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         bins_all.append(ai * shape[1] + si)
         present_all.append(truth.present(im.time)[e])
         dist_all.append(d)
+        inl_all.append(inl)
     if n_q == 0 or sum(b.size for b in bins_all) == 0:
         raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
     b, pres, d = np.concatenate(bins_all), np.concatenate(present_all), np.concatenate(dist_all)
+    inl = np.concatenate(inl_all)
     counts: dict[str, Any] = {}
-    if detector == "guided":
+    n_bins = int(np.prod(shape))
+    p_outcome = None
+    if detector == "graded":
+        # Laplace-smoothed outcome shares per bin; a bin with < min_count pairs of a class takes
+        # that class's shares over all bins.
+        out = base.outcomes(inl, d)
+        p_outcome, oc = {}, {}
+        for name, m in (("present", pres), ("departed", ~pres)):
+            n = np.zeros((base.n_outcomes, n_bins))
+            np.add.at(n, (out[m], b[m]), 1)
+            tot = n.sum(0)
+            share = (n + 1) / (tot + base.n_outcomes)
+            overall = (n.sum(1) + 1) / (tot.sum() + base.n_outcomes)
+            share = np.where(tot >= min_count, share, overall[:, None])
+            p_outcome[name] = np.round(np.clip(share, _RATE_LO, _RATE_HI), 4).reshape(base.n_outcomes, *shape).tolist()
+            oc[name] = n.astype(np.int64).reshape(base.n_outcomes, *shape).tolist()
+        counts["outcomes"] = oc
+    if detector in ("guided", "graded"):
         if max_distance is None:
             grid = np.round(np.arange(0.1, 1.01, 0.02), 2)
             p_m = np.array([(d[pres] > g).mean() if pres.any() else 1.0 for g in grid])
@@ -680,20 +770,21 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
             max_distance = float(grid[int(np.argmax((1 - p_m) - p_f))])
             counts["curve"] = {"max_distance": grid.tolist(), "p_miss": np.round(p_m, 4).tolist(),
                                "p_false": np.round(p_f, 4).tolist()}
-        detected = d <= max_distance
-        nokp = np.bincount(b[pres & np.isinf(d)], minlength=int(np.prod(shape))).reshape(shape)
+        detected = inl | (d <= max_distance)
+        nokp = np.bincount(b[pres & np.isinf(d)], minlength=n_bins).reshape(shape)
     else:
-        detected = d == 0.0
+        detected = inl
     n_vis = np.bincount(b[pres], minlength=int(np.prod(shape))).reshape(shape)
     n_miss = np.bincount(b[pres & ~detected], minlength=int(np.prod(shape))).reshape(shape)
     gone_vis, gone_det = int((~pres).sum()), int((~pres & detected).sum())
     overall = (n_miss.sum() + 1) / (n_vis.sum() + 2)
     table = np.where(n_vis >= min_count, (n_miss + 1) / (n_vis + 2), overall)
     p_false = (gone_det + 1) / (gone_vis + 2)
-    if detector == "guided":
+    if detector in ("guided", "graded"):
         counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
     extra = {"detector": detector, "radius_px": base.radius_px,
-             "max_distance": float(max_distance if max_distance is not None else base.max_distance)}
+             "max_distance": float(max_distance if max_distance is not None else base.max_distance),
+             "distance_edges": list(base.distance_edges), "p_outcome": p_outcome}
     return DetectionModel(
         angle_edges=list(base.angle_edges), scale_edges=list(base.scale_edges),
         p_miss=np.round(np.clip(table, _RATE_LO, _RATE_HI), 4).tolist(),

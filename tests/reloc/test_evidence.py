@@ -353,3 +353,75 @@ def test_detection_model_detector_field_and_old_stored_models():
     with pytest.raises(EvidenceError, match="needs the query's keypoints"):
         query_evidence(SimpleNamespace(xyz=np.zeros((1, 3))), MapViews(np.zeros(0, int), np.zeros(0, int), np.zeros(0, int),
                        [], np.zeros((0, 3))), _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel())
+
+
+def _graded_model():
+    """Outcomes: inlier, d < 0.3, [0.3, 0.6), >= 0.6, no keypoint; the same rates in every bin."""
+    present = [0.4, 0.3, 0.1, 0.1, 0.1]
+    departed = [0.05, 0.05, 0.1, 0.4, 0.4]
+    tab = lambda v: [[[x] * 3 for _ in range(3)] for x in v]  # noqa: E731
+    return DetectionModel(detector="graded", distance_edges=[0.3, 0.6], p_outcome={"present": tab(present),
+                          "departed": tab(departed)})
+
+
+def test_graded_outcomes_carry_their_own_likelihoods_through_the_log(guided, tmp_path):
+    pmap, views, vis, rng = guided
+    model = _graded_model()
+    close, changed, empty = 30, 31, 32
+    near = pmap.map_desc[close] + 0.02 * _unit(rng, 1)[0]
+    kp = [vis.uv[close] + [2.0, 0.0], vis.uv[changed] + [0.0, 2.0]]
+    qdesc = [near / np.linalg.norm(near), _unit(rng, 1)[0]]  # `changed`: a random descriptor, d ~ 1.4
+    original = pmap.bank.copy()
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    up.after_query(_guided_loc(pmap, [0], kp, qdesc), DS, _query("q", DAY), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records[0]
+    ids = pmap.point_ids.tolist()
+
+    def rates(row):
+        pid = ids[row]
+        if pid in rec["detected"]:
+            j = rec["detected"].index(pid)
+            return "det", rec["p_miss_detected"][j], rec["p_false_detected"][j]
+        j = rec["missed"].index(pid)
+        return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
+
+    # Detection: P_M = 1 - P(outcome | present), P_F = P(outcome | departed); miss: P_M = P(o | present),
+    # P_F = 1 - P(o | departed) -- so the filter sees exactly the outcome's likelihoods.
+    assert rates(0) == ("det", pytest.approx(0.6), pytest.approx(0.05))  # inlier
+    assert rates(close) == ("det", pytest.approx(0.7), pytest.approx(0.05))  # re-found, d < 0.3
+    assert rates(changed) == ("miss", pytest.approx(0.1), pytest.approx(0.6))  # a keypoint, another descriptor
+    assert rates(empty) == ("miss", pytest.approx(0.1), pytest.approx(0.6))  # no keypoint in the window
+    hidden = len(pmap.xyz) - 1
+    assert ids[hidden] not in rec["detected"] + rec["missed"]  # occluded: nothing
+    assert json.loads((tmp_path / "ev.jsonl").read_text().splitlines()[0])["version"] == 2
+    again = replay(replace(pmap, bank=original), tmp_path / "ev.jsonl")
+    for k_, v in pmap.bank.to_arrays().items():
+        np.testing.assert_array_equal(again.to_arrays()[k_], v, err_msg=k_)
+
+
+def test_version_1_logs_still_replay(world, tmp_path):
+    pmap, views = world
+    original = pmap.bank.copy()
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), views=views)
+    up.after_query(_loc([0, 1, 2]), DS, _query("q", DAY), {"success": True})
+    lines = (tmp_path / "ev.jsonl").read_text().splitlines()
+    head = json.loads(lines[0])
+    head["version"] = 1
+    (tmp_path / "v1.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    again = replay(replace(pmap, bank=original), tmp_path / "v1.jsonl")
+    np.testing.assert_array_equal(again.to_arrays()["n_obs"], pmap.bank.to_arrays()["n_obs"])
+    head["version"] = 3
+    (tmp_path / "v3.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    with pytest.raises(EvidenceError, match="version 3"):
+        replay(replace(pmap, bank=original), tmp_path / "v3.jsonl")
+
+
+def test_graded_model_needs_its_outcome_tables():
+    with pytest.raises(EvidenceError, match="needs p_outcome"):
+        DetectionModel(detector="graded")
+    m = _graded_model().to_dict()
+    m["p_outcome"]["present"] = m["p_outcome"]["present"][:-1]
+    with pytest.raises(EvidenceError, match="p_outcome\\['present'\\] must be"):
+        DetectionModel.from_dict(m)
+    got = _graded_model().outcomes(np.array([True, False, False, False, False]), np.array([0.0, 0.1, 0.3, 0.9, np.inf]))
+    assert got.tolist() == [0, 1, 2, 3, 4]
