@@ -1,26 +1,37 @@
 """The evidence loop: what a localized query saw updates the map's persistence filters.
 
-After a query is localized (pose = the final refined pose), every map point is classified
-(:mod:`mapping.visibility`, whose limits are documented there):
+After a query is localized (pose = the final refined pose), the map points are classified
+(:mod:`mapping.visibility`, whose limits are documented there) by the model's ``detector``:
 
-* **detection**: the point is an inlier of the final pose;
-* **miss**: the point is expected visible (in the image with a margin, in front, a map view
-  within 30 degrees / a factor 2 in distance, not behind nearer map points in a 12 px depth
-  buffer) and is not an inlier;
+* ``"graded"`` (the default): every inlier of the final pose and every **expected-visible**
+  point (in the image with a margin, in front, a map view within 30 degrees / a factor 2 in
+  distance, not behind nearer map points in a 12 px depth buffer) is searched for after the
+  pose: the query keypoint within ``radius_px`` of its projection with the nearest descriptor
+  (:func:`window_distance`). The outcome (inlier / re-found at a descriptor distance in one of
+  a few bins / only farther descriptors / no keypoint in the window) has calibrated likelihoods
+  P(outcome | present) and P(outcome | departed) per (angle, scale) bin, written as one
+  detection or miss with its own P_M and P_F (:func:`_graded`). The search covers pruned
+  points too (they had no chance to match, but they can be re-found).
+* ``"guided"``: detection = inlier or re-found with descriptor distance <= ``max_distance``;
+  miss = expected visible and not detected; one P_M table and one P_F.
+* ``"inlier"`` (the old definition): detection = inlier of the final pose; miss = expected
+  visible, not an inlier and not dropped by the query's pruning.
 * everything else gives no observation.
 
-Each observation carries P_M = P(not an inlier | present, expected visible) from the
-:class:`DetectionModel` (a table over the angle / distance-ratio to the nearest map view) and
-P_F = P(inlier | departed). The model is calibrated on the synthetic store's ground truth
-(``presist calibrate``), stored in ``map.json`` (``detection_model``) and overridable
-(``--detection-model FILE``, ``--p-miss``, ``--p-false``).
+The rates are calibrated on a synthetic store's ground truth (``presist calibrate``), stored in
+``map.json`` (``detection_model``) and overridable (``--detection-model FILE``, ``--p-miss``,
+``--p-false``). The built-in default is ``persistence/data/detection_model.json``.
 
 **The evidence log** (append-only JSONL). Line 1 is a header naming the map (point count and
 a hash of its point ids) and the detection model; then one record per processed query in time
 order::
 
     {"kind": "query", "image", "session", "time", "localized", "detected": [point3D ids],
-     "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float}
+     "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float,
+     "p_false_detected": [..], "p_false_missed": [..]}
+
+(the two ``p_false_*`` lists only with one P_F per observation, detector ``"graded"``; log
+version 2; version-1 logs, one ``p_false`` per record, are still read.)
 
 The map's filters with evidence are a deterministic replay of map + log (:func:`replay`).
 Each record is written with one ``write`` + fsync; a record torn by a kill (the last line,
@@ -32,6 +43,8 @@ an error naming the point, never a silent reorder (the filter needs monotone tim
 from __future__ import annotations
 
 import argparse
+import copy
+import functools
 import hashlib
 import json
 import os
@@ -63,6 +76,22 @@ class EvidenceError(ValueError):
 
 DETECTORS = ("graded", "guided", "inlier")
 
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[1] / "persistence" / "data" / "detection_model.json"
+
+
+@functools.lru_cache(maxsize=1)
+def _shipped_doc() -> dict[str, Any]:
+    try:
+        return json.loads(DEFAULT_MODEL_PATH.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise EvidenceError(f"{DEFAULT_MODEL_PATH}: the built-in detection model is unreadable ({e}); "
+                            "reinstall presist or write one with presist calibrate") from None
+
+
+def _shipped(key: str) -> Any:
+    return copy.deepcopy(_shipped_doc()[key])  # a fresh copy: a model's tables are its own
+
+
 # The calibration of the old detector (detection = inlier of the final pose only): `presist
 # calibrate --detector inlier` on the default synthetic store, seed 1 (a store the demo, seed 0,
 # does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
@@ -91,29 +120,28 @@ class DetectionModel(DictConfig):
     _error: ClassVar[type[Exception]] = EvidenceError
     _what: ClassVar[str] = "detection model field"
 
-    angle_edges: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 30.0])
-    scale_edges: list[float] = field(default_factory=lambda: [1.0, 1.25, 1.6, 2.0])
-    # Default: the guided detector's calibration (`presist calibrate`) on the default synthetic
-    # store, seed 1 (see README "The evidence loop"). Rows: 0-10, 10-20, 20-30 deg; columns:
-    # ratio 1-1.25-1.6-2.
-    p_miss: Any = field(default_factory=lambda: [[0.6243, 0.7882, 0.7342],
-                                                 [0.8689, 0.9454, 0.9757],
-                                                 [0.928, 0.9876, 0.9959]])
-    p_false: float = 0.0743
-    source: str = "built-in: presist calibrate on the default synthetic store, seed 1"
-    counts: dict[str, Any] | None = None  # calibration sample sizes
-    detector: str = "guided"
-    # The search window: the RANSAC inlier threshold (RansacConfig.max_error_px), i.e. as far off
-    # as an inlier of the same pose may be.
-    radius_px: float = 8.0
-    max_distance: float = 0.5  # calibrated (presist calibrate picks it, see calibrate())
+    # Defaults: the shipped calibration, DEFAULT_MODEL_PATH (`presist calibrate --detector graded`
+    # on the default synthetic store, seed 1, a store the demo (seed 0) does not use; see README
+    # "The evidence loop"). Bins: 0-10-20-30 deg x distance ratio 1-1.25-1.6-2.
+    angle_edges: list[float] = field(default_factory=lambda: _shipped("angle_edges"))
+    scale_edges: list[float] = field(default_factory=lambda: _shipped("scale_edges"))
+    p_miss: Any = field(default_factory=lambda: _shipped("p_miss"))
+    p_false: float = field(default_factory=lambda: _shipped("p_false"))
+    source: str = field(default_factory=lambda: "built-in: " + _shipped("source"))
+    counts: dict[str, Any] | None = None  # calibration sample sizes (the shipped file has them)
+    detector: str = field(default_factory=lambda: _shipped("detector"))
+    # The search window around the projection; the inlier threshold (RansacConfig.max_error_px,
+    # 8 px) is its upper end, the shipped 3 px separates present from departed points best on the
+    # calibration store (an identical item restocked ~2 cm off is farther away).
+    radius_px: float = field(default_factory=lambda: _shipped("radius_px"))
+    max_distance: float = field(default_factory=lambda: _shipped("max_distance"))  # "guided" only
     # detector "graded": the outcome of the guided search is one of inlier / re-found at a
     # descriptor distance in [0, e0), [e0, e1), ... / nearest beyond the last edge / no keypoint
     # in the window, and each outcome has its own calibrated likelihoods
     # P(outcome | present) and P(outcome | departed) per (angle, scale) bin: ``p_outcome`` =
     # {"present": [outcome][angle][scale], "departed": [...]}.
-    distance_edges: list[float] = field(default_factory=lambda: [0.3, 0.45, 0.6, 0.8])
-    p_outcome: dict[str, Any] | None = None
+    distance_edges: list[float] = field(default_factory=lambda: _shipped("distance_edges"))
+    p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
 
     @classmethod
     def from_dict(cls, d: Any) -> DetectionModel:
@@ -126,7 +154,7 @@ class DetectionModel(DictConfig):
     @classmethod
     def inlier_default(cls) -> DetectionModel:
         """The built-in calibration of the old detector (detection = inlier only)."""
-        return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier",
+        return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
@@ -821,6 +849,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="guided (default): inlier or re-found near the projection; inlier: inliers only (the old one)")
     parser.add_argument("--max-distance", type=float, metavar="D",
                         help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
+    parser.add_argument("--radius-px", type=float, metavar="PX",
+                        help="guided/graded: search window radius around the projection (default 3)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -830,7 +860,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         pmap = PersistentMap.load(args.map)
         model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
-                          detector=args.detector, max_distance=args.max_distance)
+                          detector=args.detector, max_distance=args.max_distance,
+                          base=DetectionModel(radius_px=args.radius_px) if args.radius_px else None)
     except (DatasetError, EvidenceError, ValueError) as e:
         print(f"presist calibrate: {e}", file=sys.stderr)
         return 2
@@ -844,7 +875,7 @@ def run(args: argparse.Namespace) -> int:
     c = model.counts or {}
     print(f"calibrate [{model.detector}" + (f", max_distance {model.max_distance:g}" if model.detector == "guided" else "")
           + f"]: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
-          f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points inliers) "
+          f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points detected) "
           f"over {c.get('queries')} queries" + (f" -> {args.out}" if args.out else "") +
           (f", stored in {args.map}/map.json" if args.write_map else ""))
     return 0

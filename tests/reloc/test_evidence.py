@@ -349,7 +349,7 @@ def test_detection_model_detector_field_and_old_stored_models():
     for k in ("detector", "radius_px", "max_distance"):
         old.pop(k)
     assert DetectionModel.from_dict(old).detector == "inlier"
-    assert DetectionModel().detector == "guided"
+    assert DetectionModel().detector == "graded"  # the shipped default (persistence/data/detection_model.json)
     with pytest.raises(EvidenceError, match="needs the query's keypoints"):
         query_evidence(SimpleNamespace(xyz=np.zeros((1, 3))), MapViews(np.zeros(0, int), np.zeros(0, int), np.zeros(0, int),
                        [], np.zeros((0, 3))), _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), DetectionModel())
@@ -418,7 +418,7 @@ def test_version_1_logs_still_replay(world, tmp_path):
 
 def test_graded_model_needs_its_outcome_tables():
     with pytest.raises(EvidenceError, match="needs p_outcome"):
-        DetectionModel(detector="graded")
+        DetectionModel(detector="graded", p_outcome=None)
     m = _graded_model().to_dict()
     m["p_outcome"]["present"] = m["p_outcome"]["present"][:-1]
     with pytest.raises(EvidenceError, match="p_outcome\\['present'\\] must be"):

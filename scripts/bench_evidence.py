@@ -1,0 +1,74 @@
+"""The evidence step's cost per query (``reloc.evidence.query_evidence``) for each detector.
+
+Localizes a dataset's queries once (no pruning, cached SIFT), then times the evidence step of
+every localized query for each detector: ``inlier`` (visibility only), ``guided`` / ``graded``
+(visibility + the guided search near each expected-visible point's projection). CPU seconds
+(``time.process_time``, so a loaded machine inflates them less than wall time) and wall ms;
+min / median / max over queries of the best of --repeat runs. The fsynced log line and the
+filter update are not included (the same for every detector).
+
+    python scripts/bench_evidence.py MAPDIR DATASET [--feature-cache DIR] [--graded MODEL_JSON] [--queries 20]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import numpy as np
+
+    from mapping import PersistentMap
+    from mapping.dataset import load
+    from mapping.visibility import map_views
+    from reloc.evidence import DetectionModel, query_evidence
+    from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
+    from reloc.pruning import PruneConfig
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("map")
+    ap.add_argument("dataset")
+    ap.add_argument("--feature-cache")
+    ap.add_argument("--graded", metavar="MODEL_JSON", help="a graded model (default: the built-in default if graded)")
+    ap.add_argument("--queries", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args(argv)
+    pmap, ds = PersistentMap.load(a.map), load(a.dataset)
+    loc = Localizer(pmap, LocalizeConfig(prune=PruneConfig(enabled=False)), a.feature_cache)
+    t = time.process_time()
+    views = map_views(pmap.reconstruction, pmap.point_ids)
+    print(f"map_views: {time.process_time() - t:.2f} s CPU once per run ({len(pmap.xyz)} points, "
+          f"{len(views.point_idx)} track elements)")
+    models = {"inlier": DetectionModel.inlier_default(), "guided": DetectionModel(detector="guided")}
+    graded = DetectionModel.load(a.graded) if a.graded else DetectionModel()
+    if graded.detector == "graded":
+        models["graded"] = graded
+    queries = select_queries(ds)[: a.queries]
+    res: dict[str, list[tuple[float, float]]] = {k: [] for k in models}
+    for im in queries:
+        if not loc.localize_one(ds, im)["success"]:
+            continue
+        K, dist, size = query_intrinsics(pmap, ds, im)
+        args = (pmap, views, np.asarray(loc.last_pose), K, dist, size, loc.last_inlier_rows)
+        kw = {"kp": loc.last_match["kp"], "qdesc": loc.last_match["qdesc"], "map_desc": loc.desc}
+        for name, m in models.items():
+            best = (np.inf, np.inf)
+            for _ in range(a.repeat):
+                c, w = time.process_time(), time.perf_counter()
+                query_evidence(*args, m, **kw)
+                best = min(best, (time.process_time() - c, time.perf_counter() - w))
+            res[name].append(best)
+    for name, v in res.items():
+        cpu, wall = (np.array(x) * 1e3 for x in zip(*v))
+        print(f"{name:7s} {len(v)} queries: CPU ms min {cpu.min():.1f} median {np.median(cpu):.1f} max {cpu.max():.1f}; "
+              f"wall ms median {np.median(wall):.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
