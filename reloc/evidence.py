@@ -252,6 +252,9 @@ def resolve_model(pmap: Any, path: str | os.PathLike | None = None, p_miss: floa
     """The map's model, replaced by a file, with constant overrides on top."""
     model = DetectionModel.load(path) if path else DetectionModel.of_map(pmap)
     d = model.to_dict()
+    if (p_miss is not None or p_false is not None) and d["detector"] == "graded":
+        # Constant rates replace the per-outcome likelihoods: the same search, one threshold.
+        d.update(detector="guided", source=d["source"] + "; constant rates: detector graded -> guided")
     if p_miss is not None:
         d.update(p_miss=float(p_miss), source=d["source"] + f"; p_miss overridden = {p_miss:g}")
     if p_false is not None:
@@ -315,7 +318,8 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     ``"guided"``: also every expected-visible point re-found near its projection (``kp``, ``qdesc``:
     the query's keypoints and unit-L2 descriptors; ``map_desc``: the map's, all rows; see
     :class:`DetectionModel`). The search looks at every map point, pruned or not, so a pruned point
-    has its chance too and ``testable`` is not used."""
+    has its chance too and ``testable`` is not used. ``"graded"``: the same search, every outcome
+    with its own likelihoods (:func:`_graded`)."""
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
@@ -599,7 +603,7 @@ class EvidenceUpdater:
             K, dist, size = query_intrinsics(self.pmap, ds, im)
             testable = None
             prune_conf = getattr(getattr(loc, "conf", None), "prune", None)
-            if prune_conf is not None and prune_conf.enabled:
+            if prune_conf is not None and prune_conf.enabled and self.model.detector == "inlier":
                 # The bank is still the one this query was pruned with.
                 testable = self.pmap.bank.predict_clamped(float(im.time)) >= prune_conf.threshold
             feats = getattr(loc, "last_match", None) or {}
@@ -845,12 +849,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
     parser.add_argument("--min-count", type=int, default=50, help="bins with fewer samples take the overall rate (50)")
-    parser.add_argument("--detector", choices=DETECTORS, default="guided",
-                        help="guided (default): inlier or re-found near the projection; inlier: inliers only (the old one)")
+    parser.add_argument("--detector", choices=DETECTORS, default="graded",
+                        help="graded (default): likelihoods per outcome of the search near the projection; guided: "
+                             "inlier or re-found within --max-distance; inlier: inliers only (the old detector)")
     parser.add_argument("--max-distance", type=float, metavar="D",
                         help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
     parser.add_argument("--radius-px", type=float, metavar="PX",
-                        help="guided/graded: search window radius around the projection (default 3)")
+                        help="guided/graded: search window radius around the projection (default: the built-in model's, 3)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -425,3 +425,11 @@ def test_graded_model_needs_its_outcome_tables():
         DetectionModel.from_dict(m)
     got = _graded_model().outcomes(np.array([True, False, False, False, False]), np.array([0.0, 0.1, 0.3, 0.9, np.inf]))
     assert got.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_constant_rate_overrides_turn_the_graded_default_into_the_guided_detector():
+    from reloc.evidence import resolve_model
+
+    m = resolve_model(SimpleNamespace(meta={}), p_miss=0.6)
+    assert m.detector == "guided" and m.p_miss == 0.6 and "graded -> guided" in m.source
+    assert resolve_model(SimpleNamespace(meta={})).detector == "graded"
