@@ -102,6 +102,10 @@ def test_calibrate_writes_a_model_the_map_then_uses(tiny):
     model = DetectionModel.load(out)
     assert np.asarray(model.p_miss).shape == (3, 3) and 0 < model.p_false < 1
     assert model.counts["visible_present"] and model.counts["queries"] > 0
+    # The default detector is the graded one: outcome shares of present and departed points per bin.
+    assert model.detector == "graded"
+    po = {k: np.asarray(v) for k, v in model.p_outcome.items()}
+    assert po["present"].shape == (model.n_outcomes, 3, 3) and np.allclose(po["present"].sum(0), 1.0, atol=0.01)
     assert DetectionModel.of_map(PersistentMap.load(root / "map_cal")) == model
 
 
