@@ -1,26 +1,37 @@
 """The evidence loop: what a localized query saw updates the map's persistence filters.
 
-After a query is localized (pose = the final refined pose), every map point is classified
-(:mod:`mapping.visibility`, whose limits are documented there):
+After a query is localized (pose = the final refined pose), the map points are classified
+(:mod:`mapping.visibility`, whose limits are documented there) by the model's ``detector``:
 
-* **detection**: the point is an inlier of the final pose;
-* **miss**: the point is expected visible (in the image with a margin, in front, a map view
-  within 30 degrees / a factor 2 in distance, not behind nearer map points in a 12 px depth
-  buffer) and is not an inlier;
+* ``"graded"`` (the default): every inlier of the final pose and every **expected-visible**
+  point (in the image with a margin, in front, a map view within 30 degrees / a factor 2 in
+  distance, not behind nearer map points in a 12 px depth buffer) is searched for after the
+  pose: the query keypoint within ``radius_px`` of its projection with the nearest descriptor
+  (:func:`window_distance`). The outcome (inlier / re-found at a descriptor distance in one of
+  a few bins / only farther descriptors / no keypoint in the window) has calibrated likelihoods
+  P(outcome | present) and P(outcome | departed) per (angle, scale) bin, written as one
+  detection or miss with its own P_M and P_F (:func:`_graded`). The search covers pruned
+  points too (they had no chance to match, but they can be re-found).
+* ``"guided"``: detection = inlier or re-found with descriptor distance <= ``max_distance``;
+  miss = expected visible and not detected; one P_M table and one P_F.
+* ``"inlier"`` (the old definition): detection = inlier of the final pose; miss = expected
+  visible, not an inlier and not dropped by the query's pruning.
 * everything else gives no observation.
 
-Each observation carries P_M = P(not an inlier | present, expected visible) from the
-:class:`DetectionModel` (a table over the angle / distance-ratio to the nearest map view) and
-P_F = P(inlier | departed). The model is calibrated on the synthetic store's ground truth
-(``presist calibrate``), stored in ``map.json`` (``detection_model``) and overridable
-(``--detection-model FILE``, ``--p-miss``, ``--p-false``).
+The rates are calibrated on a synthetic store's ground truth (``presist calibrate``), stored in
+``map.json`` (``detection_model``) and overridable (``--detection-model FILE``, ``--p-miss``,
+``--p-false``). The built-in default is ``persistence/data/detection_model.json``.
 
 **The evidence log** (append-only JSONL). Line 1 is a header naming the map (point count and
 a hash of its point ids) and the detection model; then one record per processed query in time
 order::
 
     {"kind": "query", "image", "session", "time", "localized", "detected": [point3D ids],
-     "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float}
+     "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float,
+     "p_false_detected": [..], "p_false_missed": [..]}
+
+(the two ``p_false_*`` lists only with one P_F per observation, detector ``"graded"``; log
+version 2; version-1 logs, one ``p_false`` per record, are still read.)
 
 The map's filters with evidence are a deterministic replay of map + log (:func:`replay`).
 Each record is written with one ``write`` + fsync; a record torn by a kill (the last line,
@@ -32,10 +43,13 @@ an error naming the point, never a silent reorder (the filter needs monotone tim
 from __future__ import annotations
 
 import argparse
+import copy
+import functools
 import hashlib
 import json
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -46,7 +60,10 @@ from mapping.visibility import MapViews, VisibilityConfig, map_views, visibility
 from persistence.config import DictConfig
 
 LOG_FORMAT = "presist.evidence"
-LOG_VERSION = 1
+# 2: a record may carry one P_F per observation (p_false_detected / p_false_missed), which a
+# version-1 reader would ignore; version-1 logs (one p_false per record) are still read.
+LOG_VERSION = 2
+READ_VERSIONS = (1, 2)
 _RATE_LO, _RATE_HI = 1e-3, 0.999
 
 
@@ -57,9 +74,43 @@ class EvidenceError(ValueError):
 # ----------------------------------------------------------------------------- detection model
 
 
+DETECTORS = ("graded", "guided", "inlier")
+
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[1] / "persistence" / "data" / "detection_model.json"
+
+
+@functools.lru_cache(maxsize=1)
+def _shipped_doc() -> dict[str, Any]:
+    try:
+        return json.loads(DEFAULT_MODEL_PATH.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise EvidenceError(f"{DEFAULT_MODEL_PATH}: the built-in detection model is unreadable ({e}); "
+                            "reinstall presist or write one with presist calibrate") from None
+
+
+def _shipped(key: str) -> Any:
+    return copy.deepcopy(_shipped_doc()[key])  # a fresh copy: a model's tables are its own
+
+
+# The calibration of the old detector (detection = inlier of the final pose only): `presist
+# calibrate --detector inlier` on the default synthetic store, seed 1 (a store the demo, seed 0,
+# does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
+# expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
+INLIER_P_MISS = [[0.6243, 0.7882, 0.7342], [0.8689, 0.9454, 0.9757], [0.928, 0.9876, 0.9959]]
+INLIER_P_FALSE = 0.0743
+
+
 @dataclass
 class DetectionModel(DictConfig):
-    """P_M per (angle, distance-ratio) bin of the nearest map view; one P_F.
+    """The detector (what counts as a detection) and its rates: P_M per (angle, distance-ratio)
+    bin of the nearest map view, one P_F.
+
+    ``detector``: ``"guided"`` = an inlier of the final pose, or **re-found** after the pose: the
+    query keypoint within ``radius_px`` of the point's projection whose descriptor is nearest to
+    the point's, if that L2 distance (unit descriptors) is <= ``max_distance``; ``"inlier"`` = an
+    inlier only (the old definition: SIFT's global ratio test and the pruning decide, so a present
+    point was missed 62-99 % of the time). The rates are only valid for the detector (and
+    thresholds) they were calibrated with, so all of it is one model.
 
     Bins: ``angle_edges`` in degrees and ``scale_edges`` over max(r, 1/r) of the distance
     ratio; values beyond the last edge use the last bin. ``p_miss`` is a scalar or a
@@ -69,19 +120,66 @@ class DetectionModel(DictConfig):
     _error: ClassVar[type[Exception]] = EvidenceError
     _what: ClassVar[str] = "detection model field"
 
-    angle_edges: list[float] = field(default_factory=lambda: [0.0, 10.0, 20.0, 30.0])
-    scale_edges: list[float] = field(default_factory=lambda: [1.0, 1.25, 1.6, 2.0])
-    # Default: `presist calibrate` on the default synthetic store, seed 1 (a store the demo, seed 0,
-    # does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
-    # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
-    p_miss: Any = field(default_factory=lambda: [[0.6243, 0.7882, 0.7342],
-                                                 [0.8689, 0.9454, 0.9757],
-                                                 [0.928, 0.9876, 0.9959]])
-    p_false: float = 0.0743
-    source: str = "built-in: presist calibrate on the default synthetic store, seed 1"
-    counts: dict[str, Any] | None = None  # calibration sample sizes
+    # Defaults: the shipped calibration, DEFAULT_MODEL_PATH (`presist calibrate --detector graded`
+    # on the default synthetic store, seed 1, a store the demo (seed 0) does not use; see README
+    # "The evidence loop"). Bins: 0-10-20-30 deg x distance ratio 1-1.25-1.6-2.
+    angle_edges: list[float] = field(default_factory=lambda: _shipped("angle_edges"))
+    scale_edges: list[float] = field(default_factory=lambda: _shipped("scale_edges"))
+    p_miss: Any = field(default_factory=lambda: _shipped("p_miss"))
+    p_false: float = field(default_factory=lambda: _shipped("p_false"))
+    source: str = field(default_factory=lambda: "built-in: " + _shipped("source"))
+    counts: dict[str, Any] | None = None  # calibration sample sizes (the shipped file has them)
+    detector: str = field(default_factory=lambda: _shipped("detector"))
+    # The search window around the projection; the inlier threshold (RansacConfig.max_error_px,
+    # 8 px) is its upper end, the shipped 3 px separates present from departed points best on the
+    # calibration store (an identical item restocked ~2 cm off is farther away).
+    radius_px: float = field(default_factory=lambda: _shipped("radius_px"))
+    max_distance: float = field(default_factory=lambda: _shipped("max_distance"))  # "guided" only
+    # detector "graded": the outcome of the guided search is one of inlier / re-found at a
+    # descriptor distance in [0, e0), [e0, e1), ... / nearest beyond the last edge / no keypoint
+    # in the window, and each outcome has its own calibrated likelihoods
+    # P(outcome | present) and P(outcome | departed) per (angle, scale) bin: ``p_outcome`` =
+    # {"present": [outcome][angle][scale], "departed": [...]}.
+    distance_edges: list[float] = field(default_factory=lambda: _shipped("distance_edges"))
+    p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
+
+    @classmethod
+    def from_dict(cls, d: Any) -> DetectionModel:
+        # A stored model from before the guided detector (no "detector" field: map.json,
+        # --detection-model files, log headers) was calibrated for inliers only.
+        if isinstance(d, dict) and "detector" not in d and "p_miss" in d:
+            d = {**d, "detector": "inlier"}
+        return super().from_dict(d)
+
+    @classmethod
+    def inlier_default(cls) -> DetectionModel:
+        """The built-in calibration of the old detector (detection = inlier only)."""
+        return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
+                   source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise EvidenceError(f"detection model: detector must be one of {DETECTORS}, got {self.detector!r}")
+        if not self.radius_px > 0:
+            raise EvidenceError(f"detection model: radius_px must be > 0 pixels, got {self.radius_px}")
+        if not 0 < self.max_distance <= 2:
+            raise EvidenceError(f"detection model: max_distance must be in (0, 2] (L2 between unit descriptors), "
+                                f"got {self.max_distance}")
+        e = np.asarray(self.distance_edges, dtype=np.float64)
+        if e.ndim != 1 or e.size < 1 or np.any(np.diff(e) <= 0) or e[0] <= 0:
+            raise EvidenceError(f"detection model: distance_edges must be increasing positive numbers, got {self.distance_edges!r}")
+        if self.detector == "graded":
+            want = (self.n_outcomes, len(self.angle_edges) - 1, len(self.scale_edges) - 1)
+            po = self.p_outcome
+            if not isinstance(po, dict) or set(po) != {"present", "departed"}:
+                raise EvidenceError("detection model: detector 'graded' needs p_outcome = {\"present\": ..., "
+                                    "\"departed\": ...} (write one with presist calibrate --detector graded)")
+            for k, v in po.items():
+                a = np.asarray(v, dtype=np.float64)
+                if a.shape != want or not np.all((a > 0) & (a < 1)):
+                    raise EvidenceError(f"detection model: p_outcome[{k!r}] must be a {want} table of rates in (0, 1) "
+                                        f"(outcome x angle bin x scale bin), got shape {a.shape}")
+
         for name in ("angle_edges", "scale_edges"):
             e = np.asarray(getattr(self, name), dtype=np.float64)
             if e.ndim != 1 or e.size < 2 or np.any(np.diff(e) <= 0):
@@ -94,6 +192,19 @@ class DetectionModel(DictConfig):
         for name, v in (("p_miss", pm), ("p_false", np.asarray(self.p_false, dtype=np.float64))):
             if not np.all((v > 0) & (v < 1)):
                 raise EvidenceError(f"detection model: {name} must be in (0, 1), got {v.tolist()!r}")
+
+    @property
+    def n_outcomes(self) -> int:
+        return len(self.distance_edges) + 3  # inlier, the distance bins, beyond the last edge, no keypoint
+
+    def outcomes(self, inlier: np.ndarray, distance: np.ndarray) -> np.ndarray:
+        """Outcome index: 0 inlier, 1.. re-found with distance below each edge, then beyond the
+        last edge, last: no keypoint in the window (distance inf)."""
+        d = np.asarray(distance, dtype=np.float64)
+        out = 1 + np.searchsorted(np.asarray(self.distance_edges, np.float64), d, side="right")
+        out[~np.isfinite(d)] = self.n_outcomes - 1
+        out[np.asarray(inlier, bool)] = 0
+        return out
 
     def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
         pm = np.asarray(self.p_miss, dtype=np.float64)
@@ -141,6 +252,9 @@ def resolve_model(pmap: Any, path: str | os.PathLike | None = None, p_miss: floa
     """The map's model, replaced by a file, with constant overrides on top."""
     model = DetectionModel.load(path) if path else DetectionModel.of_map(pmap)
     d = model.to_dict()
+    if (p_miss is not None or p_false is not None) and d["detector"] == "graded":
+        # Constant rates replace the per-outcome likelihoods: the same search, one threshold.
+        d.update(detector="guided", source=d["source"] + "; constant rates: detector graded -> guided")
     if p_miss is not None:
         d.update(p_miss=float(p_miss), source=d["source"] + f"; p_miss overridden = {p_miss:g}")
     if p_false is not None:
@@ -156,21 +270,69 @@ class QueryEvidence:
     rows: np.ndarray  # map rows observed (detected first, then missed)
     detected: np.ndarray  # bool per row
     p_miss: np.ndarray
-    p_false: float
+    p_false: float | np.ndarray  # one rate, or one per row (detector "graded")
+
+
+def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
+                    radius_px: float, k: int = 32) -> np.ndarray:
+    """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
+    within ``radius_px`` of ``uv`` (inf: no keypoint there).
+
+    ``map_desc`` (n, D) / ``qdesc`` (M, D) unit-L2 float rows; ``uv`` (n, 2), ``kp`` (M, 2) OpenCV
+    pixels. The ``k`` spatially nearest keypoints are searched (a cKDTree over the keypoints);
+    at SIFT densities of ~1 000 keypoints per VGA image a window of 8 px rarely holds more."""
+    n = len(uv)
+    out = np.full(n, np.inf)
+    if n == 0 or len(kp) == 0:
+        return out
+    from scipy.spatial import cKDTree
+
+    k = min(int(k), len(kp))
+    dd, ii = cKDTree(np.asarray(kp, dtype=np.float64)[:, :2]).query(np.asarray(uv, dtype=np.float64), k=k,
+                                                                     distance_upper_bound=float(radius_px))
+    dd, ii = dd.reshape(n, k), ii.reshape(n, k)
+    near = np.isfinite(dd)  # missing neighbours come back as inf / index len(kp)
+    cols = np.unique(ii[near])
+    if cols.size == 0:
+        return out
+    # Dot products only against the keypoints that are in some window (one small matrix product).
+    dots = np.asarray(map_desc, dtype=np.float32) @ np.asarray(qdesc, dtype=np.float32)[cols].T
+    pos = np.searchsorted(cols, np.where(near, ii, cols[0]))
+    d = np.sqrt(np.maximum(2.0 - 2.0 * np.take_along_axis(dots, pos, axis=1).astype(np.float64), 0.0))
+    d[~near] = np.inf
+    return d.min(axis=1)
 
 
 def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                    size: tuple[int, int], inlier_rows: np.ndarray, model: DetectionModel,
                    vis_conf: VisibilityConfig | dict[str, Any] | None = None,
-                   testable: np.ndarray | None = None) -> QueryEvidence:
-    """Detections (inliers) and misses (expected visible, not inliers) of one localized query.
+                   testable: np.ndarray | None = None, kp: np.ndarray | None = None,
+                   qdesc: np.ndarray | None = None, map_desc: np.ndarray | None = None) -> QueryEvidence:
+    """Detections and misses (expected visible, not detected) of one localized query.
 
-    ``testable`` (bool per point): points that could have become inliers at all; a point the
-    query's survival pruning dropped had no chance, so it gets no miss (else a pruned point
-    would only ever collect misses and sink for good)."""
+    ``model.detector == "inlier"``: detection = inlier of the final pose; ``testable`` (bool per
+    point): points that could have become inliers at all; a point the query's survival pruning
+    dropped had no chance, so it gets no miss (else a pruned point would only ever collect misses
+    and sink for good).
+
+    ``"guided"``: also every expected-visible point re-found near its projection (``kp``, ``qdesc``:
+    the query's keypoints and unit-L2 descriptors; ``map_desc``: the map's, all rows; see
+    :class:`DetectionModel`). The search looks at every map point, pruned or not, so a pruned point
+    has its chance too and ``testable`` is not used. ``"graded"``: the same search, every outcome
+    with its own likelihoods (:func:`_graded`)."""
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
+    if model.detector in ("guided", "graded"):
+        if kp is None or qdesc is None or map_desc is None:
+            raise EvidenceError(f"the {model.detector} detector needs the query's keypoints and descriptors and the "
+                                "map's descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
+        cand = np.flatnonzero(vis.expected & ~det)
+        dwin = window_distance(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
+        if model.detector == "graded":
+            return _graded(model, vis, np.flatnonzero(det), cand, dwin)
+        det[cand[dwin <= model.max_distance]] = True
+        testable = None
     d_rows = np.flatnonzero(det)
     miss = vis.expected & ~det
     if testable is not None:
@@ -180,6 +342,25 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     pm = np.clip(model.p_miss_at(vis.angle_deg[rows], vis.scale[rows]), _RATE_LO, _RATE_HI)
     flags = np.concatenate([np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)])
     return QueryEvidence(rows, flags, pm, float(np.clip(model.p_false, _RATE_LO, _RATE_HI)))
+
+
+def _graded(model: DetectionModel, vis: Any, inl_rows: np.ndarray, cand: np.ndarray, dwin: np.ndarray) -> QueryEvidence:
+    """Every inlier and every searched point with its outcome's likelihoods L1 = P(outcome | present),
+    L0 = P(outcome | departed), written exactly as the filter reads an observation: a detection
+    with P_M = 1 - L1, P_F = L0 where L1 >= L0 (the outcome speaks for the point), else a miss
+    with P_M = L1, P_F = 1 - L0."""
+    rows = np.concatenate([inl_rows, cand])
+    out = model.outcomes(np.r_[np.ones(inl_rows.size, bool), np.zeros(cand.size, bool)],
+                         np.r_[np.zeros(inl_rows.size), dwin])
+    ai, si = model.bins(vis.angle_deg[rows], vis.scale[rows])
+    l1 = np.asarray(model.p_outcome["present"], np.float64)[out, ai, si]
+    l0 = np.asarray(model.p_outcome["departed"], np.float64)[out, ai, si]
+    det = l1 >= l0
+    order = np.r_[np.flatnonzero(det), np.flatnonzero(~det)]  # detected first, as the record lists them
+    rows, det, l1, l0 = rows[order], det[order], l1[order], l0[order]
+    pm = np.clip(np.where(det, 1.0 - l1, l1), _RATE_LO, _RATE_HI)
+    pf = np.clip(np.where(det, l0, 1.0 - l0), _RATE_LO, _RATE_HI)
+    return QueryEvidence(rows, det, pm, pf)
 
 
 # ----------------------------------------------------------------------------- the log
@@ -224,8 +405,8 @@ def read_log(path: str | os.PathLike) -> LogContents:
         if header is None:
             if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
                 raise EvidenceError(f"{p}:1: not a presist evidence log (no header with format {LOG_FORMAT!r})")
-            if doc.get("version") != LOG_VERSION:
-                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {LOG_VERSION}")
+            if doc.get("version") not in READ_VERSIONS:
+                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {READ_VERSIONS}")
             header = doc
             continue
         if not (isinstance(doc, dict) and doc.get("kind") == "query"):
@@ -235,6 +416,11 @@ def read_log(path: str | os.PathLike) -> LogContents:
                 raise EvidenceError(f"{p}:{i + 1}: query record without field {key!r}")
         if len(doc["p_miss_detected"]) != len(doc["detected"]) or len(doc["p_miss_missed"]) != len(doc["missed"]):
             raise EvidenceError(f"{p}:{i + 1}: p_miss_detected/p_miss_missed must match detected/missed in length")
+        if ("p_false_detected" in doc) != ("p_false_missed" in doc) or (
+                "p_false_detected" in doc and (len(doc["p_false_detected"]) != len(doc["detected"])
+                                               or len(doc["p_false_missed"]) != len(doc["missed"]))):
+            raise EvidenceError(f"{p}:{i + 1}: p_false_detected/p_false_missed must both be there and match "
+                                "detected/missed in length")
         doc["_line"] = i + 1
         records.append(doc)
     return LogContents(header, records, torn_at)
@@ -279,8 +465,11 @@ def apply_record(bank: Any, pmap: Any, rec: dict[str, Any], where: str = "") -> 
     det = np.zeros(ids.size, dtype=bool)
     det[: len(rec["detected"])] = True
     pm = np.asarray(list(rec["p_miss_detected"]) + list(rec["p_miss_missed"]), dtype=np.float64)
+    pf = rec["p_false"]
+    if "p_false_detected" in rec:
+        pf = np.asarray(list(rec["p_false_detected"]) + list(rec["p_false_missed"]), dtype=np.float64)
     try:
-        bank.update(rows, det, float(rec["time"]), pm, rec["p_false"])
+        bank.update(rows, det, float(rec["time"]), pm, pf)
     except ValueError as e:
         raise EvidenceError(
             f"{where}: record of {rec.get('image')!r} at t={rec['time']} cannot be applied: {e}. "
@@ -377,9 +566,13 @@ def make_record(pmap: Any, im: Any, ev: QueryEvidence | None) -> dict[str, Any]:
         return rec
     ids = np.asarray(pmap.point_ids, dtype=np.int64)[ev.rows]
     pm = np.round(ev.p_miss, 5)
+    pf = np.asarray(ev.p_false, dtype=np.float64)
     rec.update(detected=ids[ev.detected].tolist(), missed=ids[~ev.detected].tolist(),
                p_miss_detected=pm[ev.detected].tolist(), p_miss_missed=pm[~ev.detected].tolist(),
-               p_false=round(ev.p_false, 5))
+               p_false=round(float(pf.mean()) if pf.size else 0.05, 5))
+    if pf.ndim:  # one P_F per observation (detector "graded"); p_false above is then only their mean
+        pf = np.round(pf, 5)
+        rec.update(p_false_detected=pf[ev.detected].tolist(), p_false_missed=pf[~ev.detected].tolist())
     return rec
 
 
@@ -403,17 +596,20 @@ class EvidenceUpdater:
 
         if im.name in self.log.done:
             return  # its record is in the log (a resumed run): counted once, already in the bank
+        t_start = time.perf_counter()
         ev = None
         pose = getattr(loc, "last_pose", None)
         if row.get("success") and pose is not None:
             K, dist, size = query_intrinsics(self.pmap, ds, im)
             testable = None
             prune_conf = getattr(getattr(loc, "conf", None), "prune", None)
-            if prune_conf is not None and prune_conf.enabled:
+            if prune_conf is not None and prune_conf.enabled and self.model.detector == "inlier":
                 # The bank is still the one this query was pruned with.
                 testable = self.pmap.bank.predict_clamped(float(im.time)) >= prune_conf.threshold
+            feats = getattr(loc, "last_match", None) or {}
             ev = query_evidence(self.pmap, self.views, np.asarray(pose), K, dist, size,
-                                loc.last_inlier_rows, self.model, self.vis_conf, testable)
+                                loc.last_inlier_rows, self.model, self.vis_conf, testable,
+                                kp=feats.get("kp"), qdesc=feats.get("qdesc"), map_desc=getattr(loc, "desc", None))
         rec = make_record(self.pmap, im, ev)
         self.log.check_order(rec)
         # Bank first (it validates everything before changing anything), then the log: a record
@@ -421,6 +617,9 @@ class EvidenceUpdater:
         apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path} (query {im.name})")
         self.log.append(rec)
         self.n_new += 1
+        # The evidence step's own cost (visibility, re-detection, filter update, fsynced log line);
+        # not part of the row's time_s (it runs after the pose).
+        row["time_evidence_s"] = time.perf_counter() - t_start
 
 
 # ----------------------------------------------------------------------------- ground truth
@@ -520,26 +719,37 @@ def existence_map(pmap: Any, ds: Any) -> Any:
 
 def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str | os.PathLike | None = None,
               vis_conf: VisibilityConfig | dict[str, Any] | None = None, base: DetectionModel | None = None,
-              min_count: int = 50, progress: bool | None = None) -> DetectionModel:
-    """P_M per bin = share of present, expected-visible points that are not inliers; P_F = share
-    of departed, expected-visible points that are inliers, over the dataset's queries localized
+              min_count: int = 50, progress: bool | None = None, detector: str | None = None,
+              max_distance: float | None = None) -> DetectionModel:
+    """P_M per bin = share of present, expected-visible points that are not detected; P_F = share
+    of departed, expected-visible points that are detected, over the dataset's queries localized
     without pruning (ground truth from tracks.jsonl). Bins with < ``min_count`` samples take the
-    overall rate."""
+    overall rate.
+
+    ``detector`` (default: ``base``'s): ``"inlier"`` or ``"guided"``. For ``"guided"`` without a
+    given ``max_distance`` the descriptor threshold is calibrated too: the one (on a 0.02 grid)
+    that maximizes Youden's J = (1 - P_M) - P_F over all expected-visible pairs, i.e. the best
+    separation of present from departed points; ``counts["curve"]`` holds P_M / P_F over the
+    grid and ``counts["no_keypoint_present"]`` per bin the share of present points with no query
+    keypoint in the window at all (they can never be re-found: the floor of P_M)."""
     from tqdm import tqdm
 
     from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
     from reloc.pruning import PruneConfig
 
     base = base or DetectionModel()
+    detector = detector or base.detector
+    if detector not in DETECTORS:
+        raise EvidenceError(f"calibrate: detector must be one of {DETECTORS}, got {detector!r}")
     conf = LocalizeConfig.from_dict(localize_conf)
     conf = LocalizeConfig.from_dict({**conf.to_dict(), "prune": PruneConfig(enabled=False)})
     truth = point_truth(pmap, ds)
     loc = Localizer(pmap, conf, feature_cache)
     views = map_views(pmap.reconstruction, pmap.point_ids)
     shape = (len(base.angle_edges) - 1, len(base.scale_edges) - 1)
-    n_vis = np.zeros(shape, np.int64)
-    n_miss = np.zeros(shape, np.int64)
-    gone_vis = gone_det = 0
+    # Per expected-visible (point, query) pair: bin, present?, and the detection distance
+    # (0 for an inlier, else the nearest descriptor in the window, inf: no keypoint in it).
+    bins_all, present_all, dist_all, inl_all = [], [], [], []
     n_q = 0
     disable = None if progress is None else not progress
     for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
@@ -549,30 +759,74 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         n_q += 1
         K, dist, size = query_intrinsics(pmap, ds, im)
         vis = visibility(pmap.xyz, views, np.asarray(loc.last_pose), K, dist, size, vis_conf)
-        det = np.zeros(len(pmap.xyz), bool)
-        det[loc.last_inlier_rows] = True
-        present = truth.present(im.time)
-        e = vis.expected
-        ai, si = base.bins(vis.angle_deg, vis.scale)
-        sel = e & present
-        np.add.at(n_vis, (ai[sel], si[sel]), 1)
-        sel_m = sel & ~det
-        np.add.at(n_miss, (ai[sel_m], si[sel_m]), 1)
-        gone_vis += int((e & ~present).sum())
-        gone_det += int((e & ~present & det).sum())
-    if n_vis.sum() == 0:
+        e = np.flatnonzero(vis.expected)
+        d = np.full(e.size, np.inf)
+        inl = np.isin(e, loc.last_inlier_rows)
+        d[inl] = 0.0
+        if detector in ("guided", "graded"):
+            c = e[~inl]
+            d[~inl] = window_distance(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
+                                      base.radius_px)
+        ai, si = base.bins(vis.angle_deg[e], vis.scale[e])
+        bins_all.append(ai * shape[1] + si)
+        present_all.append(truth.present(im.time)[e])
+        dist_all.append(d)
+        inl_all.append(inl)
+    if n_q == 0 or sum(b.size for b in bins_all) == 0:
         raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
+    b, pres, d = np.concatenate(bins_all), np.concatenate(present_all), np.concatenate(dist_all)
+    inl = np.concatenate(inl_all)
+    counts: dict[str, Any] = {}
+    n_bins = int(np.prod(shape))
+    p_outcome = None
+    if detector == "graded":
+        # Laplace-smoothed outcome shares per bin; a bin with < min_count pairs of a class takes
+        # that class's shares over all bins.
+        out = base.outcomes(inl, d)
+        p_outcome, oc = {}, {}
+        for name, m in (("present", pres), ("departed", ~pres)):
+            n = np.zeros((base.n_outcomes, n_bins))
+            np.add.at(n, (out[m], b[m]), 1)
+            tot = n.sum(0)
+            share = (n + 1) / (tot + base.n_outcomes)
+            overall = (n.sum(1) + 1) / (tot.sum() + base.n_outcomes)
+            share = np.where(tot >= min_count, share, overall[:, None])
+            p_outcome[name] = np.round(np.clip(share, _RATE_LO, _RATE_HI), 4).reshape(base.n_outcomes, *shape).tolist()
+            oc[name] = n.astype(np.int64).reshape(base.n_outcomes, *shape).tolist()
+        counts["outcomes"] = oc
+    if detector in ("guided", "graded"):
+        if max_distance is None:
+            grid = np.round(np.arange(0.1, 1.01, 0.02), 2)
+            p_m = np.array([(d[pres] > g).mean() if pres.any() else 1.0 for g in grid])
+            p_f = np.array([(d[~pres] <= g).mean() if (~pres).any() else 0.0 for g in grid])
+            max_distance = float(grid[int(np.argmax((1 - p_m) - p_f))])
+            counts["curve"] = {"max_distance": grid.tolist(), "p_miss": np.round(p_m, 4).tolist(),
+                               "p_false": np.round(p_f, 4).tolist()}
+        detected = inl | (d <= max_distance)
+        nokp = np.bincount(b[pres & np.isinf(d)], minlength=n_bins).reshape(shape)
+    else:
+        detected = inl
+    n_vis = np.bincount(b[pres], minlength=int(np.prod(shape))).reshape(shape)
+    n_miss = np.bincount(b[pres & ~detected], minlength=int(np.prod(shape))).reshape(shape)
+    gone_vis, gone_det = int((~pres).sum()), int((~pres & detected).sum())
     overall = (n_miss.sum() + 1) / (n_vis.sum() + 2)
     table = np.where(n_vis >= min_count, (n_miss + 1) / (n_vis + 2), overall)
     p_false = (gone_det + 1) / (gone_vis + 2)
+    if detector in ("guided", "graded"):
+        counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
+    extra = {"detector": detector, "radius_px": base.radius_px,
+             "max_distance": float(max_distance if max_distance is not None else base.max_distance),
+             "distance_edges": list(base.distance_edges), "p_outcome": p_outcome}
     return DetectionModel(
         angle_edges=list(base.angle_edges), scale_edges=list(base.scale_edges),
         p_miss=np.round(np.clip(table, _RATE_LO, _RATE_HI), 4).tolist(),
         p_false=float(np.round(np.clip(p_false, _RATE_LO, _RATE_HI), 4)),
-        source=f"calibrated on {ds.root} ({ds.name}), {n_q} localized queries, ground truth tracks.jsonl",
+        source=f"calibrated on {ds.root} ({ds.name}), {n_q} localized queries, ground truth tracks.jsonl, "
+               f"detector {detector}",
         counts={"visible_present": n_vis.tolist(), "missed_present": n_miss.tolist(),
                 "visible_departed": gone_vis, "inlier_departed": gone_det, "p_miss_overall": float(overall),
-                "queries": n_q},
+                "queries": n_q, **counts},
+        **extra,
     )
 
 
@@ -595,6 +849,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
     parser.add_argument("--min-count", type=int, default=50, help="bins with fewer samples take the overall rate (50)")
+    parser.add_argument("--detector", choices=DETECTORS, default="graded",
+                        help="graded (default): likelihoods per outcome of the search near the projection; guided: "
+                             "inlier or re-found within --max-distance; inlier: inliers only (the old detector)")
+    parser.add_argument("--max-distance", type=float, metavar="D",
+                        help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
+    parser.add_argument("--radius-px", type=float, metavar="PX",
+                        help="guided/graded: search window radius around the projection (default: the built-in model's, 3)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -603,7 +864,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         pmap = PersistentMap.load(args.map)
-        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count)
+        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
+                          detector=args.detector, max_distance=args.max_distance,
+                          base=DetectionModel(radius_px=args.radius_px) if args.radius_px else None)
     except (DatasetError, EvidenceError, ValueError) as e:
         print(f"presist calibrate: {e}", file=sys.stderr)
         return 2
@@ -615,8 +878,9 @@ def run(args: argparse.Namespace) -> int:
     if args.write_map:
         write_model_to_map(args.map, model)
     c = model.counts or {}
-    print(f"calibrate: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
-          f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points inliers) "
+    print(f"calibrate [{model.detector}" + (f", max_distance {model.max_distance:g}" if model.detector == "guided" else "")
+          + f"]: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
+          f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points detected) "
           f"over {c.get('queries')} queries" + (f" -> {args.out}" if args.out else "") +
           (f", stored in {args.map}/map.json" if args.write_map else ""))
     return 0
