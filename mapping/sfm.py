@@ -93,6 +93,16 @@ class SfMConfig(DictConfig):
     odometry_abs_pose_min_inlier_ratio: float = 0.1
     odometry_max_reg_trials: int = 10
     odometry_max_center_sigmas: float = 20.0
+    # Then (mapping.odometry_ba) a bundle adjustment with every image's odometry pose as a prior,
+    # rotation included (COLMAP's priors hold centres only, and the model's pitch and roll
+    # drifted by ~1 deg along the walk): images the mapper missed or the check removed start from
+    # their odometry pose, points are triangulated with odometry_seed_reproj_error pixels (the
+    # odometry's 1 deg is ~9 px), adjusted, triangulated again at known_max_reproj_error and
+    # adjusted again. Off: COLMAP's model as it comes.
+    odometry_refine: bool = True
+    odometry_seed_reproj_error: float = 8.0
+    odometry_min_tri_angle: float = 1.5
+    odometry_ba_iterations: int = 50
     known_max_reproj_error: float = 4.0  # pixels
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
@@ -777,6 +787,27 @@ def triangulate_known(
     if sparse.exists():
         shutil.rmtree(sparse)
     (sparse / "known").mkdir(parents=True)
+    poses = {im.name: np.asarray(im.cam_from_world, dtype=np.float64) for im in images}
+    out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / "known",
+                                  config.known_max_reproj_error, config.known_min_tri_angle)
+    out.write(sparse / "known")
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "known", "models": ["known"]}) + "\n")
+    return out, 1
+
+
+def _triangulate_with_poses(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    db_path: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    poses: Mapping[str, np.ndarray],
+    out_dir: Path,
+    max_reproj_error: float,
+    min_tri_angle: float,
+) -> pycolmap.Reconstruction:
+    """Points triangulated from the database's matches with ``poses`` (name -> cam_from_world)
+    kept fixed; every image of ``images`` gets its pose from ``poses``."""
     rec = pycolmap.Reconstruction()
     with pycolmap.Database.open(db_path) as db:
         cams = {int(c.camera_id): c for c in db.read_all_cameras()}
@@ -787,20 +818,17 @@ def triangulate_known(
             d = dbims[im.name]
             kp = db.read_keypoints(d.image_id)[:, :2].astype(np.float64)
             image = pycolmap.Image(name=im.name, keypoints=kp, camera_id=d.camera_id, image_id=d.image_id)
-            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(im.cam_from_world, dtype=np.float64)))
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[im.name], dtype=np.float64)))
     opts = _pipeline_options(ds, images, camera_ids, config)
     # With the poses known, a point seen in two images is as well determined as its
     # triangulation angle allows (the angle and reprojection filters still apply).
     opts.triangulation.ignore_two_view_tracks = False
-    opts.triangulation.min_angle = opts.mapper.filter_min_tri_angle = config.known_min_tri_angle
-    err = config.known_max_reproj_error
-    opts.mapper.filter_max_reproj_error = err
-    opts.triangulation.merge_max_reproj_error = opts.triangulation.complete_max_reproj_error = err
-    out = pycolmap.triangulate_points(rec, db_path, ds.root / "images", sparse / "known",
-                                      clear_points=True, options=opts, refine_intrinsics=False)
-    out.write(sparse / "known")
-    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "known", "models": ["known"]}) + "\n")
-    return out, 1
+    opts.triangulation.min_angle = opts.mapper.filter_min_tri_angle = min_tri_angle
+    opts.mapper.filter_max_reproj_error = max_reproj_error
+    opts.triangulation.merge_max_reproj_error = opts.triangulation.complete_max_reproj_error = max_reproj_error
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(rec, db_path, ds.root / "images", out_dir,
+                                       clear_points=True, options=opts, refine_intrinsics=False)
 
 
 # ----------------------------------------------------------------------------- entry
@@ -851,9 +879,7 @@ def run_sfm(
         auto_path = work / "auto.json"
         prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
-            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-            if odometry is not None:
-                rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+            rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
         elif prev is not None and prev.get("key") == _auto_key(images, work, cfg, odometry):
             # The fallback's extra matches changed the database, so the SfM attempt's own
             # cache key no longer matches: reuse the decision instead of mapping again.
@@ -864,9 +890,7 @@ def run_sfm(
                          "map poses (--poses known)")
         else:
             try:
-                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-                if odometry is not None:
-                    rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+                rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
                 check = compare_with_poses(rec, images)
                 why = check_sfm(check, cfg, len(images))
             except SfMError as e:
@@ -890,9 +914,7 @@ def run_sfm(
         if cfg.poses == "known":
             notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
     elif poses == "sfm" and cfg.poses == "sfm":
-        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-        if odometry is not None:
-            rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+        rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
     timings["mapping_s"] = time.perf_counter() - t
     for line in reused:
         log(f"reused: {line}")
@@ -900,6 +922,84 @@ def run_sfm(
         log(line)
     return SfMResult(rec, work / "database.db", dict(camera_ids), matcher, num_pairs, timings, reused, num_models,
                      notes, poses, check)
+
+
+def sfm_with_odometry(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    reused: list[str],
+    notes: list[str],
+    odometry: Mapping[str, Any] | None,
+) -> tuple[pycolmap.Reconstruction, int]:
+    """Incremental mapping, then (with odometry) the odometry pose check and the odometry
+    bundle adjustment (``refine_with_odometry``)."""
+    rec, num_models = reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+    if odometry is None:
+        return rec, num_models
+    rec = drop_inconsistent_with_odometry(rec, odometry, config, notes)
+    if config.odometry_refine:
+        rec = refine_with_odometry(ds, images, work, camera_ids, config, rec, odometry, reused, notes)
+        rec = drop_inconsistent_with_odometry(rec, odometry, config, notes)
+    return rec, num_models
+
+
+def refine_with_odometry(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    rec: pycolmap.Reconstruction,
+    odometry: Mapping[str, Any],
+    reused: list[str],
+    notes: list[str],
+) -> pycolmap.Reconstruction:
+    """The mapper's model completed and adjusted with the odometry poses as priors
+    (see SfMConfig.odometry_refine); cached in WORK/sparse_odometry."""
+    from mapping.odometry_ba import OdometryBAError, bundle_adjust_with_odometry, drop_bad_observations, to_odometry_frame
+
+    db_path = work / "database.db"
+    sparse = work / "sparse_odometry"
+    done_path = sparse / "done.json"
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
+    key = {**_mapping_key(images, db_path, config, odometry), "poses": "sfm+odometry",
+           "registered": hashlib.sha256("\n".join(registered).encode()).hexdigest()[:16],
+           "seed_reproj_error": config.odometry_seed_reproj_error, "reproj_error": config.known_max_reproj_error,
+           "min_tri_angle": config.odometry_min_tri_angle, "ba_iterations": config.odometry_ba_iterations}
+    _, dirs = _done_record(sparse, key)
+    if dirs:
+        reused.append(f"odometry bundle adjustment already done ({sparse})")
+        return _largest(_read_models(dirs))[0]
+    try:
+        to_odometry_frame(rec, odometry)
+    except OdometryBAError as e:
+        notes.append(f"odometry bundle adjustment skipped: {e}")
+        return rec
+    poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
+    seeded = [im.name for im in images if im.name not in poses]
+    poses.update({n: np.asarray(odometry[n].cam_from_world, dtype=np.float64) for n in seeded})
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    stats = []
+    err = config.odometry_seed_reproj_error if seeded else config.known_max_reproj_error
+    for step, max_err in (("seeded", err), ("model", config.known_max_reproj_error)):
+        out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / step, max_err,
+                                      config.odometry_min_tri_angle)
+        stats.append(bundle_adjust_with_odometry(out, odometry, config.odometry_ba_iterations))
+        poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in out.images.values()}
+    dropped = drop_bad_observations(out, config.known_max_reproj_error)
+    out.write(sparse / "model")
+    shutil.rmtree(sparse / "seeded", ignore_errors=True)
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "odometry", "models": ["model"],
+                                             "seeded": seeded, "ba": stats, "dropped_observations": dropped},
+                                            default=float) + "\n")
+    notes.append(f"odometry bundle adjustment (pose priors, rotation included): {len(images) - len(seeded)} images "
+                 f"from the mapper, {len(seeded)} started from their odometry pose; {out.num_points3D()} points, "
+                 f"{sum(s['seconds'] for s in stats):.0f} s")
+    return out
 
 
 def drop_inconsistent_with_odometry(
