@@ -29,7 +29,7 @@ from mapping.association import (
 from mapping.dataset import Dataset, DatasetError, load
 from mapping.persistent_map import PersistentMap
 from mapping.priors import duration_arg
-from mapping.sfm import MATCHERS, SfMConfig, SfMError, config_dict, run_sfm
+from mapping.sfm import MATCHERS, ODOMETRY_MAPPING, SfMConfig, SfMError, config_dict, run_sfm
 from mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
 from persistence.config import DictConfig
 
@@ -328,7 +328,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "sfm_check")
     s.add_argument("--odometry", choices=("auto", "off"), default="auto",
                    help="auto (default): when DATASET/odometry.jsonl has a pose for every map image, image pairs "
-                        "come from those poses and their centres are position priors in bundle adjustment")
+                        "come from those poses and the map is built from them (see --odometry-mapping)")
+    s.add_argument("--odometry-mapping", choices=ODOMETRY_MAPPING, default=SfMConfig.odometry_mapping,
+                   help="with odometry: seeded (default): cameras start at their odometry poses, then rounds of "
+                        "triangulation and bundle adjustment with the odometry poses as priors (rotation "
+                        "included); mapper+ba: COLMAP incremental mapping first, then the same rounds; mapper: "
+                        "incremental mapping with position priors only")
     s.add_argument("--no-deterministic", dest="deterministic", action="store_false",
                    help="map with --num-threads threads (faster, but the model differs from run to run); "
                         "default: one mapping thread, the same model every time")
@@ -368,6 +373,7 @@ def run(args: argparse.Namespace) -> int:
                 num_threads=args.num_threads,
                 seed=args.seed,
                 odometry=args.odometry,
+                odometry_mapping=args.odometry_mapping,
                 deterministic=args.deterministic,
                 sift=sift,
             ),

@@ -35,6 +35,7 @@ from mapping.features import resolve_conf, sift_options
 MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial", "odometry")
 POSES = ("auto", "sfm", "known")
 ODOMETRY = ("auto", "off")
+ODOMETRY_MAPPING = ("seeded", "mapper+ba", "mapper")
 
 
 class SfMError(RuntimeError):
@@ -93,14 +94,19 @@ class SfMConfig(DictConfig):
     odometry_abs_pose_min_inlier_ratio: float = 0.1
     odometry_max_reg_trials: int = 10
     odometry_max_center_sigmas: float = 20.0
-    # Then (mapping.odometry_ba) a bundle adjustment with every image's odometry pose as a prior,
-    # rotation included (COLMAP's priors hold centres only, and the model's pitch and roll
-    # drifted by ~1 deg along the walk): images the mapper missed or the check removed start from
-    # their odometry pose, points are triangulated with odometry_seed_reproj_error pixels (the
-    # odometry's 1 deg is ~9 px), adjusted, triangulated again at known_max_reproj_error and
-    # adjusted again. Off: COLMAP's model as it comes.
-    odometry_refine: bool = True
-    odometry_seed_reproj_error: float = 8.0
+    # How a map is built with odometry (mapping.odometry_ba, README "Mapping with odometry"):
+    # seeded: every camera starts at its odometry pose; rounds of triangulation (the matches,
+    #   poses fixed, reprojection limits odometry_rounds in pixels: the odometry's 1 deg is ~9 px)
+    #   and bundle adjustment with each odometry pose as a prior, rotation included (GTSAM). No
+    #   incremental mapping: on the synthetic store it registered a bent model (seed 1, 58 cm
+    #   worst centre) or half a wrong one (seed 0) depending on which pairs verified.
+    # mapper+ba: COLMAP's incremental mapping (position priors, relaxed registration, the
+    #   odometry pose check), then the same rounds starting from its poses (odometry poses for
+    #   the images it missed or got wrong).
+    # mapper: incremental mapping and the pose check only (COLMAP's priors hold the centres, not
+    #   the orientations).
+    odometry_mapping: str = "seeded"
+    odometry_rounds: tuple[float, ...] = (8.0, 4.0, 4.0)
     odometry_min_tri_angle: float = 1.5
     odometry_ba_iterations: int = 50
     known_max_reproj_error: float = 4.0  # pixels
@@ -131,6 +137,11 @@ class SfMConfig(DictConfig):
             raise ValueError(f"poses {self.poses!r}: choose one of {', '.join(POSES)}")
         if self.odometry not in ODOMETRY:
             raise ValueError(f"odometry {self.odometry!r}: choose one of {', '.join(ODOMETRY)}")
+        if self.odometry_mapping not in ODOMETRY_MAPPING:
+            raise ValueError(f"odometry_mapping {self.odometry_mapping!r}: choose one of {', '.join(ODOMETRY_MAPPING)}")
+        self.odometry_rounds = tuple(float(v) for v in self.odometry_rounds)
+        if not self.odometry_rounds or not all(math.isfinite(v) and v > 0 for v in self.odometry_rounds):
+            raise ValueError(f"odometry_rounds {self.odometry_rounds!r}: give one or more reprojection limits > 0 (pixels)")
 
 
 @dataclass
@@ -934,72 +945,82 @@ def sfm_with_odometry(
     notes: list[str],
     odometry: Mapping[str, Any] | None,
 ) -> tuple[pycolmap.Reconstruction, int]:
-    """Incremental mapping, then (with odometry) the odometry pose check and the odometry
-    bundle adjustment (``refine_with_odometry``)."""
-    rec, num_models = reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+    """The SfM model: incremental mapping without odometry; with it, as config.odometry_mapping says."""
     if odometry is None:
-        return rec, num_models
-    rec = drop_inconsistent_with_odometry(rec, odometry, config, notes)
-    if config.odometry_refine:
-        rec = refine_with_odometry(ds, images, work, camera_ids, config, rec, odometry, reused, notes)
-        rec = drop_inconsistent_with_odometry(rec, odometry, config, notes)
-    return rec, num_models
+        return reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+    start, num_models = None, 1
+    if config.odometry_mapping != "seeded":
+        start, num_models = reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+        start = drop_inconsistent_with_odometry(start, odometry, config, notes)
+        if config.odometry_mapping == "mapper":
+            return start, num_models
+    rec = adjust_with_odometry(ds, images, work, camera_ids, config, odometry, reused, notes, start)
+    return drop_inconsistent_with_odometry(rec, odometry, config, notes), num_models
 
 
-def refine_with_odometry(
+def adjust_with_odometry(
     ds: Dataset,
     images: Sequence[ImageRecord],
     work: Path,
     camera_ids: Mapping[str, int],
     config: SfMConfig,
-    rec: pycolmap.Reconstruction,
     odometry: Mapping[str, Any],
     reused: list[str],
     notes: list[str],
+    start: pycolmap.Reconstruction | None = None,
 ) -> pycolmap.Reconstruction:
-    """The mapper's model completed and adjusted with the odometry poses as priors
-    (see SfMConfig.odometry_refine); cached in WORK/sparse_odometry."""
+    """Rounds of triangulation and odometry-prior bundle adjustment (see SfMConfig.odometry_mapping),
+    from the odometry poses or from ``start``'s; cached in WORK/sparse_odometry."""
     from mapping.odometry_ba import OdometryBAError, bundle_adjust_with_odometry, drop_bad_observations, to_odometry_frame
 
     db_path = work / "database.db"
     sparse = work / "sparse_odometry"
     done_path = sparse / "done.json"
-    registered = sorted(im.name for im in rec.images.values() if im.has_pose)
-    key = {**_mapping_key(images, db_path, config, odometry), "poses": "sfm+odometry",
-           "registered": hashlib.sha256("\n".join(registered).encode()).hexdigest()[:16],
-           "seed_reproj_error": config.odometry_seed_reproj_error, "reproj_error": config.known_max_reproj_error,
-           "min_tri_angle": config.odometry_min_tri_angle, "ba_iterations": config.odometry_ba_iterations}
+    registered = [] if start is None else sorted(im.name for im in start.images.values() if im.has_pose)
+    key = {**_mapping_key(images, db_path, config, odometry), "poses": f"odometry-{config.odometry_mapping}",
+           "start": hashlib.sha256("\n".join(registered).encode()).hexdigest()[:16],
+           "rounds": list(config.odometry_rounds), "min_tri_angle": config.odometry_min_tri_angle,
+           "ba_iterations": config.odometry_ba_iterations}
     _, dirs = _done_record(sparse, key)
     if dirs:
         reused.append(f"odometry bundle adjustment already done ({sparse})")
         return _largest(_read_models(dirs))[0]
-    try:
-        to_odometry_frame(rec, odometry)
-    except OdometryBAError as e:
-        notes.append(f"odometry bundle adjustment skipped: {e}")
-        return rec
-    poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
+    poses: dict[str, np.ndarray] = {}
+    if start is not None and registered:
+        try:
+            to_odometry_frame(start, odometry)
+            poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in start.images.values() if im.has_pose}
+        except OdometryBAError as e:
+            notes.append(f"the mapper's model was not used as the start ({e})")
     seeded = [im.name for im in images if im.name not in poses]
     poses.update({n: np.asarray(odometry[n].cam_from_world, dtype=np.float64) for n in seeded})
     if sparse.exists():
         shutil.rmtree(sparse)
     stats = []
-    err = config.odometry_seed_reproj_error if seeded else config.known_max_reproj_error
-    for step, max_err in (("seeded", err), ("model", config.known_max_reproj_error)):
-        out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / step, max_err,
+    for k, max_err in enumerate(config.odometry_rounds):
+        out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / f"round{k}", max_err,
                                       config.odometry_min_tri_angle)
-        stats.append(bundle_adjust_with_odometry(out, odometry, config.odometry_ba_iterations))
+        try:
+            stats.append({"max_reproj_error": max_err, **bundle_adjust_with_odometry(out, odometry, config.odometry_ba_iterations)})
+        except OdometryBAError as e:
+            raise SfMError(f"odometry bundle adjustment: {e}") from None
         poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in out.images.values()}
-    dropped = drop_bad_observations(out, config.known_max_reproj_error)
-    out.write(sparse / "model")
-    shutil.rmtree(sparse / "seeded", ignore_errors=True)
+        shutil.rmtree(sparse / f"round{k}", ignore_errors=True)
+    dropped = drop_bad_observations(out, config.odometry_rounds[-1])
+    out.write(_mkdir(sparse / "model"))
     atomic_write_text(done_path, json.dumps({"key": key, "attempt": "odometry", "models": ["model"],
-                                             "seeded": seeded, "ba": stats, "dropped_observations": dropped},
+                                             "seeded": seeded, "rounds": stats, "dropped_observations": dropped},
                                             default=float) + "\n")
-    notes.append(f"odometry bundle adjustment (pose priors, rotation included): {len(images) - len(seeded)} images "
-                 f"from the mapper, {len(seeded)} started from their odometry pose; {out.num_points3D()} points, "
-                 f"{sum(s['seconds'] for s in stats):.0f} s")
+    how = ("every camera from its odometry pose" if start is None else
+           f"{len(images) - len(seeded)} cameras from the mapper, {len(seeded)} from their odometry pose")
+    notes.append(f"odometry bundle adjustment ({len(stats)} rounds of triangulation + pose-prior BA, {how}): "
+                 f"{out.num_points3D()} points, {sum(st['seconds'] for st in stats):.0f} s of BA")
     return out
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def drop_inconsistent_with_odometry(

@@ -141,3 +141,31 @@ def test_mapper_takes_pairs_and_priors_from_odometry_not_ground_truth(tiny: Path
     write_odometry(tiny / "odo_copy", list(missing.values()))
     assert load_odometry_for(replace(ds, root=tiny / "odo_copy"), images, SfMConfig(), notes) is None
     assert "lacks 1 of 8" in notes[0]
+
+
+def test_seeded_mapping_builds_an_accurate_model_from_odometry_and_resumes(tiny: Path, tmp_path: Path) -> None:
+    """The default with odometry: cameras start at their (noisy) odometry poses, and the rounds
+    of triangulation + pose-prior bundle adjustment bring them closer to the truth than the
+    odometry itself; a rerun reuses the adjusted model."""
+    from mapping.sfm import run_sfm
+    from mapping.sim3 import pose_errors
+
+    ds = D.load(tiny)
+    images = ds.by_role("map")
+    odo = read_odometry(tiny)
+    res = run_sfm(ds, images, tmp_path / "work", {"poses": "sfm"}, log=lambda s: None)
+    assert res.poses == "sfm" and res.reconstruction.num_reg_images() == len(images)
+    assert any("odometry bundle adjustment" in n for n in res.notes)
+    by = {im.name: im for im in res.reconstruction.images.values()}
+    est = [np.asarray(by[im.name].cam_from_world().matrix()) for im in images]
+    gt = [im.cam_from_world for im in images]
+    # The model comes out in the odometry frame, so its poses compare with the truth directly
+    # (a Sim3 fitted to 8 cameras would add its own error): 3.2 cm / 0.67 deg against the
+    # odometry's 7.1 cm / 1.42 deg when this test was written.
+    dc, dr = pose_errors(est, gt)
+    dc0, dr0 = pose_errors([odo[im.name].cam_from_world for im in images], gt)
+    assert np.median(dr) < 0.7 * np.median(dr0) and np.median(dc) < 0.7 * np.median(dc0)
+    again = run_sfm(ds, images, tmp_path / "work", {"poses": "sfm"}, log=lambda s: None)
+    assert any("odometry bundle adjustment already done" in r for r in again.reused)
+    est2 = {im.name: np.asarray(im.cam_from_world().matrix()) for im in again.reconstruction.images.values()}
+    assert all(np.array_equal(est2[im.name], e) for im, e in zip(images, est))
