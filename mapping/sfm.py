@@ -1071,7 +1071,7 @@ def load_odometry_for(ds: Dataset, images: Sequence[ImageRecord], config: SfMCon
         return None
     sig = sorted({odo[im.name].position_sigma_m for im in images})
     notes.append(f"odometry: {len(images)} map poses from odometry.jsonl (position sigma {sig[0]:g}"
-                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and position priors")
+                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and pose priors")
     return {im.name: odo[im.name] for im in images}
 
 
