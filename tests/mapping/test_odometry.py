@@ -114,7 +114,7 @@ def test_mapper_takes_pairs_and_priors_from_odometry_not_ground_truth(tiny: Path
     images = ds.by_role("map")
     notes: list[str] = []
     odo = load_odometry_for(ds, images, SfMConfig(), notes)
-    assert odo is not None and "position priors" in notes[0]
+    assert odo is not None and "pose priors" in notes[0]
     assert load_odometry_for(ds, images, SfMConfig(odometry="off"), []) is None
     assert choose_matcher(SfMConfig(exhaustive_max_images=4), len(images), True) == "odometry"
     assert choose_matcher(SfMConfig(exhaustive_max_images=4, poses="known"), len(images), True) == "spatial"
