@@ -35,6 +35,7 @@ from mapping.features import resolve_conf, sift_options
 MATCHERS = ("auto", "exhaustive", "sequential", "retrieval", "spatial", "odometry")
 POSES = ("auto", "sfm", "known")
 ODOMETRY = ("auto", "off")
+ODOMETRY_MAPPING = ("seeded", "mapper+ba", "mapper")
 
 
 class SfMError(RuntimeError):
@@ -93,6 +94,21 @@ class SfMConfig(DictConfig):
     odometry_abs_pose_min_inlier_ratio: float = 0.1
     odometry_max_reg_trials: int = 10
     odometry_max_center_sigmas: float = 20.0
+    # How a map is built with odometry (mapping.odometry_ba, README "Mapping with odometry"):
+    # seeded: every camera starts at its odometry pose; rounds of triangulation (the matches,
+    #   poses fixed, reprojection limits odometry_rounds in pixels: the odometry's 1 deg is ~9 px)
+    #   and bundle adjustment with each odometry pose as a prior, rotation included (GTSAM). No
+    #   incremental mapping: on the synthetic store it registered a bent model (seed 1, 58 cm
+    #   worst centre) or half a wrong one (seed 0) depending on which pairs verified.
+    # mapper+ba: COLMAP's incremental mapping (position priors, relaxed registration, the
+    #   odometry pose check), then the same rounds starting from its poses (odometry poses for
+    #   the images it missed or got wrong).
+    # mapper: incremental mapping and the pose check only (COLMAP's priors hold the centres, not
+    #   the orientations).
+    odometry_mapping: str = "seeded"
+    odometry_rounds: tuple[float, ...] = (8.0, 4.0, 4.0)
+    odometry_min_tri_angle: float = 1.5
+    odometry_ba_iterations: int = 50
     known_max_reproj_error: float = 4.0  # pixels
     known_min_tri_angle: float = 3.0  # degrees; two-view points need parallax to be accurate
     exhaustive_max_images: int = 40
@@ -121,6 +137,11 @@ class SfMConfig(DictConfig):
             raise ValueError(f"poses {self.poses!r}: choose one of {', '.join(POSES)}")
         if self.odometry not in ODOMETRY:
             raise ValueError(f"odometry {self.odometry!r}: choose one of {', '.join(ODOMETRY)}")
+        if self.odometry_mapping not in ODOMETRY_MAPPING:
+            raise ValueError(f"odometry_mapping {self.odometry_mapping!r}: choose one of {', '.join(ODOMETRY_MAPPING)}")
+        self.odometry_rounds = tuple(float(v) for v in self.odometry_rounds)
+        if not self.odometry_rounds or not all(math.isfinite(v) and v > 0 for v in self.odometry_rounds):
+            raise ValueError(f"odometry_rounds {self.odometry_rounds!r}: give one or more reprojection limits > 0 (pixels)")
 
 
 @dataclass
@@ -777,6 +798,27 @@ def triangulate_known(
     if sparse.exists():
         shutil.rmtree(sparse)
     (sparse / "known").mkdir(parents=True)
+    poses = {im.name: np.asarray(im.cam_from_world, dtype=np.float64) for im in images}
+    out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / "known",
+                                  config.known_max_reproj_error, config.known_min_tri_angle)
+    out.write(sparse / "known")
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "known", "models": ["known"]}) + "\n")
+    return out, 1
+
+
+def _triangulate_with_poses(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    db_path: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    poses: Mapping[str, np.ndarray],
+    out_dir: Path,
+    max_reproj_error: float,
+    min_tri_angle: float,
+) -> pycolmap.Reconstruction:
+    """Points triangulated from the database's matches with ``poses`` (name -> cam_from_world)
+    kept fixed; every image of ``images`` gets its pose from ``poses``."""
     rec = pycolmap.Reconstruction()
     with pycolmap.Database.open(db_path) as db:
         cams = {int(c.camera_id): c for c in db.read_all_cameras()}
@@ -787,20 +829,17 @@ def triangulate_known(
             d = dbims[im.name]
             kp = db.read_keypoints(d.image_id)[:, :2].astype(np.float64)
             image = pycolmap.Image(name=im.name, keypoints=kp, camera_id=d.camera_id, image_id=d.image_id)
-            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(im.cam_from_world, dtype=np.float64)))
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(poses[im.name], dtype=np.float64)))
     opts = _pipeline_options(ds, images, camera_ids, config)
     # With the poses known, a point seen in two images is as well determined as its
     # triangulation angle allows (the angle and reprojection filters still apply).
     opts.triangulation.ignore_two_view_tracks = False
-    opts.triangulation.min_angle = opts.mapper.filter_min_tri_angle = config.known_min_tri_angle
-    err = config.known_max_reproj_error
-    opts.mapper.filter_max_reproj_error = err
-    opts.triangulation.merge_max_reproj_error = opts.triangulation.complete_max_reproj_error = err
-    out = pycolmap.triangulate_points(rec, db_path, ds.root / "images", sparse / "known",
-                                      clear_points=True, options=opts, refine_intrinsics=False)
-    out.write(sparse / "known")
-    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "known", "models": ["known"]}) + "\n")
-    return out, 1
+    opts.triangulation.min_angle = opts.mapper.filter_min_tri_angle = min_tri_angle
+    opts.mapper.filter_max_reproj_error = max_reproj_error
+    opts.triangulation.merge_max_reproj_error = opts.triangulation.complete_max_reproj_error = max_reproj_error
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(rec, db_path, ds.root / "images", out_dir,
+                                       clear_points=True, options=opts, refine_intrinsics=False)
 
 
 # ----------------------------------------------------------------------------- entry
@@ -851,9 +890,7 @@ def run_sfm(
         auto_path = work / "auto.json"
         prev = _read_json(auto_path) if has_poses else None
         if not has_poses:
-            rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-            if odometry is not None:
-                rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+            rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
         elif prev is not None and prev.get("key") == _auto_key(images, work, cfg, odometry):
             # The fallback's extra matches changed the database, so the SfM attempt's own
             # cache key no longer matches: reuse the decision instead of mapping again.
@@ -864,9 +901,7 @@ def run_sfm(
                          "map poses (--poses known)")
         else:
             try:
-                rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-                if odometry is not None:
-                    rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+                rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
                 check = compare_with_poses(rec, images)
                 why = check_sfm(check, cfg, len(images))
             except SfMError as e:
@@ -890,9 +925,7 @@ def run_sfm(
         if cfg.poses == "known":
             notes.append("poses: the dataset's map poses, kept fixed (points triangulated)")
     elif poses == "sfm" and cfg.poses == "sfm":
-        rec, num_models = reconstruct(ds, images, work, camera_ids, cfg, reused, notes, odometry)
-        if odometry is not None:
-            rec = drop_inconsistent_with_odometry(rec, odometry, cfg, notes)
+        rec, num_models = sfm_with_odometry(ds, images, work, camera_ids, cfg, reused, notes, odometry)
     timings["mapping_s"] = time.perf_counter() - t
     for line in reused:
         log(f"reused: {line}")
@@ -900,6 +933,94 @@ def run_sfm(
         log(line)
     return SfMResult(rec, work / "database.db", dict(camera_ids), matcher, num_pairs, timings, reused, num_models,
                      notes, poses, check)
+
+
+def sfm_with_odometry(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    reused: list[str],
+    notes: list[str],
+    odometry: Mapping[str, Any] | None,
+) -> tuple[pycolmap.Reconstruction, int]:
+    """The SfM model: incremental mapping without odometry; with it, as config.odometry_mapping says."""
+    if odometry is None:
+        return reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+    start, num_models = None, 1
+    if config.odometry_mapping != "seeded":
+        start, num_models = reconstruct(ds, images, work, camera_ids, config, reused, notes, odometry)
+        start = drop_inconsistent_with_odometry(start, odometry, config, notes)
+        if config.odometry_mapping == "mapper":
+            return start, num_models
+    rec = adjust_with_odometry(ds, images, work, camera_ids, config, odometry, reused, notes, start)
+    return drop_inconsistent_with_odometry(rec, odometry, config, notes), num_models
+
+
+def adjust_with_odometry(
+    ds: Dataset,
+    images: Sequence[ImageRecord],
+    work: Path,
+    camera_ids: Mapping[str, int],
+    config: SfMConfig,
+    odometry: Mapping[str, Any],
+    reused: list[str],
+    notes: list[str],
+    start: pycolmap.Reconstruction | None = None,
+) -> pycolmap.Reconstruction:
+    """Rounds of triangulation and odometry-prior bundle adjustment (see SfMConfig.odometry_mapping),
+    from the odometry poses or from ``start``'s; cached in WORK/sparse_odometry."""
+    from mapping.odometry_ba import OdometryBAError, bundle_adjust_with_odometry, drop_bad_observations, to_odometry_frame
+
+    db_path = work / "database.db"
+    sparse = work / "sparse_odometry"
+    done_path = sparse / "done.json"
+    registered = [] if start is None else sorted(im.name for im in start.images.values() if im.has_pose)
+    key = {**_mapping_key(images, db_path, config, odometry), "poses": f"odometry-{config.odometry_mapping}",
+           "start": hashlib.sha256("\n".join(registered).encode()).hexdigest()[:16],
+           "rounds": list(config.odometry_rounds), "min_tri_angle": config.odometry_min_tri_angle,
+           "ba_iterations": config.odometry_ba_iterations}
+    _, dirs = _done_record(sparse, key)
+    if dirs:
+        reused.append(f"odometry bundle adjustment already done ({sparse})")
+        return _largest(_read_models(dirs))[0]
+    poses: dict[str, np.ndarray] = {}
+    if start is not None and registered:
+        try:
+            to_odometry_frame(start, odometry)
+            poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in start.images.values() if im.has_pose}
+        except OdometryBAError as e:
+            notes.append(f"the mapper's model was not used as the start ({e})")
+    seeded = [im.name for im in images if im.name not in poses]
+    poses.update({n: np.asarray(odometry[n].cam_from_world, dtype=np.float64) for n in seeded})
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    stats = []
+    for k, max_err in enumerate(config.odometry_rounds):
+        out = _triangulate_with_poses(ds, images, db_path, camera_ids, config, poses, sparse / f"round{k}", max_err,
+                                      config.odometry_min_tri_angle)
+        try:
+            stats.append({"max_reproj_error": max_err, **bundle_adjust_with_odometry(out, odometry, config.odometry_ba_iterations)})
+        except OdometryBAError as e:
+            raise SfMError(f"odometry bundle adjustment: {e}") from None
+        poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in out.images.values()}
+        shutil.rmtree(sparse / f"round{k}", ignore_errors=True)
+    dropped = drop_bad_observations(out, config.odometry_rounds[-1])
+    out.write(_mkdir(sparse / "model"))
+    atomic_write_text(done_path, json.dumps({"key": key, "attempt": "odometry", "models": ["model"],
+                                             "seeded": seeded, "rounds": stats, "dropped_observations": dropped},
+                                            default=float) + "\n")
+    how = ("every camera from its odometry pose" if start is None else
+           f"{len(images) - len(seeded)} cameras from the mapper, {len(seeded)} from their odometry pose")
+    notes.append(f"odometry bundle adjustment ({len(stats)} rounds of triangulation + pose-prior BA, {how}): "
+                 f"{out.num_points3D()} points, {sum(st['seconds'] for st in stats):.0f} s of BA")
+    return out
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 def drop_inconsistent_with_odometry(
@@ -950,7 +1071,7 @@ def load_odometry_for(ds: Dataset, images: Sequence[ImageRecord], config: SfMCon
         return None
     sig = sorted({odo[im.name].position_sigma_m for im in images})
     notes.append(f"odometry: {len(images)} map poses from odometry.jsonl (position sigma {sig[0]:g}"
-                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and position priors")
+                 f"{'' if len(sig) == 1 else f'-{sig[-1]:g}'} m) as spatial pairs and pose priors")
     return {im.name: odo[im.name] for im in images}
 
 
