@@ -27,7 +27,8 @@ import numpy as np
 from mapping.dataset import Dataset, DatasetError, load
 from persistence.priors_file import PriorRecord, PriorsFileError, read_priors, write_priors
 
-__all__ = ["add_arguments", "load_training_images", "predict_dataset", "run", "train_on_datasets"]
+__all__ = ["add_arguments", "demo_checkpoint", "load_training_images", "offline_training_data", "predict_dataset", "run",
+           "train_on_datasets"]
 
 SOURCE_HELP = {"vis": "PreSIST-Vis: a ViT predicts (q25, q75, confidence) per mask from the image (offline default model shipped)"}
 ROLES = ("map", "query", "all")
@@ -296,30 +297,47 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
-    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
-    trained on that very seed (then one is trained in ``work`` on two other seeds, a few minutes)."""
-    from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
+def offline_training_data(seeds: Iterable[int], work: str | Path,
+                          log: Callable[[str], None] = print) -> tuple[list[str], list[str]]:
+    """(datasets, priors files) the offline model trains on: a default-preset store per seed in
+    ``work`` and its ``oracle-context`` priors of all images (made once, reused by a rerun).
 
-    if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():
-        return DEFAULT_CHECKPOINT
+    Why ``oracle-context`` (each track's context lifetime from placement) and not ``oracle`` (the
+    remaining life at the image's time): it stands in for PreSIST-Lang pseudo-labels, which a VLM
+    reads off the image, and an image shows the context but not how long an object has been there.
+    The residual oracle's age-dependent part is invisible to any image model: noise to fit.
+    """
     from mapping import priors as priors_cli
     from mapping.synth import generate
 
     work = Path(work)
-    seeds = [s for s in range(seed + 1, seed + 10) if s != seed][:2]
-    why = "it was trained on this seed" if seed in TRAIN_SEEDS else f"{DEFAULT_CHECKPOINT} is missing"
-    log(f"vis: training a checkpoint on stores of seeds {seeds} ({why})")
+    work.mkdir(parents=True, exist_ok=True)
     datasets, priors = [], []
     for s in seeds:
-        d, p = work / f"store_s{s}", work / f"store_s{s}.oracle.jsonl"
+        d, p = work / f"store_s{s}", work / f"store_s{s}.oracle-context.jsonl"
         if not (d / "dataset.json").exists():
+            log(f"vis: synthetic store of seed {s} -> {d}")
             generate(d, preset="default", seed=s)
-        if not p.exists() and priors_cli.main(["oracle", str(d), "--role", "all", "--out", str(p)]) != 0:
-            raise ValueError(f"presist priors oracle {d} failed")
+        if not p.exists() and priors_cli.main(["oracle-context", str(d), "--role", "all", "--out", str(p)]) != 0:
+            raise ValueError(f"presist priors oracle-context {d} failed")
         datasets.append(str(d))
         priors.append(str(p))
-    out = work / "vis.pt"
+    return datasets, priors
+
+
+def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
+    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
+    trained on that very seed (then one is trained in ``work`` with the shipped recipe on as many
+    other seeds, ~10 min), or the file is missing."""
+    from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
+
+    if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():
+        return DEFAULT_CHECKPOINT
+    seeds = [s for s in range(seed + 1, seed + 100) if s != seed][:len(TRAIN_SEEDS)]
+    why = "it was trained on this seed" if seed in TRAIN_SEEDS else f"{DEFAULT_CHECKPOINT} is missing"
+    log(f"vis: training a checkpoint on stores of seeds {seeds} ({why})")
+    datasets, priors = offline_training_data(seeds, work, log=log)
+    out = Path(work) / "vis.pt"
     train_on_datasets(datasets, priors, out, OFFLINE_MODEL, OFFLINE_TRAIN, log=log)
     return out
 

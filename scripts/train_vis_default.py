@@ -1,15 +1,18 @@
 """Train the offline default PreSIST-Vis model shipped as persistence/data/vis_default.pt.
 
 The exact recipe: synthetic stores (default preset) of the seeds in
-``persistence.vis.default.TRAIN_SEEDS`` (never the demo's seed 0), their ``oracle`` priors of all
-images (standing in for PreSIST-Lang pseudo-labels), the small random-init ViT of
-``OFFLINE_MODEL`` trained with ``OFFLINE_TRAIN``. Resumable (stores, priors and training each).
+``persistence.vis.default.TRAIN_SEEDS`` (never the demo's seed 0), their ``oracle-context`` priors
+of all images (standing in for PreSIST-Lang pseudo-labels; why not ``oracle``:
+``mapping.priors_vis.offline_training_data``), the small random-init ViT of ``OFFLINE_MODEL``
+trained with ``OFFLINE_TRAIN``. Resumable (stores, priors and training each). Prints the wall and
+the CPU time of the training (on a machine shared with other jobs, the CPU time is the cost).
 
     python scripts/train_vis_default.py [--work /tmp/vis_work] [--out persistence/data/vis_default.pt] [--threads 1]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -19,10 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mapping.priors_vis import train_on_datasets
-    from mapping.synth import generate
+    from mapping.priors_vis import offline_training_data, train_on_datasets
     from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
-    from reloc import cli
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="/tmp/vis_work", help="stores and priors go here (reused by a rerun)")
@@ -33,24 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    datasets, priors = [], []
     t0 = time.perf_counter()
-    for seed in args.seeds:
-        ds = work / f"store_s{seed}"
-        if not (ds / "dataset.json").exists():
-            generate(ds, preset="default", seed=seed)
-        pr = work / f"store_s{seed}.oracle.jsonl"
-        if not pr.exists():
-            rc = cli.main(["priors", "oracle", str(ds), "--role", "all", "--out", str(pr)])
-            if rc:
-                return rc
-        datasets.append(str(ds))
-        priors.append(str(pr))
+    datasets, priors = offline_training_data(args.seeds, args.work)
+    c0, load0 = time.process_time(), os.getloadavg()[0]
     res = train_on_datasets(datasets, priors, args.out, OFFLINE_MODEL, OFFLINE_TRAIN)
+    cpu = time.process_time() - c0
     print(f"train_vis_default: {args.out}: best epoch {res.best_epoch}/{res.epochs_run}, val loss {res.best_val:.4f}, "
-          f"training {res.seconds:.0f} s, total {time.perf_counter() - t0:.0f} s, {Path(args.out).stat().st_size / 1e6:.2f} MB")
+          f"training {res.seconds:.0f} s wall / {cpu:.0f} s CPU (load average {load0:.1f} -> {os.getloadavg()[0]:.1f}), "
+          f"total {time.perf_counter() - t0:.0f} s, {Path(args.out).stat().st_size / 1e6:.2f} MB")
     return 0
 
 

@@ -39,6 +39,7 @@ __all__ = [
     "VisModel",
     "decode",
     "encode_targets",
+    "mask_geometry",
 ]
 
 DEFAULT_BACKBONE = "vit_large_patch14_dinov2.lvd142m"
@@ -72,6 +73,11 @@ class VisConfig(DictConfig):
     hidden: int = 256  # MLP head width
     masked_only: bool = False  # ablation: the backbone sees only the masked region
     dense: bool = False  # ablation: per-patch head, pooled under the mask
+    # Addition (not in the paper): the mask's own geometry (log area, centroid, spread on the
+    # patch grid) embedded and added to the object query. A random-init backbone learns little
+    # from pixels in CPU-minutes; where an object is and how big it is says much (shelf units
+    # span the image, items in a hand sit at arm height).
+    mask_geometry: bool = False
 
     _error = VisError
 
@@ -81,6 +87,9 @@ class VisConfig(DictConfig):
         self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
         if len(self.image_size) != 2 or min(self.image_size) <= 0:
             raise VisError(f"image_size must be (height, width) > 0, got {self.image_size!r}")
+        if self.mask_geometry and self.dense:
+            raise VisError("mask_geometry adds to the per-mask object query, which the dense ablation has not; "
+                           "turn one of them off")
         if self.pretrained and not self.weights:
             raise VisError(
                 f"backbone {self.backbone!r}: pretrained weights come from a local file only (no model hub here); "
@@ -140,6 +149,25 @@ def decode(z: torch.Tensor | np.ndarray, stats: TargetStats) -> tuple[np.ndarray
     # In float64 q25 * (1 + e^-30) == q25 would break the order; keep the smallest strict gap.
     q75 = torch.maximum(q75, torch.nextafter(q25, torch.full_like(q25, math.inf)))
     return q25.numpy(), q75.numpy()
+
+
+N_GEOMETRY = 5
+
+
+def mask_geometry(weights: torch.Tensor) -> torch.Tensor:
+    """(M, gh, gw) soft patch weights -> (M, 5): log area fraction, centroid (x, y) and log spread
+    (x, y) of the mask on the patch grid, image coordinates in [-1, 1] (mirrored with the image)."""
+    m, gh, gw = weights.shape
+    w = weights.reshape(m, gh, gw)
+    mass = w.sum(dim=(1, 2)).clamp_min(1e-12)
+    ys = torch.linspace(-1.0, 1.0, gh, device=w.device) if gh > 1 else torch.zeros(1, device=w.device)
+    xs = torch.linspace(-1.0, 1.0, gw, device=w.device) if gw > 1 else torch.zeros(1, device=w.device)
+    py, px = w.sum(dim=2) / mass[:, None], w.sum(dim=1) / mass[:, None]  # (M, gh), (M, gw) marginals
+    cy, cx = py @ ys, px @ xs
+    # Spread floor: a mask inside one cell still has the cell's own width (1 / grid).
+    sy = (py @ ys**2 - cy**2).clamp_min(0).sqrt().clamp_min(1.0 / gh)
+    sx = (px @ xs**2 - cx**2).clamp_min(0).sqrt().clamp_min(1.0 / gw)
+    return torch.stack([torch.log(mass / (gh * gw)), cx, cy, torch.log(sx), torch.log(sy)], dim=1)
 
 
 # ---------------------------------------------------------------------------------- LoRA
@@ -215,6 +243,8 @@ class VisModel(nn.Module):
         self.attn = nn.MultiheadAttention(dim, cfg.heads, batch_first=True)
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
+        self.geometry = (nn.Sequential(nn.Linear(N_GEOMETRY, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, dim))
+                         if cfg.mask_geometry else None)
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 3))
         # Start at the training mean (standardized 0) and confidence 0.5: a random last layer starts
         # O(1) away, and Adam's ~lr-sized steps take thousands of steps to walk that back.
@@ -268,6 +298,8 @@ class VisModel(nn.Module):
             keep = (labels[None] == mask_ids.view(-1, 1, 1)).unsqueeze(1)  # (M, 1, H, W)
             tokens = self.encode(image[None] * keep)  # one forward per mask: no scene at all
             q = torch.einsum("mp,mpd->md", w, tokens)
+            if self.geometry is not None:
+                q = q + self.geometry(mask_geometry(weights.to(image.device, torch.float32)))
             # Each query attends to its own masked image's tokens: the object, not the scene.
             return self.head(q + self._attend(q[:, None], tokens)[:, 0])
         return self.forward_tokens(self.encode(image[None])[0], weights)  # encoded once for all masks
@@ -282,6 +314,8 @@ class VisModel(nn.Module):
             per_patch = self.head(tokens + self._attend(tokens[None], tokens[None])[0])  # (P, 3)
             return w @ per_patch
         q = w @ tokens  # (M, D) object queries
+        if self.geometry is not None:
+            q = q + self.geometry(mask_geometry(weights.to(tokens.device, torch.float32)))
         ctx = self._attend(q[None], tokens[None])[0]
         return self.head(q + ctx)
 

@@ -37,7 +37,7 @@ from persistence.vis.checkpoint import load_checkpoint, model_state, save_checkp
 from persistence.vis.data import VisImage, split_by_image
 from persistence.vis.model import TargetStats, VisConfig, VisError, VisModel
 
-__all__ = ["PAPER", "TrainConfig", "TrainResult", "state_path", "train"]
+__all__ = ["PAPER", "TrainConfig", "TrainResult", "balance_weights", "state_path", "train"]
 
 # The paper's values (PreSIST-Vis on DINOv2 ViT-L with LoRA); the defaults below are CPU-sized.
 PAPER: dict[str, Any] = {"lr": 1e-5, "batch_size": 32, "instances_per_epoch": 64_000, "epochs": 100, "patience": 10}
@@ -57,13 +57,24 @@ class TrainConfig(DictConfig):
     confidence_weight: float = 0.2
     confidence_target: str = "error"  # error | label
     warmup_steps: int = 50  # linear lr warm-up (a random-init ViT diverges without it at lr 1e-3)
+    # constant | cosine (decay to 0 over all ``epochs``: the last epochs average out the noise of
+    # small batches instead of jumping between minibatch optima; early stopping still applies)
+    lr_schedule: str = "constant"
     hflip: bool = True  # mirror images (and their masks) half of the time
+    # Target balancing: a mask weighs count(its log-q25 bin)^-balance (bins of ``balance_bin``
+    # natural-log units over the training masks, mean weight 1). 0 = off (every image equally
+    # likely, masks averaged within it). With one context holding most masks (shelf stock: 86 %
+    # of a store's), an unbalanced Huber fit learns that context's value for everything.
+    balance: float = 0.0
+    balance_bin: float = 1.0
     seed: int = 0
 
     _error = VisError
 
     def __post_init__(self) -> None:
         self.huber_delta = tuple(float(v) for v in self.huber_delta)  # type: ignore[assignment]
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise VisError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.confidence_target not in ("error", "label"):
             raise VisError(f"confidence_target must be 'error' or 'label', got {self.confidence_target!r}")
         for name in ("batch_size", "masks_per_image", "instances_per_epoch", "epochs"):
@@ -71,6 +82,9 @@ class TrainConfig(DictConfig):
                 raise VisError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or len(self.huber_delta) != 2 or min(self.huber_delta) <= 0:
             raise VisError("lr and both huber_delta values must be > 0")
+        if not 0.0 <= self.balance <= 1.0 or self.balance_bin <= 0:
+            raise VisError(f"balance must be in [0, 1] (0 = off, 1 = every log-q25 bin weighs the same) and "
+                           f"balance_bin > 0, got {self.balance}, {self.balance_bin}")
 
     def to_dict(self) -> dict[str, Any]:
         d = super().to_dict()
@@ -97,8 +111,10 @@ def state_path(out: str | os.PathLike[str]) -> Path:
 def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig) -> str:
     h = hashlib.sha1()
     h.update(repr(sorted(mcfg.to_dict().items())).encode())
-    # epochs / patience may change between runs: more epochs continue a finished training.
-    h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in ("epochs", "patience"))).encode())
+    # epochs / patience may change between runs: more epochs continue a finished training (not
+    # with the cosine schedule, whose every step depends on the number of epochs).
+    free = ("patience",) if tcfg.lr_schedule == "cosine" else ("epochs", "patience")
+    h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in free)).encode())
     for im in images:
         h.update(im.name.encode())
         h.update(np.ascontiguousarray(im.z).tobytes())
@@ -127,8 +143,30 @@ def _frozen_backbone(model: VisModel) -> bool:
     return not model.cfg.masked_only and not any(p.requires_grad for p in model.backbone.parameters())
 
 
+def balance_weights(train: Sequence[VisImage], others: Sequence[VisImage], tcfg: TrainConfig) -> dict[int, np.ndarray]:
+    """id(image) -> (M,) mask weights: count(log-q25 bin over the training masks)^-balance, mean 1
+    over the training masks. A bin no training mask falls in (validation only) takes the rarest
+    training bin's weight. ``balance == 0``: all ones."""
+    def bins(im: VisImage) -> np.ndarray:
+        return np.floor(im.z[:, 0] / tcfg.balance_bin).astype(np.int64)
+
+    if tcfg.balance == 0:
+        return {id(im): np.ones(im.n_masks) for im in [*train, *others]}
+    keys, counts = np.unique(np.concatenate([bins(im) for im in train]), return_counts=True)
+    def weigh(im: VisImage) -> np.ndarray:
+        b = bins(im)
+        pos = np.clip(np.searchsorted(keys, b), 0, len(keys) - 1)
+        c = np.where(keys[pos] == b, counts[pos], counts.min())
+        return c.astype(np.float64) ** -tcfg.balance
+
+    w = {id(im): weigh(im) for im in [*train, *others]}
+    scale = float(np.mean(np.concatenate([w[id(im)] for im in train])))
+    return {k: v / scale for k, v in w.items()}
+
+
 def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]], stats_t: tuple[torch.Tensor, torch.Tensor],
-                tcfg: TrainConfig, device: torch.device, cache: _TokenCache | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                tcfg: TrainConfig, device: torch.device, cache: _TokenCache | None = None,
+                weights: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     mean, std = stats_t
     delta = torch.tensor(tcfg.huber_delta, device=device)
     losses, reg_parts, conf_parts = [], [], []
@@ -162,7 +200,12 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
             c = torch.from_numpy(im.confidence[sel]).to(device)
             target = torch.where(torch.isnan(c), close, c)
         conf = F.binary_cross_entropy_with_logits(out[:, 2], target, reduction="none")
-        losses.append((reg + tcfg.confidence_weight * conf).mean())
+        per_mask = reg + tcfg.confidence_weight * conf
+        if weights is None:
+            losses.append(per_mask.mean())
+        else:  # balanced: the weighted mean; images are drawn in proportion to their weight sum
+            wm = torch.from_numpy(weights[id(im)][sel]).to(device, torch.float32)
+            losses.append((per_mask * wm).sum() / wm.sum())
         reg_parts.append(float(reg.detach().mean()))
         conf_parts.append(float(conf.detach().mean()))
     loss = torch.stack(losses).mean()  # every image weighs the same
@@ -170,14 +213,17 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
 
 
 def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainConfig, device: torch.device,
-              cache: _TokenCache | None = None) -> dict[str, float]:
+              cache: _TokenCache | None = None, weights: dict[int, np.ndarray] | None = None) -> dict[str, float]:
+    """Validation loss: mean over images; balanced, the weighted mean over all masks (the training
+    objective, so that the kept epoch is not the one that predicts the dominant context best)."""
     model.eval()
-    vals, logerr = [], []
+    vals, wsum, logerr = [], [], []
     with torch.no_grad():
         for im in images:
             sel = np.arange(im.n_masks)
-            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device, cache)
+            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device, cache, weights)
             vals.append(float(loss))
+            wsum.append(1.0 if weights is None else float(weights[id(im)].sum()))
             w = torch.from_numpy(im.weights).to(device)
             if model.cfg.masked_only:
                 out = model.forward_image(torch.from_numpy(im.image).to(device), w,
@@ -188,7 +234,7 @@ def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainC
             z1 = out[:, 0] * stats_t[1][0] + stats_t[0][0]
             logerr.append(float(torch.median((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs())))
     model.train()
-    return {"val_loss": float(np.mean(vals)), "val_median_abs_log_q25": float(np.median(logerr))}
+    return {"val_loss": float(np.average(vals, weights=wsum)), "val_median_abs_log_q25": float(np.median(logerr))}
 
 
 def train(
@@ -232,6 +278,10 @@ def train(
     tr = [im for im, v in zip(images, is_val) if not v]
     va = [im for im, v in zip(images, is_val) if v]
     stats = TargetStats.fit(np.concatenate([im.z for im in tr]))
+    bal = balance_weights(tr, va, tcfg) if tcfg.balance > 0 else None
+    # Balanced: an image is drawn in proportion to its masks' weight sum (with the weighted mean
+    # within it, every mask's expected weight is its own); unbalanced: uniformly.
+    p_img = None if bal is None else np.array([bal[id(im)].sum() for im in tr]) / sum(bal[id(im)].sum() for im in tr)
     stats_t = (torch.tensor(stats.mean, device=dev, dtype=torch.float32),
                torch.tensor(stats.std, device=dev, dtype=torch.float32))
     params = [p for p in model.parameters() if p.requires_grad]
@@ -262,7 +312,7 @@ def train(
     cache = _TokenCache(model, dev) if _frozen_backbone(model) else None
     if start_epoch == 0:
         # The zero-initialised head predicts the training mean: the loss to beat.
-        base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache)
+        base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal)
         history.append({"epoch": 0, "train_loss": float("nan"), **base})
         best_val, best_epoch = base["val_loss"], 0
         log(f"vis epoch 0 (predicts the training mean): val {base['val_loss']:.4f}  "
@@ -278,15 +328,20 @@ def train(
         run_loss = []
         for _ in bar:
             batch = []
-            for i in rng.integers(0, len(tr), size=img_per_step):
+            draw = (rng.integers(0, len(tr), size=img_per_step) if p_img is None
+                    else rng.choice(len(tr), size=img_per_step, p=p_img))
+            for i in draw:
                 im = tr[i]
                 k = min(tcfg.masks_per_image, im.n_masks)
                 sel = np.sort(rng.choice(im.n_masks, size=k, replace=False))
                 batch.append((im, sel, bool(tcfg.hflip and rng.random() < 0.5)))
             step = epoch * steps + len(run_loss)
+            lr = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
+            if tcfg.lr_schedule == "cosine":
+                lr *= 0.5 * (1.0 + math.cos(math.pi * step / (tcfg.epochs * steps)))
             for g in opt.param_groups:
-                g["lr"] = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
-            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev, cache)
+                g["lr"] = lr
+            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev, cache, bal)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -294,7 +349,7 @@ def train(
             bar.set_postfix(loss=f"{np.mean(run_loss[-20:]):.3f}")
         bar.close()
         row = {"epoch": epoch + 1, "train_loss": float(np.mean(run_loss))}
-        row.update(_evaluate(model, va or tr, stats_t, tcfg, dev, cache))
+        row.update(_evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal))
         history.append(row)
         if row["val_loss"] < best_val:
             best_val, best_epoch, bad = row["val_loss"], epoch + 1, 0

@@ -201,3 +201,49 @@ def test_meta_raw_dinov2_file_loads(tmp_path) -> None:
     assert model.grid == (4, 6)
     assert torch.equal(model.backbone.blocks[0].attn.qkv.base.weight, src.blocks[0].attn.qkv.weight)
     assert _forward(model).shape == (3, 3)
+
+
+def test_mask_geometry_features() -> None:
+    from persistence.vis.model import mask_geometry
+
+    w = torch.zeros(3, 4, 5)
+    w[0] = 1.0  # the whole image
+    w[1, 0, 0] = 0.5  # half of the top-left cell
+    w[2, :, 3:] = 1.0  # the two right columns
+    g = mask_geometry(w)
+    assert g.shape == (3, 5)
+    torch.testing.assert_close(g[:, 0], torch.log(torch.tensor([1.0, 0.5 / 20, 8 / 20])))
+    torch.testing.assert_close(g[0, 1:3], torch.zeros(2), atol=1e-6, rtol=0)  # centred
+    torch.testing.assert_close(g[1, 1:3], torch.tensor([-1.0, -1.0]))  # top-left cell centre
+    assert g[1, 3] == pytest.approx(np.log(1 / 5)) and g[1, 4] == pytest.approx(np.log(1 / 4))  # one cell: floor
+    assert g[2, 1] == pytest.approx(0.75) and g[2, 2] == pytest.approx(0.0, abs=1e-6)
+    # Mirroring the mask mirrors its centroid and nothing else.
+    gf = mask_geometry(w.flip(-1))
+    torch.testing.assert_close(gf[:, 1], -g[:, 1], atol=1e-6, rtol=0)
+    torch.testing.assert_close(gf[:, [0, 2, 3, 4]], g[:, [0, 2, 3, 4]], atol=1e-6, rtol=0)
+
+
+def test_mask_geometry_reaches_the_prediction(tmp_path) -> None:
+    """Two masks over the same pixels' tokens but of different shape: without geometry the
+    query (a mean of equal tokens) is the same; with it the predictions differ; round-trips."""
+    torch.manual_seed(0)
+    model = VisModel(VisConfig.from_dict({**MICRO, "mask_geometry": True})).eval()
+    torch.nn.init.normal_(model.head[-1].weight)  # the zero-initialised last layer would hide everything
+    tokens = torch.ones(6 * 8, 32)
+    w = torch.zeros(2, 6, 8)
+    w[0, 0, 0] = 1.0
+    w[1] = 1.0
+    with torch.no_grad():
+        out = model.forward_tokens(tokens, w)
+        plain = VisModel(VisConfig.from_dict(MICRO)).eval()
+        torch.nn.init.normal_(plain.head[-1].weight)
+        out_plain = plain.forward_tokens(tokens, w)
+    torch.testing.assert_close(out_plain[0], out_plain[1])
+    assert not torch.allclose(out[0], out[1])
+    path = tmp_path / "g.pt"
+    save_checkpoint(path, model, TargetStats())
+    back, _, doc = load_model(path)
+    assert doc["config"]["mask_geometry"] is True
+    assert torch.equal(_forward(model), _forward(back))
+    with pytest.raises(VisError, match="dense ablation"):
+        VisConfig.from_dict({**MICRO, "mask_geometry": True, "dense": True})

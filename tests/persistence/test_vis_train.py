@@ -122,3 +122,62 @@ def test_vis_train_cli(tiny, tmp_path, capsys) -> None:
     rc = cli.main(["vis", "train", str(ds), str(ds), "--priors", str(pr), "--out", str(tmp_path / "n.pt"),
                    "--offline"])
     assert rc == 2 and "one priors file per dataset" in capsys.readouterr().err
+
+
+def _im(name: str, q25: list[float]) -> "VisImage":
+    from persistence.vis import VisImage
+
+    n = len(q25)
+    q = np.array(q25)
+    z = np.stack([np.log(q), np.log(np.full(n, 2.0))], axis=1).astype(np.float32)
+    return VisImage(name, np.zeros((3, 8, 8), np.uint8), np.ones((n, 1, 1), np.float32), np.arange(1, n + 1), z=z)
+
+
+def test_balance_weights_give_every_target_bin_the_same_weight() -> None:
+    from persistence.vis.train import TrainConfig, balance_weights
+
+    day, minute = 86400.0, 60.0
+    tr = [_im("a", [day] * 9 + [minute]), _im("b", [day] * 9 + [minute])]
+    va = [_im("v", [day, minute, 3.0e7])]  # 1 year: a bin with no training mask
+    w = balance_weights(tr, va, TrainConfig(balance=1.0))
+    wa = w[id(tr[0])]
+    # 18 day masks, 2 minute masks: each bin gets half of the total weight, mean weight 1.
+    assert wa[:9].sum() == pytest.approx(wa[9]) and np.mean(np.concatenate([w[id(i)] for i in tr])) == pytest.approx(1.0)
+    assert wa[9] / wa[0] == pytest.approx(9.0)
+    assert w[id(va[0])][2] == pytest.approx(wa[9])  # unseen bin: the rarest training bin's weight
+    half = balance_weights(tr, va, TrainConfig(balance=0.5))[id(tr[0])]
+    assert half[9] / half[0] == pytest.approx(3.0)
+    assert np.all(balance_weights(tr, va, TrainConfig())[id(tr[0])] == 1.0)
+    with pytest.raises(VisError, match="balance must be in"):
+        TrainConfig(balance=2.0)
+
+
+def test_balanced_training_learns_a_rare_target_the_plain_fit_averages_away(tmp_path) -> None:
+    """39 of 40 masks live a day, 1 in 40 a minute, told apart only by their shape (mask
+    geometry; the pixels are noise). In the same 40 steps the plain fit is still far off for the
+    rare masks (the common ones carry its gradient); balanced by target bin, it has learnt them."""
+    from persistence.vis import VisImage, VisPredictor
+
+    rng = np.random.default_rng(0)
+    cfg = {**MICRO, "mask_geometry": True}
+    images = []
+    for i in range(12):
+        n = 40
+        w = np.zeros((n, 6, 8), np.float32)
+        for j in range(n - 1):
+            w[j, rng.integers(0, 6), rng.integers(0, 8)] = 1.0  # small common masks: one cell
+        w[n - 1, 1:5, 1:7] = 1.0  # the rare one: large
+        q25 = np.array([86400.0] * (n - 1) + [60.0])
+        z = np.stack([np.log(q25), np.zeros(n)], axis=1).astype(np.float32)
+        images.append(VisImage(f"im{i}", rng.integers(0, 255, (3, 48, 64), dtype=np.uint8), w, np.arange(1, n + 1),
+                               z=z))
+    tcfg = {"lr": 3e-3, "batch_size": 80, "masks_per_image": 40, "instances_per_epoch": 800, "epochs": 4,
+            "patience": 10, "val_fraction": 0.0, "warmup_steps": 1, "hflip": False, "seed": 0}
+    rare = {}
+    for bal in (0.0, 1.0):
+        out = tmp_path / f"b{bal}.pt"
+        train(images, out, cfg, {**tcfg, "balance": bal}, device="cpu", progress=False, log=lambda s: None)
+        pred = VisPredictor(out, device="cpu")
+        rare[bal] = float(np.median([pred.predict_prepared(im).q25[-1] for im in images]))
+    assert rare[1.0] < 3 * 60.0, rare  # measured 68 s
+    assert rare[0.0] > 10 * 60.0, rare  # measured about an hour
