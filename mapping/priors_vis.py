@@ -204,6 +204,8 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     m.add_argument("--lora-rank", type=int)
     m.add_argument("--masked-only", action="store_true", help="ablation: the backbone sees only the masked region")
     m.add_argument("--dense", action="store_true", help="ablation: per-patch head, pooled under the mask")
+    m.add_argument("--mask-geometry", action=argparse.BooleanOptionalAction, default=None,
+                   help="add the mask's size and place (patch grid) to its object query (the offline model's default)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
     o.add_argument("--lr", type=float)
@@ -213,6 +215,9 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     o.add_argument("--epochs", type=int)
     o.add_argument("--patience", type=int, help="epochs without validation gain before stopping")
     o.add_argument("--val-fraction", type=float, help="share of images held out (default 0.15)")
+    o.add_argument("--balance", type=float, metavar="B",
+                   help="weigh a mask count(its log-q25 bin)^-B: 0 off (default), 1 every bin the same (--offline: 1)")
+    o.add_argument("--lr-schedule", choices=("constant", "cosine"), help="constant (default) | cosine decay over the epochs")
     o.add_argument("--confidence-target", choices=("error", "label"),
                    help="error (default): 1 when the prediction is within δ of the label; label: the teacher's confidence")
     o.add_argument("--seed", type=int)
@@ -253,8 +258,10 @@ def _train_configs(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         mcfg["masked_only"] = True
     if args.dense:
         mcfg["dense"] = True
+    if args.mask_geometry is not None:
+        mcfg["mask_geometry"] = args.mask_geometry
     for key in ("lr", "batch_size", "masks_per_image", "instances_per_epoch", "epochs", "patience", "val_fraction",
-                "confidence_target", "seed"):
+                "balance", "lr_schedule", "confidence_target", "seed"):
         if getattr(args, key) is not None:
             tcfg[key] = getattr(args, key)
     return mcfg, tcfg

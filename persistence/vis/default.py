@@ -3,8 +3,11 @@
 No DINOv2 weights can be downloaded on the machines this project is built on, so the model that
 ``presist priors vis`` and ``presist demo`` use by default is the paper's "no pretrained backbone"
 ablation at a CPU size: a 4-block ViT (patch 16, width 96) trained end to end on synthetic
-stores of other seeds than the one it is evaluated on. ``scripts/train_vis_default.py`` is the
-exact recipe of the shipped ``persistence/data/vis_default.pt``.
+stores of other seeds than the one it is evaluated on, with two changes that make it learn the
+contexts at all in CPU-minutes: the training balances the masks by target (log-q25 bin), and the
+object query also sees the mask's own geometry (size and place on the patch grid; not in the
+paper's model). ``scripts/train_vis_default.py`` is the exact recipe of the shipped
+``persistence/data/vis_default.pt``.
 """
 from __future__ import annotations
 
@@ -24,18 +27,22 @@ OFFLINE_MODEL: dict[str, Any] = {
     "adapters": "full",  # a random backbone must be trained; LoRA on random weights learns little
     "heads": 4,
     "hidden": 128,
+    "mask_geometry": True,  # the mask's size and place: what a from-scratch backbone cannot learn in minutes
 }
 
 OFFLINE_TRAIN: dict[str, Any] = {
-    "lr": 5e-4,
-    "warmup_steps": 20,
+    "lr": 1e-3,
+    "warmup_steps": 50,
+    "lr_schedule": "cosine",
     # Encoding the image is the cost, its masks are nearly free: 4 images x up to 64 masks per step.
     "batch_size": 256,
     "masks_per_image": 64,
     "instances_per_epoch": 8192,
-    "epochs": 30,
-    "patience": 8,
+    "epochs": 60,  # 1920 steps, ~0.14 s of CPU each (1 thread)
+    "patience": 20,
+    # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
+    "balance": 1.0,
 }
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
-TRAIN_SEEDS = (1, 2)
+TRAIN_SEEDS = (1, 2, 3)
