@@ -3,7 +3,8 @@
 * ``model``: ``VisConfig``, ``VisModel`` (timm ViT + LoRA on ``qkv``, mask-pooled object query,
   cross-attention to the patch tokens, MLP head), target encoding ``encode_targets`` / ``decode``.
 * ``data``: plain arrays -> ``VisImage`` (resized image, soft patch-grid mask weights, targets).
-* ``train``: ``TrainConfig``, ``train`` (Huber + BCE, image-balanced sampling, AdamW, resumable).
+* ``train``: ``TrainConfig``, ``train`` (Huber + BCE, image-balanced sampling, optional target
+  balancing by log-q25 bin, AdamW, resumable).
 * ``checkpoint``: ``save_checkpoint`` / ``load_checkpoint`` / ``load_model`` (weights_only loads).
 * ``infer``: ``VisPredictor`` (each image encoded once, all its masks batched).
 * ``default``: the small offline model shipped in ``persistence/data/vis_default.pt``.

@@ -8,6 +8,9 @@ One forward pass of the backbone per image; every mask of that image becomes one
 3. the query cross-attends to all patch tokens of the image (the scene context);
 4. an MLP head gives ẑ1, ẑ2 and a confidence logit.
 
+Optional (``mask_geometry``, not in the paper's model; the offline default uses it): the mask's
+log area, centroid and spread on the patch grid, through a small MLP, added to the object query.
+
 Targets are z1 = log q25, z2 = log(q75/q25 - 1), standardized with training statistics kept in
 the checkpoint; decoding q25 = e^ẑ1, q75 = q25 (1 + e^ẑ2) is ordered by construction.
 

@@ -12,7 +12,10 @@ the confidence logit. The confidence target (``confidence_target``):
 
 Sampling: every step draws images uniformly (so every image counts equally, however many masks
 it has) and up to ``masks_per_image`` of its masks; a mask's loss is averaged within its image,
-then over images. AdamW. Validation on whole held-out images; the best epoch's weights are kept,
+then over images. With ``balance`` > 0 a mask weighs count(its log-q25 bin)^-balance, an image is
+drawn in proportion to its masks' weight sum and its loss is their weighted mean (so every mask's
+expected weight is its own), and validation uses the same weights. AdamW, linear warm-up, then a
+constant or cosine lr. Validation on whole held-out images; the best epoch's weights are kept,
 training stops after ``patience`` epochs without improvement. After every epoch the whole state
 (model, optimizer, epoch, best weights, history) is saved next to the output, so an interrupted
 run resumes where it stopped; epoch ``e`` draws from ``seed + e``, so resuming changes nothing.
