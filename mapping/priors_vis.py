@@ -216,7 +216,7 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     o.add_argument("--patience", type=int, help="epochs without validation gain before stopping")
     o.add_argument("--val-fraction", type=float, help="share of images held out (default 0.15)")
     o.add_argument("--balance", type=float, metavar="B",
-                   help="weigh a mask count(its log-q25 bin)^-B: 0 off (default), 1 every bin the same (--offline: 1)")
+                   help="weigh a mask count(its log-q25 bin)^-B: 0 off (default), 1 every bin the same (--offline: 0.75)")
     o.add_argument("--lr-schedule", choices=("constant", "cosine"), help="constant (default) | cosine decay over the epochs")
     o.add_argument("--confidence-target", choices=("error", "label"),
                    help="error (default): 1 when the prediction is within δ of the label; label: the teacher's confidence")

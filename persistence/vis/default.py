@@ -41,7 +41,7 @@ OFFLINE_TRAIN: dict[str, Any] = {
     "epochs": 60,  # 1920 steps, ~0.14 s of CPU each (1 thread)
     "patience": 20,
     # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
-    "balance": 1.0,
+    "balance": 0.75,
 }
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
