@@ -27,7 +27,8 @@ import numpy as np
 from mapping.dataset import Dataset, DatasetError, load
 from persistence.priors_file import PriorRecord, PriorsFileError, read_priors, write_priors
 
-__all__ = ["add_arguments", "load_training_images", "predict_dataset", "run", "train_on_datasets"]
+__all__ = ["add_arguments", "demo_checkpoint", "load_training_images", "offline_training_data", "predict_dataset", "run",
+           "train_on_datasets"]
 
 SOURCE_HELP = {"vis": "PreSIST-Vis: a ViT predicts (q25, q75, confidence) per mask from the image (offline default model shipped)"}
 ROLES = ("map", "query", "all")
@@ -203,6 +204,8 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     m.add_argument("--lora-rank", type=int)
     m.add_argument("--masked-only", action="store_true", help="ablation: the backbone sees only the masked region")
     m.add_argument("--dense", action="store_true", help="ablation: per-patch head, pooled under the mask")
+    m.add_argument("--mask-geometry", action=argparse.BooleanOptionalAction, default=None,
+                   help="add the mask's size and place (patch grid) to its object query (the offline model's default)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
     o.add_argument("--lr", type=float)
@@ -212,6 +215,9 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     o.add_argument("--epochs", type=int)
     o.add_argument("--patience", type=int, help="epochs without validation gain before stopping")
     o.add_argument("--val-fraction", type=float, help="share of images held out (default 0.15)")
+    o.add_argument("--balance", type=float, metavar="B",
+                   help="weigh a mask count(its log-q25 bin)^-B: 0 off (default), 1 every bin the same (--offline: 0.75)")
+    o.add_argument("--lr-schedule", choices=("constant", "cosine"), help="constant (default) | cosine decay over the epochs")
     o.add_argument("--confidence-target", choices=("error", "label"),
                    help="error (default): 1 when the prediction is within δ of the label; label: the teacher's confidence")
     o.add_argument("--seed", type=int)
@@ -252,8 +258,10 @@ def _train_configs(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         mcfg["masked_only"] = True
     if args.dense:
         mcfg["dense"] = True
+    if args.mask_geometry is not None:
+        mcfg["mask_geometry"] = args.mask_geometry
     for key in ("lr", "batch_size", "masks_per_image", "instances_per_epoch", "epochs", "patience", "val_fraction",
-                "confidence_target", "seed"):
+                "balance", "lr_schedule", "confidence_target", "seed"):
         if getattr(args, key) is not None:
             tcfg[key] = getattr(args, key)
     return mcfg, tcfg
@@ -296,30 +304,47 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
-    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
-    trained on that very seed (then one is trained in ``work`` on two other seeds, a few minutes)."""
-    from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
+def offline_training_data(seeds: Iterable[int], work: str | Path,
+                          log: Callable[[str], None] = print) -> tuple[list[str], list[str]]:
+    """(datasets, priors files) the offline model trains on: a default-preset store per seed in
+    ``work`` and its ``oracle-context`` priors of all images (made once, reused by a rerun).
 
-    if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():
-        return DEFAULT_CHECKPOINT
+    Why ``oracle-context`` (each track's context lifetime from placement) and not ``oracle`` (the
+    remaining life at the image's time): it stands in for PreSIST-Lang pseudo-labels, which a VLM
+    reads off the image, and an image shows the context but not how long an object has been there.
+    The residual oracle's age-dependent part is invisible to any image model: noise to fit.
+    """
     from mapping import priors as priors_cli
     from mapping.synth import generate
 
     work = Path(work)
-    seeds = [s for s in range(seed + 1, seed + 10) if s != seed][:2]
-    why = "it was trained on this seed" if seed in TRAIN_SEEDS else f"{DEFAULT_CHECKPOINT} is missing"
-    log(f"vis: training a checkpoint on stores of seeds {seeds} ({why})")
+    work.mkdir(parents=True, exist_ok=True)
     datasets, priors = [], []
     for s in seeds:
-        d, p = work / f"store_s{s}", work / f"store_s{s}.oracle.jsonl"
+        d, p = work / f"store_s{s}", work / f"store_s{s}.oracle-context.jsonl"
         if not (d / "dataset.json").exists():
+            log(f"vis: synthetic store of seed {s} -> {d}")
             generate(d, preset="default", seed=s)
-        if not p.exists() and priors_cli.main(["oracle", str(d), "--role", "all", "--out", str(p)]) != 0:
-            raise ValueError(f"presist priors oracle {d} failed")
+        if not p.exists() and priors_cli.main(["oracle-context", str(d), "--role", "all", "--out", str(p)]) != 0:
+            raise ValueError(f"presist priors oracle-context {d} failed")
         datasets.append(str(d))
         priors.append(str(p))
-    out = work / "vis.pt"
+    return datasets, priors
+
+
+def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
+    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
+    trained on that very seed (then one is trained in ``work`` with the shipped recipe on as many
+    other seeds, ~10 min), or the file is missing."""
+    from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
+
+    if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():
+        return DEFAULT_CHECKPOINT
+    seeds = [s for s in range(seed + 1, seed + 100) if s != seed][:len(TRAIN_SEEDS)]
+    why = "it was trained on this seed" if seed in TRAIN_SEEDS else f"{DEFAULT_CHECKPOINT} is missing"
+    log(f"vis: training a checkpoint on stores of seeds {seeds} ({why})")
+    datasets, priors = offline_training_data(seeds, work, log=log)
+    out = Path(work) / "vis.pt"
     train_on_datasets(datasets, priors, out, OFFLINE_MODEL, OFFLINE_TRAIN, log=log)
     return out
 
