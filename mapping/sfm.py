@@ -7,6 +7,9 @@ WORK/
   work.json       SIFT options and dataset camera -> COLMAP camera ids (checked on resume)
   pairs.txt       the image pairs that were (or are being) matched
   sparse/<k>/     the models from incremental mapping; sparse/done.json once finished
+  sparse_odometry/model/  with odometry (seeded / mapper+ba): the model after the rounds of
+                  triangulation + pose-prior bundle adjustment; sparse_odometry/done.json
+  sparse_known/known/     --poses known (or the auto fallback): points from the dataset's poses
 ```
 Each step detects finished work (features already in the database, pairs already
 matched, a finished model for the same images and matches) and skips it.
