@@ -471,9 +471,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--images", nargs="+", help="only these query images (names as in images.jsonl)")
     parser.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for 2D-3D matching (0.8)")
-    parser.add_argument("--matcher", choices=("auto", "brute", "flann"), default="auto")
+    parser.add_argument("--matcher", choices=("hnsw", "brute", "flann", "auto"), default="hnsw",
+                        help="hnsw: approximate (faiss HNSW graph, reproducible; the default); brute: exact; "
+                             "flann: OpenCV kd-trees; auto: brute up to 50000 points, else flann")
+    parser.add_argument("--hnsw-ef", type=int, default=MatchConfig.hnsw_ef_search,
+                        help=f"hnsw: candidates kept while searching ({MatchConfig.hnsw_ef_search}); more: closer to exact, slower")
     parser.add_argument("--backend", choices=("numpy", "torch"), default="numpy",
-                        help="exact matching on numpy (BLAS) or torch (CPU threads, CUDA when present)")
+                        help="exact search (--matcher brute; retrieval candidate sets) on numpy (BLAS) or torch "
+                             "(CPU threads, CUDA when present)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device (auto)")
     parser.add_argument("--retrieval", choices=("none", "bow"), default="none",
                         help="bow: match only against the points of the --retrieval-k most similar map images "
@@ -510,7 +515,8 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
         seed=args.seed,
         prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
                           before_matching=not args.prune_after_matching),
-        match=MatchConfig(ratio=args.ratio, method=args.matcher, backend=args.backend, device=args.device,
+        match=MatchConfig(ratio=args.ratio, method=args.matcher, hnsw_ef_search=args.hnsw_ef, backend=args.backend,
+                          device=args.device,
                           retrieval={"method": args.retrieval, "k": args.retrieval_k,
                                      "min_matches": args.retrieval_min_matches}),
         ransac=RansacConfig(

@@ -7,7 +7,13 @@ distance block stays under ~16 MB. It runs on numpy (BLAS threads) or on torch (
 when present): same arithmetic, same selection, same ratio test. Above ``flann_above`` searched
 points an approximate FLANN kd-tree forest is used instead. FLANN is not exact: it sometimes misses
 the true second neighbour, which lets more ambiguous matches through the ratio test, and its
-kd-trees are randomized, so results are not bit-reproducible.
+kd-trees are randomized, so results are not bit-reproducible. ``method: hnsw`` (the default) is
+an approximate search that keeps the exact search's accuracy at a fraction of its cost: a faiss
+HNSW graph (Malkov & Yashunin 2018) over the map's rows, built once per map on one thread (the
+same graph every build, so results are reproducible), searched for the two nearest rows with
+``hnsw_ef_search`` candidates; the ratio test on them is the exact matcher's. Masks (pruned rows)
+are a faiss ID bitmap: masked rows are walked through but never returned, so the two neighbours
+are the nearest unmasked rows the walk finds, with no gather and no rebuild per kept set.
 
 :class:`MapMatcher` is the localizer's matching step: it chooses the map rows a query is matched
 against (all of them, or the points seen by the ``k`` map images most similar to the query, see
@@ -17,6 +23,8 @@ surviving points only). Pruning before matching over the whole map keeps one cac
 the kept rows and masks (distance +inf) the rows that dropped out since it was gathered, so nothing
 is rebuilt per query; the mask is exact, so results equal a fresh search over the kept rows
 (a FLANN index skips the masked rows among its ``FLANN_MASK_KNN`` nearest: approximate, like FLANN).
+With HNSW the whole-map graph is searched under the kept mask (no sub-index); candidate sets
+from retrieval (a few thousand rows, new every query) are searched exactly.
 """
 from __future__ import annotations
 
@@ -31,7 +39,7 @@ from persistence.config import DictConfig
 
 from .retrieval import RetrievalConfig
 
-METHODS = ("auto", "brute", "flann")
+METHODS = ("auto", "brute", "flann", "hnsw")
 FLANN_MASK_KNN = 8  # neighbours a masked FLANN search takes before dropping the masked ones
 BACKENDS = ("numpy", "torch")
 DEVICES = ("auto", "cpu", "cuda")
@@ -47,10 +55,13 @@ class MatchConfig(DictConfig):
     _what = "matching option"
 
     ratio: float = 0.8  # accept when d1 < ratio * d2 (distances, not squared)
-    method: str = "auto"  # auto | brute | flann
+    method: str = "hnsw"  # hnsw | brute | flann | auto (brute up to flann_above points, else flann)
     flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many searched points
     flann_trees: int = 4
     flann_checks: int = 256
+    hnsw_m: int = 32  # HNSW graph degree (faiss M): more -> better recall, slower build and search
+    hnsw_ef_construction: int = 80  # candidates kept while inserting a point (build quality)
+    hnsw_ef_search: int = 16  # candidates kept while searching (recall vs time); at least 2 are used
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
     backend: str = "numpy"  # exact search on numpy | torch
@@ -68,6 +79,9 @@ class MatchConfig(DictConfig):
             raise MatchConfigError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         if self.device not in DEVICES:
             raise MatchConfigError(f"device: expected one of {DEVICES}, got {self.device!r}")
+        for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search"):
+            if getattr(self, name) < 2:
+                raise MatchConfigError(f"{name}: must be >= 2, got {getattr(self, name)}")
         if self.block_entries < 1:
             raise MatchConfigError(f"block_entries: must be >= 1, got {self.block_entries}")
         if not 0.0 <= self.recache_fraction <= 1.0:
@@ -236,6 +250,67 @@ class ExactIndex:
         return sub
 
 
+def _faiss() -> Any:
+    try:
+        import faiss
+    except ImportError as e:  # pragma: no cover - faiss-cpu is a dependency
+        raise MatchConfigError(
+            "method: 'hnsw' needs faiss (pip install faiss-cpu, a dependency of presist); "
+            "or use match.method 'brute' (exact, --matcher brute)") from e
+    return faiss
+
+
+class HnswIndex:
+    """Approximate 2-NN over fixed rows: a faiss HNSW graph (``IndexHNSWFlat``, L2) built once.
+
+    faiss inserts points in parallel (OpenMP, per-node locks), which makes the graph depend on
+    thread timing; the build runs on one thread so that every build, and so every search, gives
+    the same neighbours. ``search(q, keep)`` masks rows with an ID bitmap (no rebuild): the walk
+    goes through masked rows but returns only kept ones.
+    """
+
+    def __init__(self, ref: np.ndarray, m: int = 32, ef_construction: int = 80, ef_search: int = 16):
+        faiss = _faiss()
+        ref = _as_f32(ref, "map descriptors")
+        self.n, self.dim = ref.shape
+        self.ef_search = max(int(ef_search), 2)
+        self.index = faiss.IndexHNSWFlat(self.dim, int(m))
+        self.index.hnsw.efConstruction = int(ef_construction)
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            self.index.add(ref)
+        finally:
+            faiss.omp_set_num_threads(threads)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def search(self, query: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Indices (M, 2) and squared distances (M, 2) of the two nearest kept rows found (index 0,
+        distance inf where the walk found fewer than two)."""
+        faiss = _faiss()
+        q = _as_f32(query, "query descriptors")
+        if q.shape[1] != self.dim:
+            raise ValueError(f"query descriptors have {q.shape[1]} dimensions, the map's have {self.dim}")
+        if len(q) == 0 or self.n == 0:
+            return np.zeros((len(q), 2), np.int64), np.full((len(q), 2), np.inf, np.float32)
+        params = faiss.SearchParametersHNSW()
+        params.efSearch = self.ef_search
+        if keep is not None:
+            keep = np.asarray(keep, bool)
+            if keep.shape != (self.n,):
+                raise ValueError(f"keep mask: expected shape ({self.n},), got {keep.shape}")
+            bits = np.packbits(keep, bitorder="little")  # faiss's IDSelectorBitmap bit order
+            sel = faiss.IDSelectorBitmap(self.n, faiss.swig_ptr(bits))
+            params.sel = sel  # `bits` and `sel` stay referenced until the search returns
+        d2, idx = self.index.search(q, 2, params=params)
+        missing = idx < 0
+        idx = np.where(missing, 0, idx).astype(np.int64)
+        d2 = np.where(missing, np.inf, np.maximum(d2, 0.0)).astype(np.float32)
+        return idx, d2
+
+
 def two_nearest_brute(
     query: np.ndarray, ref: np.ndarray, ref_sqnorm: np.ndarray | None = None, block_entries: int = 4_000_000
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -271,7 +346,11 @@ class DescriptorMatcher:
         self.method = method
         self._flann = None
         self._exact: ExactIndex | None = None
-        if method == "flann" and len(self.ref) >= 2:
+        self._hnsw: HnswIndex | None = None
+        if method == "hnsw":
+            c = self.conf
+            self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search)
+        elif method == "flann" and len(self.ref) >= 2:
             import cv2
 
             # FLANN_INDEX_KDTREE = 1
@@ -283,12 +362,14 @@ class DescriptorMatcher:
         return len(self.ref)
 
     def knn2(self, query: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """2-NN of each query row; ``keep`` (exact search only) masks map rows out."""
+        """2-NN of each query row; ``keep`` masks map rows out (exact for brute force)."""
         q = _as_f32(query, "query descriptors")
         if q.shape[1] != self.ref.shape[1]:
             raise ValueError(
                 f"query descriptors have {q.shape[1]} dimensions, the map's have {self.ref.shape[1]}"
             )
+        if self._hnsw is not None:
+            return self._hnsw.search(q, keep)
         if self._flann is not None:
             if not len(q):
                 return np.zeros((0, 2), np.int64), np.zeros((0, 2), np.float32)
@@ -392,10 +473,12 @@ class MapMatcher:
 
     def _sub_matcher(self, rows: np.ndarray) -> DescriptorMatcher:
         conf = self.conf
-        if conf.method == "brute" or (conf.method == "auto" and len(rows) <= conf.flann_above):
+        # HNSW: a candidate set (retrieval) is new every query and small, so building a graph over
+        # it would cost more than the exact search it replaces: those rows are searched exactly.
+        if conf.method in ("brute", "hnsw") or (conf.method == "auto" and len(rows) <= conf.flann_above):
             # A gather of the full index's augmented rows (norms not recomputed) when it is exact.
             m = DescriptorMatcher.__new__(DescriptorMatcher)
-            m.conf, m.ref, m.method, m._flann = conf, self.desc[rows], "brute", None
+            m.conf, m.ref, m.method, m._flann, m._hnsw = conf, self.desc[rows], "brute", None, None
             full = self._full
             m._exact = (full._exact.take(rows) if full is not None and full._exact is not None
                         else ExactIndex(m.ref, conf.backend, conf.device, conf.block_entries))
@@ -407,6 +490,10 @@ class MapMatcher:
         if keep.all():
             info["cache"] = "full"
             return None, self.full, None
+        if self.full.method == "hnsw":
+            # The whole-map graph under the kept mask: nothing gathered, nothing rebuilt.
+            info["cache"] = "mask"
+            return None, self.full, keep
         c = self._pcache
         n_keep = int(keep.sum())
         if c is not None:

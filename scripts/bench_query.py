@@ -2,15 +2,16 @@
 
 1. **Demo map** (``--demo-dir``, a ``presist demo`` output directory; its cached query SIFT is
    reused): every combination that matters of no pruning / pruning after matching / pruning
-   before matching, full map / bag-of-words retrieval, numpy / torch, on the same queries with
-   ``Localizer.localize_features`` (the code ``presist localize`` runs). Inlier ratios are compared
-   with exact full-map matching under the same pruning choice.
+   before matching, full map (exact on numpy or torch, or HNSW at each ``--hnsw-ef``) /
+   bag-of-words retrieval, on the same queries with ``Localizer.localize_features`` (the code
+   ``presist localize`` runs). Inlier ratios are compared with exact full-map matching under the
+   same pruning choice.
 2. **Synthetic maps** of 1e4 .. 1e6 points (``--sizes``): a strip of map images along a corridor,
    each observing ``--per-image`` points, neighbours sharing a third; random unit descriptors; a
    query of 3400 features at one image's pose, 1000 of them noisy copies of that image's points
    (20 % of those on short-lived objects that have moved: wrong 2D positions, pruned at the query
-   time), the rest random. Brute force (numpy, torch) up to ``--brute-max`` points, retrieval at
-   every size; peak memory is the traced numpy allocation peak of building the matcher and
+   time), the rest random. Brute force (numpy, torch) up to ``--brute-max`` points, HNSW (the
+   first ``--hnsw-ef``) up to ``--hnsw-max`` points, retrieval at every size; peak memory is the traced numpy allocation peak of building the matcher and
    running the queries (``tracemalloc``), plus the process's peak RSS at the end.
 
 Writes ``OUT/bench_query.json``, ``OUT/bench_query.md`` and ``OUT/cost_vs_map_size.png``
@@ -58,20 +59,28 @@ def _mean(v: list[float]) -> float | None:
 
 # ----------------------------------------------------------------------------- demo map
 
-def demo_configs(ks: list[int]) -> list[tuple[str, dict[str, Any]]]:
-    """(label, spec): pruning none / after / before matching x full map / retrieval (each k) x backend."""
+EXACT = "exact numpy"  # the reference row of each pruning choice
+
+
+def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any]]]:
+    """(label, spec): pruning none / after / before matching x full map (exact, HNSW at each ef) /
+    retrieval (each k; candidate sets are searched exactly) x backend."""
     out: list[tuple[str, dict[str, Any]]] = []
     prunes = {"none": {"enabled": False}, "after": {"before_matching": False}, "before": {"before_matching": True}}
     for name, pr in prunes.items():
-        out.append((f"{name} / full / numpy", {"prune": pr}))
+        out.append((f"{name} / full / {EXACT}", {"prune": pr, "method": "brute"}))
+        for ef in efs:
+            out.append((f"{name} / full / hnsw ef={ef}", {"prune": pr, "method": "hnsw", "ef": ef}))
         for k in ks:
-            out.append((f"{name} / retrieval k={k} / numpy", {"prune": pr, "k": k}))
-    out.append(("before / full / torch", {"prune": prunes["before"], "backend": "torch"}))
-    out.append((f"before / retrieval k={ks[0]} / torch", {"prune": prunes["before"], "k": ks[0], "backend": "torch"}))
+            out.append((f"{name} / retrieval k={k} / {EXACT}", {"prune": pr, "k": k, "method": "brute"}))
+    out.append(("before / full / exact torch", {"prune": prunes["before"], "backend": "torch", "method": "brute"}))
+    out.append((f"before / retrieval k={ks[0]} / exact torch",
+                {"prune": prunes["before"], "k": ks[0], "backend": "torch", "method": "brute"}))
     return out
 
 
-def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int) -> dict[str, Any]:
+def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int,
+               efs: list[int]) -> dict[str, Any]:
     from mapping import PersistentMap
     from mapping.dataset import load
     from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
@@ -89,8 +98,10 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
     out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
                            "features_per_query": n_feat, "k": ks, "load_before": _load(), "rows": {}}
-    for label, spec in demo_configs(ks):
-        match: dict[str, Any] = {"backend": spec.get("backend", "numpy")}
+    for label, spec in demo_configs(ks, efs):
+        match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
+        if "ef" in spec:
+            match["hnsw_ef_search"] = spec["ef"]
         if spec.get("k"):
             match["retrieval"] = {"method": "bow", "k": spec["k"]}
         conf = LocalizeConfig(prune=spec["prune"], match=match)
@@ -110,6 +121,7 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
                     per.append(r)
         mi = [r["match_info"] for r in per]
         out["rows"][label] = {
+            "match_conf": match,
             "build_s": build,
             "time_ms": 1e3 * _mean([r["time_s"] for r in per]),
             "cpu_ms": 1e3 * _mean([r["cpu_s"] for r in per]),
@@ -125,7 +137,7 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
             "localized_pct": 100 * float(np.mean([r["success"] for r in per])),
             "t_err_m": float(np.median([r["t_err"] for r in per if r["t_err"] is not None] or [np.nan])),
         }
-        print(f"  demo {label:34s} {out['rows'][label]['time_ms']:7.1f} ms  inl {out['rows'][label]['inlier_pct']:.2f} %"
+        print(f"  demo {label:40s} {out['rows'][label]['time_ms']:7.1f} ms  inl {out['rows'][label]['inlier_pct']:.2f} %"
               f"  searched {out['rows'][label]['searched']:.0f}", flush=True)
     out["load_after"] = _load()
     return out
@@ -172,7 +184,7 @@ def synthetic_query(w: dict[str, Any], image: int, rng: np.random.Generator, n_f
 
 
 def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: int, k: int,
-                    backends: list[str]) -> dict[str, Any]:
+                    backends: list[str], hnsw_max: int, ef: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     w = synthetic_world(n_points, per_image)
     gen = time.perf_counter() - t0
@@ -186,6 +198,8 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
                            "generate_s": gen, "load": _load(), "rows": {}}
     plans = [(f"retrieval / {b}", {"method": "brute", "backend": b, "retrieval": {"method": "bow", "k": k}})
              for b in backends]
+    if n <= hnsw_max:
+        plans = [(f"hnsw ef={ef}", {"method": "hnsw", "hnsw_ef_search": ef})] + plans
     if n <= brute_max:
         plans = [(f"brute / {b}", {"method": "brute", "backend": b}) for b in backends] + plans
     for label, mconf in plans:
@@ -245,7 +259,7 @@ def write_outputs(out: Path, doc: dict[str, Any]) -> None:
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
-            ref = rows[label.split(" / ")[0] + " / full / numpy"]
+            ref = rows[label.split(" / ")[0] + f" / full / {EXACT}"]
             lines.append(f"| {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
                          f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
@@ -285,8 +299,11 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
         ax.plot(x, y, "o-", label=f"synthetic: {label}")
     if doc.get("demo"):
         d = doc["demo"]
-        for label, marker in (("none / full / numpy", "s"), ("before / full / numpy", "^"),
-                              (f"before / retrieval k={d['k'][0]} / numpy", "*")):
+        marks = [(f"none / full / {EXACT}", "s"), (f"before / full / {EXACT}", "^"),
+                 (f"before / retrieval k={d['k'][0]} / {EXACT}", "*")]
+        marks += [(f"{p} / full / hnsw ef={ef}", m) for ef in d.get("hnsw_ef", [])[:1]
+                  for p, m in (("none", "D"), ("before", "v"))]
+        for label, marker in marks:
             if label in d["rows"]:
                 ax.plot([d["points"]], [d["rows"][label]["time_ms"]], marker, ms=10, label=f"demo map: {label}")
     ax.axhline(150, color="grey", ls=":", lw=1)
@@ -318,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic-queries", type=int, default=5)
     p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
+    p.add_argument("--hnsw-ef", type=int, nargs="+", default=[16, 32],
+                   help="HNSW search candidates (demo: each; synthetic: the first)")
+    p.add_argument("--hnsw-max", type=float, default=1e6, help="HNSW (built on one thread) only up to this many points")
     p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
     p.add_argument("--replot", type=Path, metavar="JSON", help="only redraw tables and plot from a bench_query.json")
@@ -334,6 +354,9 @@ def main(argv: list[str] | None = None) -> int:
 
         threadpool_limits(args.threads)
         torch.set_num_threads(args.threads)
+        import faiss  # loaded after threadpool_limits saw the pools: its OpenMP threads set here
+
+        faiss.omp_set_num_threads(args.threads)
 
     dev = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     doc: dict[str, Any] = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.get_num_threads()} threads, {dev}, "
@@ -341,12 +364,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.demo_dir is not None:
         print(f"demo map ({args.demo_dir}) ...", flush=True)
-        doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats)
+        doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef)
+        doc["demo"]["hnsw_ef"] = args.hnsw_ef
     doc["synthetic"] = []
     for size in args.sizes:
         print(f"synthetic map, {int(size):,} points ...", flush=True)
         doc["synthetic"].append(bench_synthetic(int(size), args.per_image, args.synthetic_queries,
-                                                int(args.brute_max), args.k[0], args.backends))
+                                                int(args.brute_max), args.k[0], args.backends,
+                                                int(args.hnsw_max), args.hnsw_ef[0]))
     doc["wall_s"] = time.perf_counter() - t0
     doc["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     write_outputs(args.out, doc)
