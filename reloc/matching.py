@@ -59,7 +59,7 @@ class MatchConfig(DictConfig):
     flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many searched points
     flann_trees: int = 4
     flann_checks: int = 256
-    hnsw_m: int = 32  # HNSW graph degree (faiss M): more -> better recall, slower build and search
+    hnsw_m: int = 16  # HNSW graph degree (faiss M): more -> better recall, slower build and search
     hnsw_ef_construction: int = 80  # candidates kept while inserting a point (build quality)
     hnsw_ef_search: int = 16  # candidates kept while searching (recall vs time); at least 2 are used
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
@@ -269,7 +269,7 @@ class HnswIndex:
     goes through masked rows but returns only kept ones.
     """
 
-    def __init__(self, ref: np.ndarray, m: int = 32, ef_construction: int = 80, ef_search: int = 16):
+    def __init__(self, ref: np.ndarray, m: int = 16, ef_construction: int = 80, ef_search: int = 16):
         faiss = _faiss()
         ref = _as_f32(ref, "map descriptors")
         self.n, self.dim = ref.shape
