@@ -78,6 +78,11 @@ def test_workers_give_the_serial_rows(tiny):
     tconf = {**conf, "match": {**conf["match"], "backend": "torch", "device": "cpu"}}
     torch_par = localize(pmap, ds, tconf, progress=False, feature_cache=root / "features", workers=2)
     assert _strip(torch_par) == _strip(serial)
+    # The default full-map HNSW search: the graph is built in the parent, searched in the workers.
+    hconf = {"prune": {"threshold": 0.25}}
+    h_serial = localize(pmap, ds, hconf, progress=False, feature_cache=root / "features")
+    h_par = localize(pmap, ds, hconf, progress=False, feature_cache=root / "features", workers=2)
+    assert _strip(h_par) == _strip(h_serial) and all(r["success"] for r in h_serial)
 
 
 def test_cli_options(tiny, capsys):
