@@ -337,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
     p.add_argument("--hnsw-ef", type=int, nargs="+", default=[16, 32],
                    help="HNSW search candidates (demo: each; synthetic: the first)")
-    p.add_argument("--hnsw-max", type=float, default=1e6, help="HNSW (built on one thread) only up to this many points")
+    p.add_argument("--hnsw-max", type=float, default=1e5,
+                   help="HNSW only up to this many points (its one-thread build takes minutes at 1e5 random points)")
     p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
     p.add_argument("--replot", type=Path, metavar="JSON", help="only redraw tables and plot from a bench_query.json")
