@@ -11,8 +11,9 @@
    query of 3400 features at one image's pose, 1000 of them noisy copies of that image's points
    (20 % of those on short-lived objects that have moved: wrong 2D positions, pruned at the query
    time), the rest random. Brute force (numpy, torch) up to ``--brute-max`` points, HNSW (the
-   first ``--hnsw-ef``) up to ``--hnsw-max`` points, retrieval at every size; peak memory is the traced numpy allocation peak of building the matcher and
-   running the queries (``tracemalloc``), plus the process's peak RSS at the end.
+   first ``--hnsw-ef``) up to ``--hnsw-max`` points, retrieval at every size; peak memory is the
+   traced numpy allocation peak of building the matcher and running the queries
+   (``tracemalloc``; faiss's own allocations are not traced), plus the process's peak RSS at the end.
 
 Writes ``OUT/bench_query.json``, ``OUT/bench_query.md`` and ``OUT/cost_vs_map_size.png``
 (log-log). The machine's load (``os.getloadavg``) is recorded with every table: timings on a
