@@ -81,7 +81,7 @@ def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any
 
 
 def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int,
-               efs: list[int]) -> dict[str, Any]:
+               efs: list[int], only: list[str] | None = None) -> dict[str, Any]:
     from mapping import PersistentMap
     from mapping.dataset import load
     from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
@@ -99,7 +99,11 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
     out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
                            "features_per_query": n_feat, "k": ks, "load_before": _load(), "rows": {}}
-    for label, spec in demo_configs(ks, efs):
+    configs = demo_configs(ks, efs)
+    if only:
+        # The exact full-map row of each pruning choice stays: the others are compared with it.
+        configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or any(o in lb for o in only)]
+    for label, spec in configs:
         match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
         if "ef" in spec:
             match["hnsw_ef_search"] = spec["ef"]
@@ -260,7 +264,7 @@ def write_outputs(out: Path, doc: dict[str, Any]) -> None:
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
-            ref = rows[label.split(" / ")[0] + f" / full / {EXACT}"]
+            ref = rows.get(label.split(" / ")[0] + f" / full / {EXACT}", r)
             lines.append(f"| {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
                          f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
@@ -329,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demo-dir", type=Path, help="a presist demo output directory (skipped when not given)")
     p.add_argument("--map", default="map_oracle", help="map inside --demo-dir (map_oracle)")
     p.add_argument("--queries", type=int, default=40, help="demo queries timed, spread over the days (40; 0: all)")
+    p.add_argument("--only", nargs="+", metavar="TEXT",
+                   help="demo: only the rows whose label contains one of these (and the exact full-map rows)")
     p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
     p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
     p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
@@ -366,7 +372,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.demo_dir is not None:
         print(f"demo map ({args.demo_dir}) ...", flush=True)
-        doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef)
+        doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef,
+                                 args.only)
         doc["demo"]["hnsw_ef"] = args.hnsw_ef
     doc["synthetic"] = []
     for size in args.sizes:
