@@ -203,7 +203,7 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
                            "generate_s": gen, "load": _load(), "rows": {}}
     plans = [(f"retrieval / {b}", {"method": "brute", "backend": b, "retrieval": {"method": "bow", "k": k}})
              for b in backends]
-    if n <= hnsw_max:
+    if n_points <= hnsw_max:  # the size asked for (the strip rounds it up)
         plans = [(f"hnsw ef={ef}", {"method": "hnsw", "hnsw_ef_search": ef})] + plans
     if n <= brute_max:
         plans = [(f"brute / {b}", {"method": "brute", "backend": b}) for b in backends] + plans
