@@ -61,7 +61,7 @@ class MatchConfig(DictConfig):
     flann_checks: int = 256
     hnsw_m: int = 16  # HNSW graph degree (faiss M): more -> better recall, slower build and search
     hnsw_ef_construction: int = 80  # candidates kept while inserting a point (build quality)
-    hnsw_ef_search: int = 16  # candidates kept while searching (recall vs time); at least 2 are used
+    hnsw_ef_search: int = 12  # candidates kept while searching (recall vs time); at least 2 are used
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
     backend: str = "numpy"  # exact search on numpy | torch
@@ -269,7 +269,7 @@ class HnswIndex:
     goes through masked rows but returns only kept ones.
     """
 
-    def __init__(self, ref: np.ndarray, m: int = 16, ef_construction: int = 80, ef_search: int = 16):
+    def __init__(self, ref: np.ndarray, m: int = 16, ef_construction: int = 80, ef_search: int = 12):
         faiss = _faiss()
         ref = _as_f32(ref, "map descriptors")
         self.n, self.dim = ref.shape

@@ -103,6 +103,7 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     if only:
         # The exact full-map row of each pruning choice stays: the others are compared with it.
         configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or any(o in lb for o in only)]
+    built: list[tuple[str, dict[str, Any], Any, float]] = []
     for label, spec in configs:
         match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
         if "ef" in spec:
@@ -113,17 +114,22 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         loc = Localizer(pmap, conf)
         t0 = time.perf_counter()
         loc.map_matcher.prepare(conf.prune.enabled and conf.prune.before_matching)
-        build = time.perf_counter() - t0
-        per: list[dict[str, Any]] = []
-        for rep in range(repeats):
-            for im in queries:
-                kp, desc = feats[im.name]
-                Kq, dist, size = query_intrinsics(pmap, ds, im)
+        built.append((label, match, loc, time.perf_counter() - t0))
+    # Interleaved: each query runs every configuration in turn, so a busy spell of the shared
+    # machine slows all rows alike instead of whichever row happened to run then.
+    per_row: dict[str, list[dict[str, Any]]] = {label: [] for label, *_ in built}
+    for rep in range(repeats):
+        for im in queries:
+            kp, desc = feats[im.name]
+            Kq, dist, size = query_intrinsics(pmap, ds, im)
+            for label, _, loc, _ in built:
                 c0 = time.process_time()
                 r = loc.localize_features(im, kp, desc, Kq, dist, size)
                 r["cpu_s"] = time.process_time() - c0  # all threads of this process
                 if rep == repeats - 1:
-                    per.append(r)
+                    per_row[label].append(r)
+    for label, match, loc, build in built:
+        per = per_row[label]
         mi = [r["match_info"] for r in per]
         out["rows"][label] = {
             "match_conf": match,
@@ -342,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic-queries", type=int, default=5)
     p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
-    p.add_argument("--hnsw-ef", type=int, nargs="+", default=[16, 32],
+    p.add_argument("--hnsw-ef", type=int, nargs="+", default=[12, 16],
                    help="HNSW search candidates (demo: each; synthetic: the first)")
     p.add_argument("--hnsw-max", type=float, default=1e5,
                    help="HNSW only up to this many points (its one-thread build takes minutes at 1e5 random points)")
