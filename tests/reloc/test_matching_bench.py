@@ -24,7 +24,7 @@ def test_bench_query_on_a_small_synthetic_map(tmp_path):
                        "--backends", "numpy", "--k", "3", "--out", str(out)]) == 0
     doc = json.loads((out / "bench_query.json").read_text())
     (s,) = doc["synthetic"]
-    assert set(s["rows"]) == {"brute / numpy", "hnsw ef=16", "retrieval / numpy"}
+    assert set(s["rows"]) == {"brute / numpy", "hnsw ef=12", "retrieval / numpy"}
     for r in s["rows"].values():
         # Planted matches are found; the moved short-lived ones are pruned before matching.
         assert r["correct_match_pct"] > 95 and r["inlier_pct"] > 95
