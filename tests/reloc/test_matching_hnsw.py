@@ -51,7 +51,7 @@ def test_masked_search_returns_only_kept_rows_and_finds_the_planted_ones():
     ref, q, pick = _planted(2)
     rng = np.random.default_rng(3)
     keep = rng.random(len(ref)) < 0.5
-    index = HnswIndex(ref)
+    index = HnswIndex(ref, ef_search=32)  # random rows (no structure) need a wider walk than SIFT
     idx, d2 = index.search(q, keep)
     found = np.isfinite(d2)
     assert found.all()  # half the rows are left: every query gets two neighbours
