@@ -81,7 +81,7 @@ def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any
 
 
 def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int,
-               efs: list[int], only: list[str] | None = None) -> dict[str, Any]:
+               efs: list[int], only: list[str] | None = None, interleave: bool = True) -> dict[str, Any]:
     from mapping import PersistentMap
     from mapping.dataset import load
     from reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
@@ -117,12 +117,16 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         built.append((label, match, loc, time.perf_counter() - t0))
     # Interleaved: each query runs every configuration in turn, so a busy spell of the shared
     # machine slows all rows alike instead of whichever row happened to run then.
+    # Interleaving leaves each configuration's index cold in the caches (the one before evicted
+    # it); ``interleave=False`` runs each configuration over all queries, as ``presist localize`` does.
     per_row: dict[str, list[dict[str, Any]]] = {label: [] for label, *_ in built}
-    for rep in range(repeats):
+    groups = [built] if interleave else [[b] for b in built]
+    passes = [(group, rep) for group in groups for rep in range(repeats)]
+    for group, rep in passes:
         for im in queries:
             kp, desc = feats[im.name]
             Kq, dist, size = query_intrinsics(pmap, ds, im)
-            for label, _, loc, _ in built:
+            for label, _, loc, _ in group:
                 c0 = time.process_time()
                 r = loc.localize_features(im, kp, desc, Kq, dist, size)
                 r["cpu_s"] = time.process_time() - c0  # all threads of this process
@@ -341,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--queries", type=int, default=40, help="demo queries timed, spread over the days (40; 0: all)")
     p.add_argument("--only", nargs="+", metavar="TEXT",
                    help="demo: only the rows whose label contains one of these (and the exact full-map rows)")
+    p.add_argument("--no-interleave", action="store_true",
+                   help="demo: run each configuration over all queries in turn (warm caches, as presist localize)")
     p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
     p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
     p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
@@ -379,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.demo_dir is not None:
         print(f"demo map ({args.demo_dir}) ...", flush=True)
         doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef,
-                                 args.only)
+                                 args.only, not args.no_interleave)
         doc["demo"]["hnsw_ef"] = args.hnsw_ef
     doc["synthetic"] = []
     for size in args.sizes:
