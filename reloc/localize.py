@@ -304,8 +304,7 @@ class Localizer:
             "estimator": conf.estimator,
             "refine": rconf.refine,
             "threshold": conf.prune.threshold if conf.prune.enabled else None,
-            "prune_before_matching": bool(conf.prune.enabled and conf.prune.before_matching
-                                          and self.given_rows is None),
+            "prune_before_matching": bool(conf.prune.prunes_before(conf.match.method) and self.given_rows is None),
             "match_info": {k: v for k, v in info.items() if k != "cache"},
             "cam_from_map": pose,
             **extra,
@@ -483,9 +482,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-prune", action="store_true", help="no survival pruning (the unfiltered baseline)")
     pg = parser.add_mutually_exclusive_group()
     pg.add_argument("--prune-before-matching", action="store_true",
-                    help="drop low-survival map points before matching (the default; ratio test among survivors)")
+                    help="drop low-survival map points before matching (ratio test among survivors; the default "
+                         "for exact matchers)")
     pg.add_argument("--prune-after-matching", action="store_true",
-                    help="match against every point, then drop the matches on low-survival points")
+                    help="match against every point, then drop the matches on low-survival points (the default "
+                         "with --matcher hnsw)")
     parser.add_argument("--name", help="method label in results/report (default: 'none' or 'prune@THR')")
     parser.add_argument("--estimator", choices=ESTIMATORS, default="ours",
                         help="ours: EPnP RANSAC with iteration count; pycolmap: COLMAP LO-RANSAC; opencv: solvePnPRansac")
@@ -540,7 +541,8 @@ def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
         seed=args.seed,
         departed=bool(getattr(args, "departed", False)),
         prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
-                          before_matching=not args.prune_after_matching),
+                          before_matching=(True if args.prune_before_matching else
+                                           False if args.prune_after_matching else None)),
         match=MatchConfig(ratio=args.ratio, method=args.matcher, hnsw_ef_search=args.hnsw_ef, backend=args.backend,
                           device=args.device,
                           retrieval={"method": args.retrieval, "k": args.retrieval_k,

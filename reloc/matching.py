@@ -514,7 +514,7 @@ class MapMatcher:
 
         t_prune = 0.0
         t0 = time.perf_counter()
-        before = bool(prune_conf is not None and prune_conf.enabled and prune_conf.before_matching)
+        before = bool(prune_conf is not None and prune_conf.prunes_before(self.conf.method))
         if before:
             pr = prune(bank, t, rows if rows is not None else None, prune_conf)
             t_prune = pr.time_s

@@ -46,7 +46,7 @@ def localize_rows(loc: Any, dataset: Any, queries: Sequence[Any], workers: int) 
             yield loc.localize_one(dataset, im)
         return
     conf = loc.conf
-    loc.map_matcher.prepare(bool(conf.prune.enabled and conf.prune.before_matching))
+    loc.map_matcher.prepare(conf.prune.prunes_before(conf.match.method))
     _STATE.update(loc=loc, ds=dataset, queries=list(queries))
     ctx = mp.get_context("fork")  # the workers inherit the map and its indices without pickling
     try:

@@ -28,9 +28,18 @@ class PruneConfig(DictConfig):
 
     enabled: bool = True
     threshold: float = 0.25
-    # Prune the candidate map points before matching (ratio test among the survivors; the
-    # default: it makes matching cheaper) instead of the matches (ratio test over all points).
-    before_matching: bool = True
+    # True: prune the candidate map points before matching (ratio test among the survivors);
+    # False: prune the matches (ratio test over all points, the paper's order). None (default):
+    # before for exact search, where it shrinks the search; after for the HNSW graph, where a
+    # kept-mask makes the walk longer (slower than no pruning) and the ratio test over all points
+    # keeps ~2 points more inliers (README "Query speed and scale").
+    before_matching: bool | None = None
+
+    def prunes_before(self, match_method: str) -> bool:
+        """Whether points are pruned before matching with the matcher ``match_method``."""
+        if not self.enabled:
+            return False
+        return match_method != "hnsw" if self.before_matching is None else bool(self.before_matching)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:

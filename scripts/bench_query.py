@@ -113,7 +113,7 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         conf = LocalizeConfig(prune=spec["prune"], match=match)
         loc = Localizer(pmap, conf)
         t0 = time.perf_counter()
-        loc.map_matcher.prepare(conf.prune.enabled and conf.prune.before_matching)
+        loc.map_matcher.prepare(conf.prune.prunes_before(conf.match.method))
         built.append((label, match, loc, time.perf_counter() - t0))
     # Interleaved: each query runs every configuration in turn, so a busy spell of the shared
     # machine slows all rows alike instead of whichever row happened to run then.

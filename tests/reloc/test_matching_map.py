@@ -58,9 +58,12 @@ def test_retrieval_and_pruning_modes_on_a_real_map(tiny):
         assert len(info["retrieved"]) == 2 and not info["fallback"]
         assert info["n_searched"] == info["n_candidates"] <= len(pmap)
     assert sum(r["success"] for r in ret) >= sum(r["success"] for r in full) - 1
-    before = localize(pmap, ds, {"prune": {"threshold": 0.25}}, progress=False, feature_cache=cache)
+    before = localize(pmap, ds, {"prune": {"threshold": 0.25, "before_matching": True}}, progress=False,
+                      feature_cache=cache)
     after = localize(pmap, ds, {"prune": {"threshold": 0.25, "before_matching": False}}, progress=False,
                      feature_cache=cache)
+    default = localize(pmap, ds, {"prune": {"threshold": 0.25}}, progress=False, feature_cache=cache)
+    assert [r["n_kept"] for r in default] == [r["n_kept"] for r in after]  # hnsw: after by default
     for b, a in zip(before, after):
         assert b["prune_before_matching"] and not a["prune_before_matching"]
         assert b["n_matches"] == b["n_kept"] and a["n_kept"] <= a["n_matches"]

@@ -200,3 +200,13 @@ def test_bad_options():
         RetrievalConfig(levels=3)
     with pytest.raises(RetrievalConfigError, match="unknown|known"):
         RetrievalConfig.from_dict({"kk": 3})
+
+
+def test_default_prunes_before_exact_search_and_after_the_hnsw_graph() -> None:
+    """before_matching None (default): before for exact search, after for HNSW; explicit values win;
+    pruning off never prunes before."""
+    assert PruneConfig().prunes_before("brute") and PruneConfig().prunes_before("flann")
+    assert not PruneConfig().prunes_before("hnsw")
+    assert PruneConfig(before_matching=True).prunes_before("hnsw")
+    assert not PruneConfig(before_matching=False).prunes_before("brute")
+    assert not PruneConfig(enabled=False, before_matching=True).prunes_before("brute")
