@@ -31,18 +31,24 @@ class OdometryBAError(RuntimeError):
     pass
 
 
-def to_odometry_frame(rec: pycolmap.Reconstruction, odometry: Mapping[str, Any]) -> Sim3:
-    """Transform ``rec`` in place by the Sim3 that fits its registered poses to their odometry
-    poses (``mapping.sim3.fit_sim3_to_poses``); returns that Sim3 (odometry_from_model)."""
+def fit_to_odometry(rec: pycolmap.Reconstruction, odometry: Mapping[str, Any]) -> tuple[list[Any], np.ndarray, np.ndarray, Sim3]:
+    """The registered images of ``rec`` that have an odometry pose (by name), their poses and
+    odometry poses (N, 3, 4), and the Sim3 that fits the former to the latter
+    (``mapping.sim3.fit_sim3_to_poses``; odometry_from_model)."""
     regs = sorted((im for im in rec.images.values() if im.has_pose and im.name in odometry), key=lambda i: i.name)
     if len(regs) < 3:
         raise OdometryBAError(f"only {len(regs)} registered images have an odometry pose; need 3 for the Sim3")
     est = np.stack([np.asarray(im.cam_from_world().matrix()) for im in regs])
     odo = np.stack([np.asarray(odometry[im.name].cam_from_world, dtype=np.float64) for im in regs])
     try:
-        sim3 = fit_sim3_to_poses(est, odo)
+        return regs, est, odo, fit_sim3_to_poses(est, odo)
     except Sim3Error as e:
         raise OdometryBAError(f"no Sim3 from the model to the odometry: {e}") from None
+
+
+def to_odometry_frame(rec: pycolmap.Reconstruction, odometry: Mapping[str, Any]) -> Sim3:
+    """Transform ``rec`` in place by the Sim3 of ``fit_to_odometry``; returns that Sim3."""
+    sim3 = fit_to_odometry(rec, odometry)[3]
     rec.transform(pycolmap.Sim3d(sim3.scale, pycolmap.Rotation3d(sim3.R), sim3.t))
     return sim3
 

@@ -1010,7 +1010,8 @@ def adjust_with_odometry(
         poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in out.images.values()}
         shutil.rmtree(sparse / f"round{k}", ignore_errors=True)
     dropped = drop_bad_observations(out, config.odometry_rounds[-1])
-    out.write(_mkdir(sparse / "model"))
+    (sparse / "model").mkdir(parents=True, exist_ok=True)
+    out.write(sparse / "model")
     atomic_write_text(done_path, json.dumps({"key": key, "attempt": "odometry", "models": ["model"],
                                              "seeded": seeded, "rounds": stats, "dropped_observations": dropped},
                                             default=float) + "\n")
@@ -1021,25 +1022,16 @@ def adjust_with_odometry(
     return out
 
 
-def _mkdir(path: Path) -> Path:
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 def drop_inconsistent_with_odometry(
     rec: pycolmap.Reconstruction, odometry: Mapping[str, Any], config: SfMConfig, notes: list[str]
 ) -> pycolmap.Reconstruction:
     """Deregister images whose SfM pose disagrees with their odometry pose (see SfMConfig)."""
-    from mapping.sim3 import Sim3Error, fit_sim3_to_poses, pose_errors
+    from mapping.odometry_ba import OdometryBAError, fit_to_odometry
+    from mapping.sim3 import pose_errors
 
-    regs = sorted((im for im in rec.images.values() if im.has_pose and im.name in odometry), key=lambda i: i.name)
-    if len(regs) < 3:
-        return rec
-    est = np.stack([np.asarray(im.cam_from_world().matrix()) for im in regs])
-    odo = np.stack([odometry[im.name].cam_from_world for im in regs])
     try:
-        sim3 = fit_sim3_to_poses(est, odo)
-    except Sim3Error:
+        regs, est, odo, sim3 = fit_to_odometry(rec, odometry)
+    except OdometryBAError:  # fewer than 3 images, or no Sim3: nothing to check against
         return rec
     dc, dr = pose_errors([sim3.transform_pose(P) for P in est], odo)
     sig = np.array([odometry[im.name].position_sigma_m for im in regs])
