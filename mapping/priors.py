@@ -121,8 +121,13 @@ def track_lives(ds: Dataset):
 
     A track without ``placed`` or without the ``weibull_k`` key is left out (the oracle then
     names it); ``weibull_k: null`` means it never leaves and keeps its true_q25/true_q75.
+    ``min_life_s`` (a forced lifetime's conditioning bound) and ``parent_life: "min"`` (the life
+    ends when the parent track's does, if earlier) make the remaining life exact for those tracks;
+    ``parent_life: "shared"`` (carried items: one life with the carrier, same law) needs nothing.
     """
-    from persistence.prior_sources import TrackLife
+    from dataclasses import replace
+
+    from persistence.prior_sources import OracleError, TrackLife
 
     out = {}
     for tid, t in ds.tracks.items():
@@ -131,10 +136,19 @@ def track_lives(ds: Dataset):
             continue
         k, lam = t.extra.get("weibull_k"), t.extra.get("weibull_lambda")
         static = (t.true_q25, t.true_q75) if t.true_q25 is not None and t.true_q75 is not None else None
+        lo = t.extra.get("min_life_s")
+        lo = float(lo) if isinstance(lo, (int, float)) else None
         if k is None or lam is None:
             out[tid] = TrackLife(float(placed), None, None, static)
         else:
-            out[tid] = TrackLife(float(placed), float(k), float(lam), static)
+            out[tid] = TrackLife(float(placed), float(k), float(lam), static, min_life=lo)
+    for tid, t in ds.tracks.items():
+        parent = t.extra.get("parent")
+        if tid in out and t.extra.get("parent_life") == "min":
+            if parent not in out:
+                raise OracleError(f"tracks.jsonl: track {tid!r} ends with its parent {parent!r}, which has no "
+                                 "placed / weibull_k; regenerate the store with `presist synth`")
+            out[tid] = replace(out[tid], parent=out[parent])
     return out
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "oracle_priors",
     "residual_oracle_priors",
     "residual_quantile",
+    "residual_quantiles",
     "table_priors",
     "TrackLife",
 ]
@@ -195,6 +196,38 @@ class TrackLife:
     k: float | None
     lam: float | None
     static: tuple[float, float] | None = None
+    # Beyond the context's Weibull (both from the synthetic store's tracks.jsonl): the lifetime
+    # was drawn conditionally on exceeding ``min_life`` (objects forced into the mapping walk's
+    # view), and/or it is cut short when ``parent`` leaves (a display's items: min of two lives).
+    min_life: float | None = None
+    parent: TrackLife | None = None
+
+
+def _log_residual(tau: np.ndarray, t: float, life: TrackLife) -> np.ndarray:
+    """log P(still there at t + tau | there at t) for ``life`` (tau >= 0, vectorized)."""
+    if life.k is None or life.lam is None:
+        own = np.zeros_like(tau)
+    else:
+        lo = life.min_life if life.min_life is not None else 0.0
+        a = t - life.placed
+        x0 = max(a, lo) / life.lam
+        x1 = np.maximum(a + tau, lo) / life.lam
+        own = -(x1 ** life.k - x0 ** life.k)  # S(max(a+tau, L)) / S(max(a, L)), in log
+    return own if life.parent is None else own + _log_residual(tau, t, life.parent)
+
+
+def residual_quantiles(q: np.ndarray, t: float, life: TrackLife, iters: int = 80) -> np.ndarray:
+    """tau_q of the remaining life of ``life`` seen at time t, the general case of
+    :func:`residual_quantile` (a conditioning bound and / or a parent): no closed form, so
+    bisection on log tau of the monotone log survival, to ~1e-9 relative."""
+    q = np.asarray(q, np.float64)
+    target = np.log1p(-q)
+    lo, hi = np.full(q.shape, np.log(1e-6)), np.full(q.shape, np.log(1e13))
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        gone = _log_residual(np.exp(mid), t, life) <= target
+        hi, lo = np.where(gone, mid, hi), np.where(gone, lo, mid)
+    return np.exp(hi)
 
 
 def residual_quantile(q: float | np.ndarray, age: float | np.ndarray, k: float | np.ndarray,
@@ -245,8 +278,10 @@ def residual_oracle_priors(
                 missing.append((m, f"track {m.track!r} never leaves but has no true_q25/true_q75"))
                 continue
             q25, q75 = life.static
-        else:
+        elif life.min_life is None and life.parent is None:
             q25, q75 = (float(v) for v in residual_quantile(np.array([0.25, 0.75]), age, life.k, life.lam))
+        else:
+            q25, q75 = (float(v) for v in residual_quantiles(np.array([0.25, 0.75]), t, life))
         out.append(PriorRecord(m.image, int(m.mask_id), q25, q75, source, None,
                                {"track": m.track, "age_s": round(age, 3)}))
     if missing:

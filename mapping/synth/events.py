@@ -110,6 +110,12 @@ class Placement:
     variant: int = 0
     forced: bool = False
     track: str = ""
+    # What the true remaining life needs beyond the context's Weibull (the residual oracle reads
+    # them from tracks.jsonl): the lower bound a forced lifetime was drawn conditionally on, and
+    # how a parent bounds the life: "shared" (carried: leaves with its cart / shopper, one life)
+    # or "min" (its own life, cut short when its display leaves).
+    min_life: float | None = None
+    parent_life: str | None = None
 
     def present(self, t: float) -> bool:
         return self.placed <= t and (self.removed is None or t < self.removed)
@@ -249,7 +255,8 @@ def _renewal(
             removed = min(removed, parent.removed)
         p = world.add(kind="product", label=cat[item].label, context=context, slot=sid, pos=pos, yaw=yaw,
                       placed=t, removed=removed, appearance=item, moved_from=moved_from,
-                      parent=None if parent is None else parent.index)
+                      parent=None if parent is None else parent.index,
+                      parent_life=None if parent is None else "min")
         occupant[sid] = p
         last_item[sid] = item
         if removed < t_stop:
@@ -310,7 +317,8 @@ def _roaming(
     def free(face: int, x: float, a: float, b: float, kind: str) -> bool:
         return all(f != face or b <= pa or a >= pb or abs(px - x) >= half[kind] + h + 0.15 for f, px, pa, pb, h in taken)
 
-    def put(kind: str, face: int, x: float, a: float, life: float, forced: bool, cereal: bool = False) -> None:
+    def put(kind: str, face: int, x: float, a: float, life: float, forced: bool, cereal: bool = False,
+            min_life: float | None = None) -> None:
         f = store.faces[face]
         out = math.copysign(1.0, store.aisles[f.aisle].y - f.y_face)
         b = a + life
@@ -321,14 +329,14 @@ def _roaming(
             yaw = (0.0 if rng.random() < 0.5 else math.pi) + rng.normal(0, 0.08)
             v = int(rng.integers(0, 12))
             c = world.add(kind="cart", label="shopping cart", context="cart", slot=slot, pos=pos, yaw=float(yaw),
-                          placed=a, removed=b, appearance=f"cart-{v}", variant=v, forced=forced)
+                          placed=a, removed=b, appearance=f"cart-{v}", variant=v, forced=forced, min_life=min_life)
             n_items = 6 if kind == "restock" else int(rng.integers(2, 6))
             poses = store.cart_item_poses(pos, float(yaw), n_items, rng)
         elif kind == "basket":
             pos = np.array([x, f.y_face + out * 0.3, 0.0])
             yaw = float(rng.uniform(-0.4, 0.4))
             c = world.add(kind="basket", label="basket", context="cart", slot=slot, pos=pos, yaw=yaw,
-                          placed=a, removed=b, appearance="basket", forced=forced)
+                          placed=a, removed=b, appearance="basket", forced=forced, min_life=min_life)
             poses = store.basket_item_poses(pos, yaw, int(rng.integers(1, 4)), rng)
         else:
             pos = np.array([x, f.y_face + out * rng.uniform(0.36, 0.46), 0.0])
@@ -336,7 +344,8 @@ def _roaming(
             yaw = facing_shelf + (rng.choice([0.0, math.pi / 2, -math.pi / 2])) + rng.normal(0, 0.2)
             look = int(rng.integers(0, 24))
             c = world.add(kind="person", label="person", context="shopper", slot=slot, pos=pos, yaw=float(yaw),
-                          placed=a, removed=b, appearance=f"shopper-{look}", variant=look, forced=forced)
+                          placed=a, removed=b, appearance=f"shopper-{look}", variant=look, forced=forced,
+                          min_life=min_life)
             poses = [store.hand_pose(pos, float(yaw))] if (forced or rng.random() < 0.6) else []
         ctx = "hand" if kind == "person" else "cart"
         for i, (p, y) in enumerate(poses):
@@ -347,7 +356,8 @@ def _roaming(
             if cereal and i == 0:
                 item = store.by_label["cereal box"][int(rng.integers(0, len(store.by_label["cereal box"])))]
             world.add(kind="product", label=cat[item].label, context=ctx, slot=f"{slot}.{c.index}.{i}", pos=p,
-                      yaw=y, placed=a, removed=b, appearance=item, parent=c.index, forced=forced)
+                      yaw=y, placed=a, removed=b, appearance=item, parent=c.index, forced=forced,
+                      min_life=min_life, parent_life="shared")
 
     kinds = (("cart", cfg.n_carts, cfg.force_carts), ("basket", cfg.n_baskets, cfg.force_baskets),
              ("person", cfg.n_shoppers, cfg.force_shoppers))
@@ -367,8 +377,9 @@ def _roaming(
             for face, x, (t_first, t_last) in order:
                 a = t_first - rng.uniform(20.0, 90.0)
                 if free(face, x, a, t_last + 5.0, kind):
-                    life = ctx.life.sample(rng, lower=t_last - a + 5.0)
-                    put(kind, face, x, a, life, forced=True, cereal=(kind == "cart" and j == 0))
+                    lower = t_last - a + 5.0
+                    life = ctx.life.sample(rng, lower=lower)
+                    put(kind, face, x, a, life, forced=True, cereal=(kind == "cart" and j == 0), min_life=lower)
                     break
     # Poisson arrivals around every session, anywhere along the shelf faces
     for kind, mean_n, _ in kinds:

@@ -55,8 +55,11 @@ at one image time or more:
 * extras: ``kind``, ``slot``, ``appearance`` (catalogue item), ``placed`` / ``removed``
   (true times, ``placed`` may precede the dataset; ``removed`` null = never),
   ``lifetime_s``, ``weibull_k`` / ``weibull_lambda``, ``parent`` (track of the cart,
-  basket, shopper or display it is in), ``moved_from`` (track it was moved from),
-  ``forced`` (drawn conditionally on being seen by the mapping walk), ``position``.
+  basket, shopper or display it is in), ``parent_life`` (``"shared"``: carried, it leaves with
+  its parent; ``"min"``: its own life, cut short when the parent leaves; null without a parent),
+  ``moved_from`` (track it was moved from), ``forced`` (drawn conditionally on being seen by the
+  mapping walk), ``min_life_s`` (that condition: the lifetime was drawn given it exceeds this; null
+  when not forced), ``position``.
 """
 from __future__ import annotations
 
@@ -248,7 +251,8 @@ def _tracks(pl: Plan) -> list[Track]:
                 "lifetime_s": None if p.removed is None else round(p.removed - p.placed, 3),
                 "weibull_k": None if ctx.life is None else ctx.life.k,
                 "weibull_lambda": None if ctx.life is None else ctx.life.lam,
-                "parent": parent, "moved_from": moved, "forced": p.forced,
+                "parent": parent, "parent_life": p.parent_life, "moved_from": moved, "forced": p.forced,
+                "min_life_s": None if p.min_life is None else round(p.min_life, 3),
                 "position": [round(float(v), 4) for v in p.pos] if p.kind != "fixture" else None,
             },
         ))

@@ -19,9 +19,11 @@ from mapping.synth.generate import _tracks
 
 # Hashes of the synthetic store before odometry.jsonl existed (commit 39f38b8): the tiny store's
 # json files and the default store's plan (poses, tracks) must keep their bytes.
-TINY_FILES_SHA256 = "ab9c694409e0071b8bd244ee73273e1d6bd89970dc16fb5c4995a865feadd2b7"
-TINY_PLAN_SHA256 = "b641dd4431125c81dfb2bd471e6ed2150a560ee36cee38270124ea0d160b8cfa"
-DEFAULT_PLAN_SHA256 = "1aee54da57f03acbf326908b8411f6b6c806af585f8dee0a2a54d12fe541770c"
+# tracks.jsonl gained parent_life / min_life_s (the exact remaining-life oracle's inputs); with those
+# two keys dropped, the files and plans hash to the previous values (checked when they were added).
+TINY_FILES_SHA256 = "99e432f43b07c05e70fed157f9bf7bf77b4cfb544ff3f1d4a34f8a33300bd3c3"
+TINY_PLAN_SHA256 = "0ac688da3829ce4d842a45c782e2e8147af5c1f25048c0e12207ead0b19ba5d9"
+DEFAULT_PLAN_SHA256 = "6d9b37a86d5bb1e19882bec20e3a41f94e7c10f96bf1dbee6715d54c2fcda054"
 
 
 def files_hash(root: Path) -> str:

@@ -237,3 +237,27 @@ def test_cli_refuses_to_overwrite_then_forces(tmp_path: Path, capsys: pytest.Cap
     assert json.loads((out / "dataset.json").read_text())["seed"] == 3
     dataset.load(out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"], "temporary folders left behind"
+
+
+def test_tracks_record_what_the_exact_oracle_needs(ds: dataset.Dataset) -> None:
+    """min_life_s: the bound a forced lifetime was drawn above; parent_life: how a parent ends it."""
+    tracks = ds.tracks
+    forced = [t for t in tracks.values() if t.extra["forced"]]
+    assert forced and all(t.extra["min_life_s"] is not None and 0 < t.extra["min_life_s"] <= t.extra["lifetime_s"]
+                          for t in forced)
+    assert all(t.extra["min_life_s"] is None for t in tracks.values() if not t.extra["forced"])
+    kinds = {}
+    for t in tracks.values():
+        p = tracks.get(t.extra["parent"]) if t.extra["parent"] is not None else None
+        assert (p is None) == (t.extra["parent_life"] is None)
+        if p is None:
+            continue
+        kinds.setdefault(t.extra["parent_life"], []).append(t.context)
+        if t.extra["parent_life"] == "shared":  # carried: one life with the carrier
+            assert (t.extra["placed"], t.extra["removed"]) == (p.extra["placed"], p.extra["removed"])
+            assert (t.extra["weibull_k"], t.extra["weibull_lambda"]) == (p.extra["weibull_k"], p.extra["weibull_lambda"])
+        else:  # a display's item: its own life, cut short when the display leaves
+            assert p.context == "display" and p.extra["removed"] is not None
+            assert t.extra["removed"] <= p.extra["removed"] + 1e-3
+    assert set(kinds) == {"shared", "min"}
+    assert set(kinds["min"]) == {"promo"} and set(kinds["shared"]) <= {"cart", "hand"}

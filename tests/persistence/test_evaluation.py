@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from persistence.evaluation import balanced_sample, filter_predictions, log_horizons, presence_labels, score
-from persistence.prior_sources import MaskInfo, OracleError, TrackLife, residual_oracle_priors, residual_quantile
+from persistence.prior_sources import (MaskInfo, OracleError, TrackLife, residual_oracle_priors, residual_quantile,
+                                       residual_quantiles)
 from persistence.weibull import quantile, survival
 
 
@@ -98,3 +99,26 @@ def test_residual_oracle_priors_and_their_errors():
         residual_oracle_priors([MaskInfo("a.jpg", 3, "x", "t9")], lives, {"a.jpg": 0.0})
     with pytest.raises(OracleError, match="after the image time"):
         residual_oracle_priors(masks[:1], {"t1": TrackLife(500.0, 1.2, 10.0)}, {"a.jpg": 100.0})
+
+
+def test_residual_quantiles_of_a_forced_life_and_of_a_displays_item():
+    k, lam, q = 1.5, 900.0, np.array([0.25, 0.75])
+    # a life drawn given it exceeds L, seen at age a < L: certainly there until L, then S(x)/S(L)
+    L, placed, t = 300.0, -100.0, 0.0  # age 100 s
+    forced = residual_quantiles(q, t, TrackLife(placed, k, lam, min_life=L))
+    assert forced == pytest.approx(residual_quantile(q, L, k, lam) + (L - 100.0), rel=1e-9)
+    # seen after L: the bound says nothing more
+    late = residual_quantiles(q, 500.0, TrackLife(placed, k, lam, min_life=L))
+    assert late == pytest.approx(residual_quantile(q, 600.0, k, lam), rel=1e-9)
+    # min of two independent lives: survivals multiply, so each quantile is below both alone
+    disp = TrackLife(-5 * 86400.0, 2.0, 21 * 86400.0)
+    item = TrackLife(-3600.0, 1.3, 8 * 3600.0, parent=disp)
+    tau = residual_quantiles(q, 0.0, item)
+    own = survival(3600.0 + tau, 1.3, 8 * 3600.0) / survival(3600.0, 1.3, 8 * 3600.0)
+    par = survival(5 * 86400.0 + tau, 2.0, 21 * 86400.0) / survival(5 * 86400.0, 2.0, 21 * 86400.0)
+    assert own * par == pytest.approx(1 - q, rel=1e-9)
+    assert np.all(tau < residual_quantile(q, 3600.0, 1.3, 8 * 3600.0))
+    assert np.all(tau < residual_quantile(q, 5 * 86400.0, 2.0, 21 * 86400.0))
+    # the oracle takes this path only for such tracks
+    recs = residual_oracle_priors([MaskInfo("a.jpg", 1, "coffee jar", "t1")], {"t1": item}, {"a.jpg": 0.0})
+    assert (recs[0].q25, recs[0].q75) == pytest.approx(tuple(tau), rel=1e-9)
