@@ -69,7 +69,12 @@ def test_a_prior_that_is_the_truth_gets_the_closed_form_mae():
     assert s.mae == pytest.approx(float(np.mean(2 * s_true * (1 - s_true))), abs=2e-3)
     # a prior twice too long is worse on the proper (Brier) score
     p_long = filter_predictions(np.full(n, 2 * q25), np.full(n, 2 * q75), t_obs, h)
-    assert score(p_long, y).brier > s.brier
+    s_long = score(p_long, y)
+    assert s_long.brier > s.brier
+    # ... but better on MAE wherever most objects stay: E|Y - p| = S + p (1 - 2 S) falls with p
+    # when S > 0.5, so MAE is not a proper score and the truth need not win it (README, eval)
+    stay = s_true > 0.55
+    assert stay.sum() >= 5 and np.all(np.asarray(s_long.mae_h)[stay] < np.asarray(s.mae_h)[stay])
 
 
 def test_residual_quantile_is_the_remaining_life():
