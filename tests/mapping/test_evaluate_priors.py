@@ -9,6 +9,7 @@ import pytest
 from mapping import dataset as D
 from mapping.synth import generate
 from persistence.prior_sources import residual_quantile
+from persistence.weibull import survival
 from persistence.priors_file import read_priors
 from reloc.cli import main
 
@@ -34,19 +35,36 @@ def test_oracle_is_the_remaining_life_at_the_image_time(store):
     inst = {(n, m): ds.instances(n)[m].track for n, m in ds.mask_keys(None)}
     recs = read_priors(pri["oracle"])
     ctx = {(r.image, r.mask_id): r for r in read_priors(pri["oracle-context"])}
-    aged = 0
+    aged = special = 0
     for r in recs:
         t = ds.tracks[inst[r.key]]
         if t.extra["weibull_k"] is None:  # fixtures never leave: their true quantiles
             assert (r.q25, r.q75) == (t.true_q25, t.true_q75)
             continue
         a = times[r.image] - t.extra["placed"]
-        exp = residual_quantile(np.array([0.25, 0.75]), a, t.extra["weibull_k"], t.extra["weibull_lambda"])
-        assert (r.q25, r.q75) == pytest.approx(tuple(exp), rel=1e-9)
+        k, lam = t.extra["weibull_k"], t.extra["weibull_lambda"]
+        lo = t.extra["min_life_s"]
+        general = t.extra["parent_life"] == "min" or (lo is not None and a < lo)
+        if t.extra["parent_life"] == "min":  # a display's item: min of its own and the display's life
+            p = ds.tracks[t.extra["parent"]]
+            ap = times[r.image] - p.extra["placed"]
+            tau = np.array([r.q25, r.q75])
+            both = (survival(a + tau, k, lam) / survival(a, k, lam)
+                    * survival(ap + tau, p.extra["weibull_k"], p.extra["weibull_lambda"])
+                    / survival(ap, p.extra["weibull_k"], p.extra["weibull_lambda"]))
+            assert both == pytest.approx([0.75, 0.25], rel=1e-7)
+            special += 1
+        elif lo is not None and a < lo:  # forced: there until its bound, then S(x) / S(bound)
+            exp = residual_quantile(np.array([0.25, 0.75]), lo, k, lam) + (lo - a)
+            assert (r.q25, r.q75) == pytest.approx(tuple(exp), rel=1e-9)
+            special += 1
+        else:
+            exp = residual_quantile(np.array([0.25, 0.75]), a, k, lam)
+            assert (r.q25, r.q75) == pytest.approx(tuple(exp), rel=1e-9)
         aged += a > 0
-        if t.extra["weibull_k"] > 1 and a > 0:  # shape > 1: an aged object has less left than a new one
+        if k > 1 and a > 0 and not general:  # shape > 1: an aged object has less left than a new one
             assert r.q75 < ctx[r.key].q75
-    assert aged > 10
+    assert aged > 10 and special > 5
 
 
 def test_eval_scores_every_priors_file_on_the_same_queries(store, capsys, tmp_path):
