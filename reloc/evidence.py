@@ -89,7 +89,10 @@ def _shipped_doc() -> dict[str, Any]:
 
 
 def _shipped(key: str) -> Any:
-    return copy.deepcopy(_shipped_doc()[key])  # a fresh copy: a model's tables are its own
+    doc = _shipped_doc()
+    if key == "offset_edges" and key not in doc:
+        return []  # a built-in model from before the offset bins
+    return copy.deepcopy(doc[key])  # a fresh copy: a model's tables are its own
 
 
 # The calibration of the old detector (detection = inlier of the final pose only): `presist
@@ -141,6 +144,15 @@ class DetectionModel(DictConfig):
     # P(outcome | present) and P(outcome | departed) per (angle, scale) bin: ``p_outcome`` =
     # {"present": [outcome][angle][scale], "departed": [...]}.
     distance_edges: list[float] = field(default_factory=lambda: _shipped("distance_edges"))
+    # detector "graded": every outcome with a keypoint (inlier, the re-found distance bins, only
+    # farther descriptors) is split further by the **offset** in pixels between the point's
+    # projection under the query's pose and that keypoint (for an inlier: its matched keypoint,
+    # i.e. its reprojection error), bins [0, o0), [o0, o1), ..., beyond the last edge. A present
+    # point re-projects within pose error + SIFT noise (median 0.5 px for inliers on the
+    # calibration store), an identical item restocked 1-3 cm off lands a few px away (median
+    # 2.0 px), which the descriptor cannot tell. [] = no offset bins (models written before the
+    # offset, read from map.json / log headers / files without this field).
+    offset_edges: list[float] = field(default_factory=lambda: _shipped("offset_edges"))
     p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
 
     @classmethod
@@ -149,12 +161,16 @@ class DetectionModel(DictConfig):
         # --detection-model files, log headers) was calibrated for inliers only.
         if isinstance(d, dict) and "detector" not in d and "p_miss" in d:
             d = {**d, "detector": "inlier"}
+        # A stored model from before the offset bins: its outcome tables have none.
+        if isinstance(d, dict) and "offset_edges" not in d:
+            d = {**d, "offset_edges": []}
         return super().from_dict(d)
 
     @classmethod
     def inlier_default(cls) -> DetectionModel:
         """The built-in calibration of the old detector (detection = inlier only)."""
         return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
+                   offset_edges=[],
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
@@ -168,6 +184,10 @@ class DetectionModel(DictConfig):
         e = np.asarray(self.distance_edges, dtype=np.float64)
         if e.ndim != 1 or e.size < 1 or np.any(np.diff(e) <= 0) or e[0] <= 0:
             raise EvidenceError(f"detection model: distance_edges must be increasing positive numbers, got {self.distance_edges!r}")
+        o = np.asarray(self.offset_edges, dtype=np.float64)
+        if o.ndim != 1 or np.any(np.diff(o) <= 0) or np.any(o <= 0):
+            raise EvidenceError(f"detection model: offset_edges must be increasing positive pixel offsets (or []), "
+                                f"got {self.offset_edges!r}")
         if self.detector == "graded":
             want = (self.n_outcomes, len(self.angle_edges) - 1, len(self.scale_edges) - 1)
             po = self.p_outcome
@@ -194,16 +214,35 @@ class DetectionModel(DictConfig):
                 raise EvidenceError(f"detection model: {name} must be in (0, 1), got {v.tolist()!r}")
 
     @property
-    def n_outcomes(self) -> int:
-        return len(self.distance_edges) + 3  # inlier, the distance bins, beyond the last edge, no keypoint
+    def n_offsets(self) -> int:
+        return len(self.offset_edges) + 1
 
-    def outcomes(self, inlier: np.ndarray, distance: np.ndarray) -> np.ndarray:
-        """Outcome index: 0 inlier, 1.. re-found with distance below each edge, then beyond the
-        last edge, last: no keypoint in the window (distance inf)."""
+    @property
+    def uses_offset(self) -> bool:
+        return self.detector == "graded" and self.n_offsets > 1
+
+    @property
+    def n_outcomes(self) -> int:
+        # (inlier, the distance bins, beyond the last edge) x offset bins, and no keypoint
+        return (len(self.distance_edges) + 2) * self.n_offsets + 1
+
+    def outcomes(self, inlier: np.ndarray, distance: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
+        """Outcome index: kind 0 inlier, 1.. re-found with distance below each edge, then beyond
+        the last edge, each times ``n_offsets`` plus the offset bin (``offset``: pixels between
+        the projection and the keypoint; needed when the model has offset bins); the last index:
+        no keypoint in the window (distance inf)."""
         d = np.asarray(distance, dtype=np.float64)
-        out = 1 + np.searchsorted(np.asarray(self.distance_edges, np.float64), d, side="right")
-        out[~np.isfinite(d)] = self.n_outcomes - 1
-        out[np.asarray(inlier, bool)] = 0
+        kind = 1 + np.searchsorted(np.asarray(self.distance_edges, np.float64), d, side="right")
+        kind[np.asarray(inlier, bool)] = 0
+        out = kind * self.n_offsets
+        if self.n_offsets > 1:
+            if offset is None:
+                raise EvidenceError("this detection model has offset bins (offset_edges): the outcome needs each "
+                                    "keypoint's offset from the projection")
+            # nan (no projection) falls in the last bin: as far as can be
+            ob = np.searchsorted(np.asarray(self.offset_edges, np.float64), np.asarray(offset, np.float64), side="right")
+            out = out + ob
+        out[~np.isfinite(d) & ~np.asarray(inlier, bool)] = self.n_outcomes - 1
         return out
 
     def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -276,15 +315,23 @@ class QueryEvidence:
 def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
                     radius_px: float, k: int = 32) -> np.ndarray:
     """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
-    within ``radius_px`` of ``uv`` (inf: no keypoint there).
+    within ``radius_px`` of ``uv`` (inf: no keypoint there); :func:`window_match` without offsets."""
+    return window_match(uv, map_desc, kp, qdesc, radius_px, k)[0]
+
+
+def window_match(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
+                 radius_px: float, k: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
+    within ``radius_px`` of ``uv`` (inf: no keypoint there), and that keypoint's offset from
+    ``uv`` in pixels (inf where there is none).
 
     ``map_desc`` (n, D) / ``qdesc`` (M, D) unit-L2 float rows; ``uv`` (n, 2), ``kp`` (M, 2) OpenCV
     pixels. The ``k`` spatially nearest keypoints are searched (a cKDTree over the keypoints);
     at SIFT densities of ~1 000 keypoints per VGA image a window of 8 px rarely holds more."""
     n = len(uv)
-    out = np.full(n, np.inf)
+    out, off = np.full(n, np.inf), np.full(n, np.inf)
     if n == 0 or len(kp) == 0:
-        return out
+        return out, off
     from scipy.spatial import cKDTree
 
     k = min(int(k), len(kp))
@@ -294,20 +341,22 @@ def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc:
     near = np.isfinite(dd)  # missing neighbours come back as inf / index len(kp)
     cols = np.unique(ii[near])
     if cols.size == 0:
-        return out
+        return out, off
     # Dot products only against the keypoints that are in some window (one small matrix product).
     dots = np.asarray(map_desc, dtype=np.float32) @ np.asarray(qdesc, dtype=np.float32)[cols].T
     pos = np.searchsorted(cols, np.where(near, ii, cols[0]))
     d = np.sqrt(np.maximum(2.0 - 2.0 * np.take_along_axis(dots, pos, axis=1).astype(np.float64), 0.0))
     d[~near] = np.inf
-    return d.min(axis=1)
+    j = d.argmin(axis=1)
+    return d[np.arange(n), j], dd[np.arange(n), j]
 
 
 def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.ndarray, dist: np.ndarray | None,
                    size: tuple[int, int], inlier_rows: np.ndarray, model: DetectionModel,
                    vis_conf: VisibilityConfig | dict[str, Any] | None = None,
                    testable: np.ndarray | None = None, kp: np.ndarray | None = None,
-                   qdesc: np.ndarray | None = None, map_desc: np.ndarray | None = None) -> QueryEvidence:
+                   qdesc: np.ndarray | None = None, map_desc: np.ndarray | None = None,
+                   inlier_kp: np.ndarray | None = None) -> QueryEvidence:
     """Detections and misses (expected visible, not detected) of one localized query.
 
     ``model.detector == "inlier"``: detection = inlier of the final pose; ``testable`` (bool per
@@ -319,7 +368,9 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     the query's keypoints and unit-L2 descriptors; ``map_desc``: the map's, all rows; see
     :class:`DetectionModel`). The search looks at every map point, pruned or not, so a pruned point
     has its chance too and ``testable`` is not used. ``"graded"``: the same search, every outcome
-    with its own likelihoods (:func:`_graded`)."""
+    with its own likelihoods (:func:`_graded`); a model with offset bins also needs ``inlier_kp``,
+    the (n_inliers, 2) pixel positions of the inliers' query keypoints (row order of
+    ``inlier_rows``), whose distance to the projection is the inlier's offset."""
     vis = visibility(pmap.xyz, views, cam_from_map, K, dist, size, vis_conf)
     det = np.zeros(len(pmap.xyz), dtype=bool)
     det[np.asarray(inlier_rows, dtype=np.int64)] = True
@@ -328,9 +379,13 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
             raise EvidenceError(f"the {model.detector} detector needs the query's keypoints and descriptors and the "
                                 "map's descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
         cand = np.flatnonzero(vis.expected & ~det)
-        dwin = window_distance(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
+        dwin, owin = window_match(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
         if model.detector == "graded":
-            return _graded(model, vis, np.flatnonzero(det), cand, dwin)
+            inl_rows = np.flatnonzero(det)
+            inl_off = None
+            if model.uses_offset:
+                inl_off = inlier_offsets(vis.uv, inlier_rows, inlier_kp, inl_rows)
+            return _graded(model, vis, inl_rows, cand, dwin, owin, inl_off)
         det[cand[dwin <= model.max_distance]] = True
         testable = None
     d_rows = np.flatnonzero(det)
@@ -344,14 +399,34 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
     return QueryEvidence(rows, flags, pm, float(np.clip(model.p_false, _RATE_LO, _RATE_HI)))
 
 
-def _graded(model: DetectionModel, vis: Any, inl_rows: np.ndarray, cand: np.ndarray, dwin: np.ndarray) -> QueryEvidence:
+def inlier_offsets(uv: np.ndarray, inlier_rows: np.ndarray, inlier_kp: np.ndarray | None,
+                   rows: np.ndarray | None = None) -> np.ndarray:
+    """Reprojection error in pixels of each inlier (``uv``: projections of all map rows under the
+    final pose; ``inlier_kp``: the inliers' keypoints, in ``inlier_rows`` order), for ``rows``
+    (default: ``inlier_rows``; a row listed twice takes its smallest error)."""
+    inlier_rows = np.asarray(inlier_rows, dtype=np.int64)
+    if inlier_kp is None:
+        raise EvidenceError("this detection model has offset bins: the evidence step needs the inliers' query "
+                            "keypoints (inlier_kp) to measure their reprojection errors")
+    kp = np.asarray(inlier_kp, dtype=np.float64).reshape(-1, 2)
+    if len(kp) != inlier_rows.size:
+        raise EvidenceError(f"inlier_kp has {len(kp)} keypoints for {inlier_rows.size} inlier rows")
+    err = np.full(len(uv), np.inf)
+    e = np.linalg.norm(kp - uv[inlier_rows], axis=1)
+    np.minimum.at(err, inlier_rows, np.nan_to_num(e, nan=np.inf))
+    return err[inlier_rows if rows is None else np.asarray(rows, dtype=np.int64)]
+
+
+def _graded(model: DetectionModel, vis: Any, inl_rows: np.ndarray, cand: np.ndarray, dwin: np.ndarray,
+            owin: np.ndarray | None = None, inl_off: np.ndarray | None = None) -> QueryEvidence:
     """Every inlier and every searched point with its outcome's likelihoods L1 = P(outcome | present),
     L0 = P(outcome | departed), written exactly as the filter reads an observation: a detection
     with P_M = 1 - L1, P_F = L0 where L1 >= L0 (the outcome speaks for the point), else a miss
     with P_M = L1, P_F = 1 - L0."""
     rows = np.concatenate([inl_rows, cand])
+    offset = None if not model.uses_offset else np.r_[inl_off, owin]
     out = model.outcomes(np.r_[np.ones(inl_rows.size, bool), np.zeros(cand.size, bool)],
-                         np.r_[np.zeros(inl_rows.size), dwin])
+                         np.r_[np.zeros(inl_rows.size), dwin], offset)
     ai, si = model.bins(vis.angle_deg[rows], vis.scale[rows])
     l1 = np.asarray(model.p_outcome["present"], np.float64)[out, ai, si]
     l0 = np.asarray(model.p_outcome["departed"], np.float64)[out, ai, si]
@@ -609,7 +684,8 @@ class EvidenceUpdater:
             feats = getattr(loc, "last_match", None) or {}
             ev = query_evidence(self.pmap, self.views, np.asarray(pose), K, dist, size,
                                 loc.last_inlier_rows, self.model, self.vis_conf, testable,
-                                kp=feats.get("kp"), qdesc=feats.get("qdesc"), map_desc=getattr(loc, "desc", None))
+                                kp=feats.get("kp"), qdesc=feats.get("qdesc"), map_desc=getattr(loc, "desc", None),
+                                inlier_kp=getattr(loc, "last_inlier_kp", None))
         rec = make_record(self.pmap, im, ev)
         self.log.check_order(rec)
         # Bank first (it validates everything before changing anything), then the log: a record
@@ -747,9 +823,10 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
     loc = Localizer(pmap, conf, feature_cache)
     views = map_views(pmap.reconstruction, pmap.point_ids)
     shape = (len(base.angle_edges) - 1, len(base.scale_edges) - 1)
+    use_off = detector == "graded" and base.n_offsets > 1  # base: only its bin edges are used
     # Per expected-visible (point, query) pair: bin, present?, and the detection distance
     # (0 for an inlier, else the nearest descriptor in the window, inf: no keypoint in it).
-    bins_all, present_all, dist_all, inl_all = [], [], [], []
+    bins_all, present_all, dist_all, inl_all, off_all = [], [], [], [], []
     n_q = 0
     disable = None if progress is None else not progress
     for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
@@ -760,29 +837,32 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         K, dist, size = query_intrinsics(pmap, ds, im)
         vis = visibility(pmap.xyz, views, np.asarray(loc.last_pose), K, dist, size, vis_conf)
         e = np.flatnonzero(vis.expected)
-        d = np.full(e.size, np.inf)
+        d, off = np.full(e.size, np.inf), np.full(e.size, np.inf)
         inl = np.isin(e, loc.last_inlier_rows)
         d[inl] = 0.0
         if detector in ("guided", "graded"):
             c = e[~inl]
-            d[~inl] = window_distance(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
-                                      base.radius_px)
+            d[~inl], off[~inl] = window_match(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
+                                              base.radius_px)
+            if use_off:
+                off[inl] = inlier_offsets(vis.uv, loc.last_inlier_rows, loc.last_inlier_kp, e[inl])
         ai, si = base.bins(vis.angle_deg[e], vis.scale[e])
         bins_all.append(ai * shape[1] + si)
         present_all.append(truth.present(im.time)[e])
         dist_all.append(d)
         inl_all.append(inl)
+        off_all.append(off)
     if n_q == 0 or sum(b.size for b in bins_all) == 0:
         raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
     b, pres, d = np.concatenate(bins_all), np.concatenate(present_all), np.concatenate(dist_all)
-    inl = np.concatenate(inl_all)
+    inl, off = np.concatenate(inl_all), np.concatenate(off_all)
     counts: dict[str, Any] = {}
     n_bins = int(np.prod(shape))
     p_outcome = None
     if detector == "graded":
         # Laplace-smoothed outcome shares per bin; a bin with < min_count pairs of a class takes
         # that class's shares over all bins.
-        out = base.outcomes(inl, d)
+        out = base.outcomes(inl, d, off if use_off else None)
         p_outcome, oc = {}, {}
         for name, m in (("present", pres), ("departed", ~pres)):
             n = np.zeros((base.n_outcomes, n_bins))
@@ -816,7 +896,8 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
     extra = {"detector": detector, "radius_px": base.radius_px,
              "max_distance": float(max_distance if max_distance is not None else base.max_distance),
-             "distance_edges": list(base.distance_edges), "p_outcome": p_outcome}
+             "distance_edges": list(base.distance_edges),
+             "offset_edges": list(base.offset_edges) if detector == "graded" else [], "p_outcome": p_outcome}
     return DetectionModel(
         angle_edges=list(base.angle_edges), scale_edges=list(base.scale_edges),
         p_miss=np.round(np.clip(table, _RATE_LO, _RATE_HI), 4).tolist(),
@@ -856,6 +937,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
     parser.add_argument("--radius-px", type=float, metavar="PX",
                         help="guided/graded: search window radius around the projection (default: the built-in model's, 3)")
+    parser.add_argument("--offset-edges", metavar="PX,PX,...",
+                        help="graded: split every outcome with a keypoint by its offset from the projection at these "
+                             "pixel edges ('' = no offset bins; default: the built-in model's)")
+
+
+def _calibration_base(args: argparse.Namespace) -> DetectionModel | None:
+    """The bins the CLI's options ask for (only the edges of the base model are used)."""
+    if args.radius_px is None and args.offset_edges is None:
+        return None
+    d: dict[str, Any] = {}
+    if args.radius_px is not None:
+        d["radius_px"] = args.radius_px
+    if args.offset_edges is not None:
+        try:
+            d["offset_edges"] = [float(x) for x in args.offset_edges.split(",") if x.strip()]
+        except ValueError:
+            raise EvidenceError(f"--offset-edges: comma-separated pixel offsets, got {args.offset_edges!r}") from None
+        # The built-in outcome tables need not fit other edges; the base's own tables are unused.
+        d.update(detector="guided", p_outcome=None)
+    return DetectionModel(**d)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -866,7 +967,7 @@ def run(args: argparse.Namespace) -> int:
         pmap = PersistentMap.load(args.map)
         model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
                           detector=args.detector, max_distance=args.max_distance,
-                          base=DetectionModel(radius_px=args.radius_px) if args.radius_px else None)
+                          base=_calibration_base(args))
     except (DatasetError, EvidenceError, ValueError) as e:
         print(f"presist calibrate: {e}", file=sys.stderr)
         return 2

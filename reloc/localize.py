@@ -270,6 +270,8 @@ class Localizer:
         self.last_match = {"kp": kp, "qdesc": qdesc, "matched": matched, "kept": (q_idx, map_idx), "result": res}
         # For the evidence loop (reloc.evidence): the final pose and the map rows of its inliers.
         self.last_pose, self.last_inlier_rows = res.cam_from_world, map_idx[res.inlier_mask]
+        # ... and their query keypoints (pixels): an inlier's reprojection error is an outcome dimension.
+        self.last_inlier_kp = np.asarray(kp, dtype=np.float64)[q_idx[res.inlier_mask], :2]
         ran = n_kept >= (rconf.sample_size if conf.estimator == "ours" else 4)
         t_err, r_err = (None, None)
         if res.success:

@@ -360,7 +360,7 @@ def _graded_model():
     present = [0.4, 0.3, 0.1, 0.1, 0.1]
     departed = [0.05, 0.05, 0.1, 0.4, 0.4]
     tab = lambda v: [[[x] * 3 for _ in range(3)] for x in v]  # noqa: E731
-    return DetectionModel(detector="graded", distance_edges=[0.3, 0.6], p_outcome={"present": tab(present),
+    return DetectionModel(detector="graded", distance_edges=[0.3, 0.6], offset_edges=[], p_outcome={"present": tab(present),
                           "departed": tab(departed)})
 
 
@@ -433,3 +433,89 @@ def test_constant_rate_overrides_turn_the_graded_default_into_the_guided_detecto
     m = resolve_model(SimpleNamespace(meta={}), p_miss=0.6)
     assert m.detector == "guided" and m.p_miss == 0.6 and "graded -> guided" in m.source
     assert resolve_model(SimpleNamespace(meta={})).detector == "graded"
+
+
+# ----------------------------------------------------------------------------- offset bins (graded)
+
+
+def _offset_model():
+    """Outcome kinds inlier, d < 0.3, [0.3, 0.6), >= 0.6, each split at 1 px of offset, then no
+    keypoint: a keypoint on the projection speaks for the point, one 2 px off (an identical item
+    restocked a little aside) against it."""
+    #           inlier <1, >=1 | d<.3 <1, >=1 | .3-.6 | >=.6 | none
+    present = [0.40, 0.02, 0.20, 0.02, 0.05, 0.05, 0.05, 0.05, 0.16]
+    departed = [0.02, 0.20, 0.02, 0.20, 0.05, 0.05, 0.10, 0.10, 0.26]
+    tab = lambda v: [[[x] * 3 for _ in range(3)] for x in v]  # noqa: E731
+    return DetectionModel(detector="graded", distance_edges=[0.3, 0.6], offset_edges=[1.0],
+                          p_outcome={"present": tab(present), "departed": tab(departed)})
+
+
+def test_offset_outcome_index_layout():
+    m = _offset_model()
+    assert m.n_offsets == 2 and m.n_outcomes == 9 and m.uses_offset
+    got = m.outcomes(np.array([True, True, False, False, False, False]), np.array([0.0, 0.0, 0.1, 0.1, 0.9, np.inf]),
+                     np.array([0.3, 2.0, 0.99, 1.0, 0.2, np.inf]))
+    assert got.tolist() == [0, 1, 2, 3, 6, 8]
+    with pytest.raises(EvidenceError, match="offset"):
+        m.outcomes(np.array([True]), np.array([0.0]))  # the offset is part of the outcome
+    with pytest.raises(EvidenceError, match="offset_edges"):
+        DetectionModel(offset_edges=[2.0, 1.0])
+
+
+def test_window_match_gives_the_offset_of_the_nearest_descriptor():
+    from reloc.evidence import window_match
+
+    rng = np.random.default_rng(5)
+    md = _unit(rng, 2)
+    kp = np.array([[10.0, 10.0], [12.0, 10.0]])  # a foreign feature 0 px off, the point's own 2 px off
+    qd = np.stack([_unit(rng, 1)[0], md[0]])
+    d, off = window_match(np.array([[10.0, 10.0], [50.0, 50.0]]), md, kp, qd, radius_px=5.0)
+    assert d[0] == pytest.approx(0.0, abs=1e-3) and off[0] == pytest.approx(2.0)
+    assert np.isinf(d[1]) and np.isinf(off[1])
+
+
+def test_offset_keypoints_count_as_their_calibrated_outcomes(guided, tmp_path):
+    """The same descriptor on the projection or 2 px off it: detection with the near bin's rates,
+    miss with the far bin's; an inlier by its reprojection error."""
+    pmap, views, vis, rng = guided
+    model = _offset_model()
+    on, aside = 30, 31
+    in_on, in_aside = 0, 1
+    kp = [vis.uv[on] + [0.3, 0.0], vis.uv[aside] + [0.0, 2.0]]
+    qdesc = [pmap.map_desc[on], pmap.map_desc[aside]]  # d = 0: the same feature for both
+    loc = _guided_loc(pmap, [in_on, in_aside], kp, qdesc)
+    loc.last_inlier_kp = np.array([vis.uv[in_on] + [0.5, 0.0], vis.uv[in_aside] + [2.5, 0.0]])
+    original = pmap.bank.copy()
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    up.after_query(loc, DS, _query("q", DAY), {"success": True})
+    rec = read_log(tmp_path / "ev.jsonl").records[0]
+    ids = pmap.point_ids.tolist()
+
+    def rates(row):
+        pid = ids[row]
+        if pid in rec["detected"]:
+            j = rec["detected"].index(pid)
+            return "det", rec["p_miss_detected"][j], rec["p_false_detected"][j]
+        j = rec["missed"].index(pid)
+        return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
+
+    assert rates(in_on) == ("det", pytest.approx(0.60), pytest.approx(0.02))  # inlier, 0.5 px
+    assert rates(in_aside) == ("miss", pytest.approx(0.02), pytest.approx(0.80))  # inlier, 2.5 px: restock-like
+    assert rates(on) == ("det", pytest.approx(0.80), pytest.approx(0.02))  # re-found d < 0.3, 0.3 px
+    assert rates(aside) == ("miss", pytest.approx(0.02), pytest.approx(0.80))  # same descriptor, 2 px off
+    again = replay(replace(pmap, bank=original), tmp_path / "ev.jsonl")
+    np.testing.assert_array_equal(again.to_arrays()["n_obs"], pmap.bank.to_arrays()["n_obs"])
+    # Without the inliers' keypoints the offset of an inlier is unknown: an error, not a guess.
+    loc2 = _guided_loc(pmap, [in_on], kp, qdesc)
+    up2 = EvidenceUpdater(replace(pmap, bank=original.copy()), tmp_path / "ev2.jsonl", model, views=views)
+    with pytest.raises(EvidenceError, match="inlier_kp"):
+        up2.after_query(loc2, DS, _query("q", DAY), {"success": True})
+
+
+def test_models_stored_before_the_offset_bins_still_load():
+    m = _graded_model().to_dict()
+    m.pop("offset_edges")  # map.json / log headers / --detection-model files written before the field
+    old = DetectionModel.from_dict(m)
+    assert old.offset_edges == [] and old.n_outcomes == 5 and not old.uses_offset
+    got = old.outcomes(np.array([True, False, False]), np.array([0.0, 0.1, np.inf]))  # no offsets needed
+    assert got.tolist() == [0, 1, 4]
