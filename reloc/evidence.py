@@ -7,8 +7,9 @@ After a query is localized (pose = the final refined pose), the map points are c
   point (in the image with a margin, in front, a map view within 30 degrees / a factor 2 in
   distance, not behind nearer map points in a 12 px depth buffer) is searched for after the
   pose: the query keypoint within ``radius_px`` of its projection with the nearest descriptor
-  (:func:`window_distance`). The outcome (inlier / re-found at a descriptor distance in one of
-  a few bins / only farther descriptors / no keypoint in the window) has calibrated likelihoods
+  (:func:`window_match`). The outcome (inlier / re-found at a descriptor distance in one of
+  a few bins / only farther descriptors, each split by the keypoint's offset from the projection
+  in pixels -- for an inlier its reprojection error -- / no keypoint in the window) has calibrated likelihoods
   P(outcome | present) and P(outcome | departed) per (angle, scale) bin, written as one
   detection or miss with its own P_M and P_F (:func:`_graded`). The search covers pruned
   points too (they had no chance to match, but they can be re-found).

@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         K, dist, size = query_intrinsics(pmap, ds, im)
         args = (pmap, views, np.asarray(loc.last_pose), K, dist, size, loc.last_inlier_rows)
-        kw = {"kp": loc.last_match["kp"], "qdesc": loc.last_match["qdesc"], "map_desc": loc.desc}
+        kw = {"kp": loc.last_match["kp"], "qdesc": loc.last_match["qdesc"], "map_desc": loc.desc,
+              "inlier_kp": loc.last_inlier_kp}
         for name, m in models.items():
             best = (np.inf, np.inf)
             for _ in range(a.repeat):
