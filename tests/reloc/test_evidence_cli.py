@@ -107,6 +107,17 @@ def test_calibrate_writes_a_model_the_map_then_uses(tiny):
     po = {k: np.asarray(v) for k, v in model.p_outcome.items()}
     assert po["present"].shape == (model.n_outcomes, 3, 3) and np.allclose(po["present"].sum(0), 1.0, atol=0.01)
     assert DetectionModel.of_map(PersistentMap.load(root / "map_cal")) == model
+    assert model.offset_edges == DetectionModel().offset_edges  # the built-in model's offset bins
+    # Other offset bins (or none): the outcome tables follow them.
+    for arg, edges in (("1.5", [1.5]), ("", [])):
+        out2 = root / f"model_{len(edges)}.json"
+        assert main(["calibrate", str(root / "map"), str(ds_dir), "--out", str(out2), "--offset-edges", arg,
+                     "--feature-cache", str(root / "feat")]) == 0
+        m2 = DetectionModel.load(out2)
+        assert m2.offset_edges == edges and m2.n_outcomes == (len(m2.distance_edges) + 2) * (len(edges) + 1) + 1
+        assert np.asarray(m2.p_outcome["departed"]).shape == (m2.n_outcomes, 3, 3)
+    assert main(["calibrate", str(root / "map"), str(ds_dir), "--offset-edges", "2,1",
+                 "--feature-cache", str(root / "feat")]) == 2
 
 
 def test_evidence_options_are_checked(tiny, capsys):
