@@ -124,9 +124,9 @@ def markdown(doc: dict[str, Any]) -> str:
         cells = [str(r["day"]), str(p["n"]), str(p["n_departed"]), _f(p["mae"], ".4f")]
         if ev:
             cells.append(_f(r["evidence"]["mae"], ".4f"))
-        cells.append(_f(p["bacc"], ".3f"))
+        cells.append(_f(p["bacc"], ".4f"))
         if ev:
-            cells.append(_f(r["evidence"]["bacc"], ".3f"))
+            cells.append(_f(r["evidence"]["bacc"], ".4f"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
