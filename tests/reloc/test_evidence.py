@@ -81,6 +81,15 @@ def _closed_form(k: float, lam: float, times: list[float], t: float, pm: float, 
     return float(S(t) * pm**n / evidence)
 
 
+def _recorded(rec: dict, pid: int) -> tuple:
+    """(kind, P_M, P_F) a log record gave point ``pid``."""
+    if pid in rec["detected"]:
+        j = rec["detected"].index(pid)
+        return "det", rec["p_miss_detected"][j], rec["p_false_detected"][j]
+    j = rec["missed"].index(pid)
+    return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
+
+
 def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path):
     pmap, views = world
     model = DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)
@@ -375,15 +384,9 @@ def test_graded_outcomes_carry_their_own_likelihoods_through_the_log(guided, tmp
     up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
     up.after_query(_guided_loc(pmap, [0], kp, qdesc), DS, _query("q", DAY), {"success": True})
     rec = read_log(tmp_path / "ev.jsonl").records[0]
-    ids = pmap.point_ids.tolist()
 
     def rates(row):
-        pid = ids[row]
-        if pid in rec["detected"]:
-            j = rec["detected"].index(pid)
-            return "det", rec["p_miss_detected"][j], rec["p_false_detected"][j]
-        j = rec["missed"].index(pid)
-        return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
+        return _recorded(rec, pmap.point_ids.tolist()[row])
 
     # Detection: P_M = 1 - P(outcome | present), P_F = P(outcome | departed); miss: P_M = P(o | present),
     # P_F = 1 - P(o | departed) -- so the filter sees exactly the outcome's likelihoods.
@@ -392,7 +395,7 @@ def test_graded_outcomes_carry_their_own_likelihoods_through_the_log(guided, tmp
     assert rates(changed) == ("miss", pytest.approx(0.1), pytest.approx(0.6))  # a keypoint, another descriptor
     assert rates(empty) == ("miss", pytest.approx(0.1), pytest.approx(0.6))  # no keypoint in the window
     hidden = len(pmap.xyz) - 1
-    assert ids[hidden] not in rec["detected"] + rec["missed"]  # occluded: nothing
+    assert pmap.point_ids.tolist()[hidden] not in rec["detected"] + rec["missed"]  # occluded: nothing
     assert json.loads((tmp_path / "ev.jsonl").read_text().splitlines()[0])["version"] == 2
     again = replay(replace(pmap, bank=original), tmp_path / "ev.jsonl")
     for k_, v in pmap.bank.to_arrays().items():
@@ -489,15 +492,9 @@ def test_offset_keypoints_count_as_their_calibrated_outcomes(guided, tmp_path):
     up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
     up.after_query(loc, DS, _query("q", DAY), {"success": True})
     rec = read_log(tmp_path / "ev.jsonl").records[0]
-    ids = pmap.point_ids.tolist()
 
     def rates(row):
-        pid = ids[row]
-        if pid in rec["detected"]:
-            j = rec["detected"].index(pid)
-            return "det", rec["p_miss_detected"][j], rec["p_false_detected"][j]
-        j = rec["missed"].index(pid)
-        return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
+        return _recorded(rec, pmap.point_ids.tolist()[row])
 
     assert rates(in_on) == ("det", pytest.approx(0.60), pytest.approx(0.02))  # inlier, 0.5 px
     assert rates(in_aside) == ("miss", pytest.approx(0.02), pytest.approx(0.80))  # inlier, 2.5 px: restock-like
