@@ -14,7 +14,7 @@ import numpy as np
 
 from persistence.vis.model import VisError, encode_targets
 
-__all__ = ["VisImage", "patch_weights", "prepare_image", "split_by_image"]
+__all__ = ["VisImage", "mask_boxes", "patch_weights", "prepare_image", "split_by_image"]
 
 
 @dataclass
@@ -28,6 +28,9 @@ class VisImage:
     labels: np.ndarray | None = None  # (H, W) int32 instance ids at model resolution (masked_only)
     z: np.ndarray | None = None  # (M, 2) float32 raw targets (log q25, log(q75/q25 - 1))
     confidence: np.ndarray | None = None  # (M,) float32 teacher confidence, NaN where unknown
+    # (M, 4) float32 bounding boxes (x0, y0, x1, y1) as fractions of the image's width / height
+    # (pixel edges, from the full-resolution mask): where the context crop of each mask is taken.
+    boxes: np.ndarray | None = None
 
     @property
     def n_masks(self) -> int:
@@ -71,6 +74,30 @@ def patch_weights(label_map: np.ndarray, mask_ids: np.ndarray, grid: tuple[int, 
     return (counts / cell_px[None]).reshape(len(ids), gh, gw).astype(np.float32)
 
 
+def mask_boxes(label_map: np.ndarray, mask_ids: np.ndarray) -> np.ndarray:
+    """(M, 4) float32 (x0, y0, x1, y1) of each mask's pixels as fractions of the width / height,
+    outer pixel edges (a one-pixel mask at column c spans c/W .. (c+1)/W). Ids without pixels get
+    the empty box (0, 0, 0, 0) (``patch_weights`` reports them as an error)."""
+    label_map = np.asarray(label_map)
+    h, w = label_map.shape
+    ids = np.asarray(mask_ids, dtype=np.int64).reshape(-1)
+    flat = label_map.reshape(-1).astype(np.int64)
+    order = np.argsort(ids, kind="stable")
+    sorted_ids = ids[order]
+    pos = np.clip(np.searchsorted(sorted_ids, flat), 0, max(len(ids) - 1, 0))
+    hit = sorted_ids[pos] == flat if len(ids) else np.zeros(len(flat), dtype=bool)
+    row = order[pos[hit]]
+    pix = np.flatnonzero(hit)
+    ys, xs = pix // w, pix % w
+    lo = np.full((len(ids), 2), np.iinfo(np.int64).max)
+    hi = np.full((len(ids), 2), -1)
+    np.minimum.at(lo, row, np.stack([xs, ys], axis=1))
+    np.maximum.at(hi, row, np.stack([xs, ys], axis=1) + 1)
+    box = np.concatenate([lo, hi], axis=1).astype(np.float64) / np.array([w, h, w, h], dtype=np.float64)
+    box[hi[:, 0] < 0] = 0.0
+    return box.astype(np.float32)
+
+
 def prepare_image(
     name: str,
     image: np.ndarray,
@@ -109,7 +136,8 @@ def prepare_image(
     conf = None
     if confidence is not None:
         conf = np.asarray(confidence, dtype=np.float32).reshape(-1)
-    return VisImage(name, np.ascontiguousarray(resized.transpose(2, 0, 1)), weights, ids, labels, z, conf)
+    return VisImage(name, np.ascontiguousarray(resized.transpose(2, 0, 1)), weights, ids, labels, z, conf,
+                    mask_boxes(label_map, ids))
 
 
 def split_by_image(names: list[str], val_fraction: float, seed: int) -> np.ndarray:

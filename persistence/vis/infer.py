@@ -47,7 +47,9 @@ class VisPredictor:
         img = torch.from_numpy(im.image).to(self.device)
         w = torch.from_numpy(im.weights).to(self.device)
         labels = None if im.labels is None else torch.from_numpy(im.labels).to(self.device)
-        out = self.model.forward_image(img, w, labels, torch.from_numpy(im.mask_ids).to(self.device)).float().cpu()
+        boxes = None if im.boxes is None else torch.from_numpy(im.boxes).to(self.device)
+        out = self.model.forward_image(img, w, labels, torch.from_numpy(im.mask_ids).to(self.device),
+                                       boxes).float().cpu()
         q25, q75 = decode(out[:, :2], self.stats)
         conf = torch.sigmoid(out[:, 2].double()).numpy()
         return Prediction(im.mask_ids.copy(), q25, q75, conf)

@@ -11,6 +11,13 @@ One forward pass of the backbone per image; every mask of that image becomes one
 Optional (``mask_geometry``, not in the paper's model; the offline default uses it): the mask's
 log area, centroid and spread on the patch grid, through a small MLP, added to the object query.
 
+Optional (``context_crop``, not in the paper's model): a square crop around each mask's bounding
+box (``context_margin`` times its longer side, at most 2x zoom), resampled to
+``context_crop`` pixels, goes through the same backbone (all masks of an image as one batch);
+its tokens, averaged, are projected and added to the object query. On a 15x20 patch grid a
+product in a hand covers a patch or two; the crop sees it at patch-sized detail next to what
+holds it (a hand, a cart's wire, a shelf edge).
+
 Targets are z1 = log q25, z2 = log(q75/q25 - 1), standardized with training statistics kept in
 the checkpoint; decoding q25 = e^ẑ1, q75 = q25 (1 + e^ẑ2) is ordered by construction.
 
@@ -81,6 +88,10 @@ class VisConfig(DictConfig):
     # from pixels in CPU-minutes; where an object is and how big it is says much (shelf units
     # span the image, items in a hand sit at arm height).
     mask_geometry: bool = False
+    # Addition (not in the paper): the instance's context view. 0 = off; else the crop's side in
+    # pixels (a multiple of the patch), encoded by the same backbone, pooled, added to the query.
+    context_crop: int = 0
+    context_margin: float = 2.5  # crop side = this x the box's longer side (at least context_crop / 2 px)
 
     _error = VisError
 
@@ -93,6 +104,12 @@ class VisConfig(DictConfig):
         if self.mask_geometry and self.dense:
             raise VisError("mask_geometry adds to the per-mask object query, which the dense ablation has not; "
                            "turn one of them off")
+        if self.context_crop < 0 or self.context_margin <= 0:
+            raise VisError(f"context_crop must be >= 0 (0 = off) and context_margin > 0, got "
+                           f"{self.context_crop}, {self.context_margin}")
+        if self.context_crop and (self.dense or self.masked_only):
+            raise VisError("context_crop adds the mask's surroundings to the per-mask object query; the dense "
+                           "ablation has no such query and masked_only must not see the scene: turn one of them off")
         if self.pretrained and not self.weights:
             raise VisError(
                 f"backbone {self.backbone!r}: pretrained weights come from a local file only (no model hub here); "
@@ -173,6 +190,31 @@ def mask_geometry(weights: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.log(mass / (gh * gw)), cx, cy, torch.log(sx), torch.log(sy)], dim=1)
 
 
+def crop_boxes(image: torch.Tensor, boxes: torch.Tensor, size: int, margin: float) -> torch.Tensor:
+    """(C, H, W) image, (M, 4) boxes (x0, y0, x1, y1) in image fractions -> (M, C, size, size)
+    square crops centred on each box, side ``margin`` x its longer side in pixels (at least
+    size / 2: upsampling beyond 2x adds blur, not detail); outside the image is 0 (after
+    normalisation: the mean colour)."""
+    from torch.nn import functional as F
+
+    c, h, w = image.shape
+    m = boxes.shape[0]
+    b = boxes.to(image.device, torch.float32)
+    cx, cy = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
+    side = (torch.maximum((b[:, 2] - b[:, 0]) * w, (b[:, 3] - b[:, 1]) * h) * margin).clamp_min(size / 2)
+    theta = torch.zeros(m, 2, 3, device=image.device)
+    theta[:, 0, 0], theta[:, 0, 2] = side / w, 2 * cx - 1
+    theta[:, 1, 1], theta[:, 1, 2] = side / h, 2 * cy - 1
+    grid = F.affine_grid(theta, [m, c, size, size], align_corners=False)
+    return F.grid_sample(image[None].expand(m, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
+                         align_corners=False)
+
+
+def flip_boxes(boxes: torch.Tensor) -> torch.Tensor:
+    """Boxes of the horizontally mirrored image."""
+    return torch.stack([1 - boxes[:, 2], boxes[:, 1], 1 - boxes[:, 0], boxes[:, 3]], dim=1)
+
+
 # ---------------------------------------------------------------------------------- LoRA
 
 
@@ -248,6 +290,9 @@ class VisModel(nn.Module):
         self.norm_kv = nn.LayerNorm(dim)
         self.geometry = (nn.Sequential(nn.Linear(N_GEOMETRY, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, dim))
                          if cfg.mask_geometry else None)
+        if cfg.context_crop and cfg.context_crop % self.patch[0] + cfg.context_crop % self.patch[1]:
+            raise VisError(f"context_crop {cfg.context_crop} must be a multiple of the backbone's patch {self.patch}")
+        self.crop_proj = (nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim)) if cfg.context_crop else None)
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 3))
         # Start at the training mean (standardized 0) and confidence 0.5: a random last layer starts
         # O(1) away, and Adam's ~lr-sized steps take thousands of steps to walk that back.
@@ -280,17 +325,32 @@ class VisModel(nn.Module):
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) uint8/float in [0, 255] -> (B, gh*gw, D) patch tokens."""
-        x = images.float() / 255.0
-        x = (x - self.pixel_mean) / self.pixel_std
-        tokens = self.backbone.forward_features(x)
-        return tokens[:, self.n_prefix:]
+        return self._tokens(self._normalize(images))
+
+    def _normalize(self, images: torch.Tensor) -> torch.Tensor:
+        return (images.float() / 255.0 - self.pixel_mean) / self.pixel_std
+
+    def _tokens(self, x: torch.Tensor) -> torch.Tensor:
+        return self.backbone.forward_features(x)[:, self.n_prefix:]
+
+    def crop_features(self, image: torch.Tensor, boxes: torch.Tensor | None) -> torch.Tensor | None:
+        """One image (3, H, W) in [0, 255] and its masks' boxes (M, 4) -> (M, D) pooled tokens of
+        each mask's context crop (None when the model has no context crop)."""
+        if self.crop_proj is None:
+            return None
+        if boxes is None:
+            raise VisError("this model takes a context crop per mask: it needs the masks' boxes "
+                           "(prepare_image computes them; re-prepare images made by an older version)")
+        x = self._normalize(image[None])[0]
+        crops = crop_boxes(x, boxes, self.cfg.context_crop, self.cfg.context_margin)
+        return self._tokens(crops).mean(dim=1)
 
     def forward_image(self, image: torch.Tensor, weights: torch.Tensor, labels: torch.Tensor | None = None,
-                      mask_ids: torch.Tensor | None = None) -> torch.Tensor:
+                      mask_ids: torch.Tensor | None = None, boxes: torch.Tensor | None = None) -> torch.Tensor:
         """One image (3, H, W), its masks' patch weights (M, gh, gw) -> (M, 3) = (ẑ1, ẑ2, logit).
 
         ``masked_only`` needs ``labels`` (H, W) (the instance image at model resolution) and
-        ``mask_ids`` (M,).
+        ``mask_ids`` (M,); ``context_crop`` needs the masks' ``boxes`` (M, 4).
         """
         if self.cfg.masked_only:
             m = weights.shape[0]
@@ -305,10 +365,12 @@ class VisModel(nn.Module):
                 q = q + self.geometry(mask_geometry(weights.to(image.device, torch.float32)))
             # Each query attends to its own masked image's tokens: the object, not the scene.
             return self.head(q + self._attend(q[:, None], tokens)[:, 0])
-        return self.forward_tokens(self.encode(image[None])[0], weights)  # encoded once for all masks
+        # Encoded once for all masks (and all their context crops in one batch).
+        return self.forward_tokens(self.encode(image[None])[0], weights, self.crop_features(image, boxes))
 
-    def forward_tokens(self, tokens: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """One image's patch tokens (P, D) and its masks' patch weights (M, gh, gw) -> (M, 3)."""
+    def forward_tokens(self, tokens: torch.Tensor, weights: torch.Tensor, crop: torch.Tensor | None = None) -> torch.Tensor:
+        """One image's patch tokens (P, D), its masks' patch weights (M, gh, gw) and, with a context
+        crop, the masks' pooled crop tokens (M, D) (``crop_features``) -> (M, 3)."""
         m = weights.shape[0]
         w = weights.reshape(m, -1).to(tokens.device, torch.float32)
         w = w / w.sum(dim=1, keepdim=True)
@@ -319,6 +381,10 @@ class VisModel(nn.Module):
         q = w @ tokens  # (M, D) object queries
         if self.geometry is not None:
             q = q + self.geometry(mask_geometry(weights.to(tokens.device, torch.float32)))
+        if self.crop_proj is not None:
+            if crop is None:
+                raise VisError("this model takes a context crop per mask (crop_features) and got none")
+            q = q + self.crop_proj(crop)
         ctx = self._attend(q[None], tokens[None])[0]
         return self.head(q + ctx)
 

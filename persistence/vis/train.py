@@ -38,7 +38,7 @@ from torch.nn import functional as F
 from persistence.config import DictConfig
 from persistence.vis.checkpoint import load_checkpoint, model_state, save_checkpoint
 from persistence.vis.data import VisImage, split_by_image
-from persistence.vis.model import TargetStats, VisConfig, VisError, VisModel
+from persistence.vis.model import TargetStats, VisConfig, VisError, VisModel, flip_boxes
 
 __all__ = ["PAPER", "TrainConfig", "TrainResult", "balance_weights", "state_path", "train"]
 
@@ -169,7 +169,8 @@ def balance_weights(train: Sequence[VisImage], others: Sequence[VisImage], tcfg:
 
 def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]], stats_t: tuple[torch.Tensor, torch.Tensor],
                 tcfg: TrainConfig, device: torch.device, cache: _TokenCache | None = None,
-                weights: dict[int, np.ndarray] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                weights: dict[int, np.ndarray] | None = None,
+                outputs: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     mean, std = stats_t
     delta = torch.tensor(tcfg.huber_delta, device=device)
     losses, reg_parts, conf_parts = [], [], []
@@ -192,7 +193,17 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
             ids = torch.from_numpy(im.mask_ids[sel]).to(device)
             out = model.forward_image(imgs[b], w, labels, ids)
         else:
-            out = model.forward_tokens(tokens[b], w)
+            crop = None
+            if model.crop_proj is not None:
+                if im.boxes is None:
+                    raise VisError(f"{im.name}: the model's context crop needs the masks' boxes (prepare it again)")
+                bx = torch.from_numpy(im.boxes[sel]).to(device)
+                # A frozen backbone (token cache) trains no crop encoder either.
+                with torch.set_grad_enabled(torch.is_grad_enabled() and cache is None):
+                    crop = model.crop_features(imgs[b], flip_boxes(bx) if flip else bx)
+            out = model.forward_tokens(tokens[b], w, crop)
+        if outputs is not None:
+            outputs.append(out)
         z = (torch.from_numpy(im.z[sel]).to(device) - mean) / std
         err = out[:, :2] - z
         # Huber with its own δ per target (F.huber_loss takes one δ).
@@ -224,17 +235,11 @@ def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainC
     with torch.no_grad():
         for im in images:
             sel = np.arange(im.n_masks)
-            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device, cache, weights)
+            outs: list[torch.Tensor] = []
+            loss, _ = _batch_loss(model, [(im, sel, False)], stats_t, tcfg, device, cache, weights, outs)
             vals.append(float(loss))
             wsum.append(1.0 if weights is None else float(weights[id(im)].sum()))
-            w = torch.from_numpy(im.weights).to(device)
-            if model.cfg.masked_only:
-                out = model.forward_image(torch.from_numpy(im.image).to(device), w,
-                                          torch.from_numpy(im.labels).to(device), torch.from_numpy(im.mask_ids).to(device))
-            else:
-                tok = cache(im, False) if cache is not None else model.encode(torch.from_numpy(im.image).to(device)[None])[0]
-                out = model.forward_tokens(tok, w)
-            z1 = out[:, 0] * stats_t[1][0] + stats_t[0][0]
+            z1 = outs[0][:, 0] * stats_t[1][0] + stats_t[0][0]
             logerr.append(float(torch.median((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs())))
     model.train()
     return {"val_loss": float(np.average(vals, weights=wsum)), "val_median_abs_log_q25": float(np.median(logerr))}

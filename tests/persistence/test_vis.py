@@ -247,3 +247,93 @@ def test_mask_geometry_reaches_the_prediction(tmp_path) -> None:
     assert torch.equal(_forward(model), _forward(back))
     with pytest.raises(VisError, match="dense ablation"):
         VisConfig.from_dict({**MICRO, "mask_geometry": True, "dense": True})
+
+
+def test_mask_boxes_are_the_masks_pixel_extents() -> None:
+    from persistence.vis.data import mask_boxes
+
+    _, labels = _scene()
+    b = mask_boxes(labels, np.array([7, 3, 9, 5]))  # unsorted ids; 5 has no pixels
+    np.testing.assert_allclose(b[0], [60 / 128, 50 / 96, 120 / 128, 90 / 96], rtol=1e-6)
+    np.testing.assert_allclose(b[1], [10 / 128, 10 / 96, 50 / 128, 40 / 96], rtol=1e-6)
+    np.testing.assert_allclose(b[2], [127 / 128, 0, 1, 1 / 96], rtol=1e-6)  # one pixel: its edges
+    np.testing.assert_array_equal(b[3], 0)
+    img, _ = _scene()
+    im = prepare_image("x", img, labels, np.array([3, 7]), (48, 64), (8, 8))
+    np.testing.assert_array_equal(im.boxes, mask_boxes(labels, np.array([3, 7])))
+
+
+def test_context_crop_takes_the_box_region_and_mirrors() -> None:
+    from persistence.vis.model import crop_boxes, flip_boxes
+
+    img = torch.rand(3, 48, 64)
+    box = torch.tensor([[16 / 64, 8 / 48, 32 / 64, 24 / 48], [40 / 64, 0.0, 56 / 64, 16 / 48]])
+    c = crop_boxes(img, box, 16, 1.0)  # margin 1, 16 px boxes at 16 px: the pixels themselves
+    torch.testing.assert_close(c[0], img[:, 8:24, 16:32])
+    torch.testing.assert_close(c[1], img[:, 0:16, 40:56])
+    # Margin 2 around a box at the image's corner: the outer half is outside, i.e. 0.
+    c2 = crop_boxes(img, box[1:], 32, 2.0)
+    assert c2[0, :, :8].abs().max() < 1e-5  # (float rounding of the sampling grid)
+    torch.testing.assert_close(c2[0, :, 8:, 8:], img[:, 0:24, 40:64])
+    # The crop of the mirrored image at the mirrored box is the mirrored crop.
+    torch.testing.assert_close(crop_boxes(img.flip(-1), flip_boxes(box), 16, 1.0), c.flip(-1))
+    # Tiny boxes are not blown up beyond 2x: the side is at least size / 2 pixels.
+    dot = torch.tensor([[0.5, 0.5, 0.5 + 1 / 64, 0.5 + 1 / 48]])
+    assert torch.allclose(crop_boxes(img, dot, 16, 2.5), crop_boxes(img, dot, 16, 1.0))
+
+
+CROP = {**MICRO, "context_crop": 16, "mask_geometry": True}
+
+
+def _forward_boxes(model: VisModel, seed: int = 0, boxes: np.ndarray | None = None) -> torch.Tensor:
+    img, labels = _scene(seed)
+    im = prepare_image("x", img, labels, np.array([3, 7, 9]), model.cfg.image_size, model.patch)
+    with torch.no_grad():
+        return model.forward_image(torch.from_numpy(im.image), torch.from_numpy(im.weights),
+                                   boxes=torch.from_numpy(im.boxes if boxes is None else boxes))
+
+
+def test_context_crop_reaches_the_prediction_and_round_trips(tmp_path) -> None:
+    """Same image and mask weights, other boxes -> other predictions (the crop is an input);
+    pixels far from every mask's patches but inside a crop change it; checkpoint round trip."""
+    torch.manual_seed(0)
+    model = VisModel(VisConfig.from_dict(CROP)).eval()
+    torch.nn.init.normal_(model.head[-1].weight)  # the zero-initialised last layer would hide everything
+    img, labels = _scene()
+    im = prepare_image("x", img, labels, np.array([3, 7, 9]), model.cfg.image_size, model.patch)
+    out = _forward_boxes(model)
+    moved = im.boxes.copy()
+    moved[0] = [0.6, 0.6, 0.7, 0.7]
+    out_moved = _forward_boxes(model, boxes=moved)
+    torch.testing.assert_close(out[1:], out_moved[1:])  # the other masks' crops are unchanged
+    assert not torch.allclose(out[0], out_moved[0])
+    # Pixels outside mask 3's patch cells (rows 10:40, cols 10:50 of 96x128: cell rows 0-2 of 16
+    # source px) but inside its crop (margin 2.5 x 40 px around its centre) change its crop view.
+    img2 = img.copy()
+    img2[48:56, 50:60] = 255 - img2[48:56, 50:60]
+    x1, x2 = (torch.from_numpy(prepare_image("x", i, labels, np.array([3]), model.cfg.image_size, model.patch).image)
+              for i in (img, img2))
+    with torch.no_grad():
+        b = torch.from_numpy(im.boxes[:1])
+        f1, f2 = model.crop_features(x1, b), model.crop_features(x2, b)
+    assert not torch.allclose(f1, f2)
+    with pytest.raises(VisError, match="boxes"):
+        model.forward_image(torch.from_numpy(im.image), torch.from_numpy(im.weights))
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, model, TargetStats())
+    back, _, doc = load_model(path)
+    assert doc["config"]["context_crop"] == 16 and doc["config"]["context_margin"] == 2.5
+    assert torch.equal(_forward_boxes(model), _forward_boxes(back))
+
+
+def test_context_crop_config_errors() -> None:
+    with pytest.raises(VisError, match="dense ablation"):
+        VisConfig.from_dict({**MICRO, "context_crop": 16, "dense": True})
+    with pytest.raises(VisError, match="masked_only"):
+        VisConfig.from_dict({**MICRO, "context_crop": 16, "masked_only": True})
+    with pytest.raises(VisError, match="context_crop must be >= 0"):
+        VisConfig.from_dict({**MICRO, "context_crop": -8})
+    with pytest.raises(VisError, match="context_margin"):
+        VisConfig.from_dict({**MICRO, "context_crop": 16, "context_margin": 0})
+    with pytest.raises(VisError, match="multiple of the backbone's patch"):
+        VisModel(VisConfig.from_dict({**MICRO, "context_crop": 12}))
