@@ -206,6 +206,10 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     m.add_argument("--dense", action="store_true", help="ablation: per-patch head, pooled under the mask")
     m.add_argument("--mask-geometry", action=argparse.BooleanOptionalAction, default=None,
                    help="add the mask's size and place (patch grid) to its object query (the offline model's default)")
+    m.add_argument("--context-crop", type=int, metavar="PX",
+                   help="not in the paper: add a PX-pixel crop around each mask's box, encoded by the same backbone, "
+                        "to its object query (0 = off, the default)")
+    m.add_argument("--context-margin", type=float, metavar="F", help="context crop side = F x the box's longer side (2.5)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
     o.add_argument("--lr", type=float)
@@ -247,7 +251,8 @@ def _train_configs(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
     if args.paper:
         tcfg.update(PAPER)
     for flag, key in (("backbone", "backbone"), ("weights", "weights"), ("image_size", "image_size"),
-                      ("adapters", "adapters"), ("lora_rank", "lora_rank")):
+                      ("adapters", "adapters"), ("lora_rank", "lora_rank"), ("context_crop", "context_crop"),
+                      ("context_margin", "context_margin")):
         if getattr(args, flag) is not None:
             mcfg[key] = getattr(args, flag)
     if args.weights is not None:
@@ -335,7 +340,7 @@ def offline_training_data(seeds: Iterable[int], work: str | Path,
 def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
     """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
     trained on that very seed (then one is trained in ``work`` with the shipped recipe on as many
-    other seeds, ~10 min), or the file is missing."""
+    other seeds, ~13 min of CPU plus ~1-2 min per store), or the file is missing."""
     from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
 
     if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():

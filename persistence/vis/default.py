@@ -38,9 +38,14 @@ OFFLINE_TRAIN: dict[str, Any] = {
     "batch_size": 256,
     "masks_per_image": 64,
     "instances_per_epoch": 8192,
-    "epochs": 60,  # 1920 steps, ~0.14 s of CPU each (1 thread)
-    "patience": 20,
+    # 5760 steps, ~0.13 s of CPU each (1 thread; ~13 min): 60 epochs (1920 steps) were far from
+    # converged (balanced validation loss 1.19 there, 0.70 after 180 epochs, otherwise the same
+    # recipe) and placed carts 18x and shoppers 20x too long-lived on the held-out store (3.5x, 5.6x).
+    "epochs": 180,
+    "patience": 200,  # no early stop: the cosine lr is small at the end and the best epoch is kept
     # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
+    # 1.0 (every bin the same) places the rare contexts a bit better but shelf stock 2.6x short and
+    # the priors' MAE / Brier worse than `table` (measured: README).
     "balance": 0.75,
 }
 

@@ -181,3 +181,26 @@ def test_balanced_training_learns_a_rare_target_the_plain_fit_averages_away(tmp_
         rare[bal] = float(np.median([pred.predict_prepared(im).q25[-1] for im in images]))
     assert rare[1.0] < 3 * 60.0, rare  # measured 68 s
     assert rare[0.0] > 10 * 60.0, rare  # measured about an hour
+
+
+def test_context_crop_trains_through_the_cli_and_predicts(tiny, tmp_path, capsys) -> None:
+    """`--context-crop` reaches the config; training moves the crop branch's weights (its gradient
+    flows); `presist priors vis` predicts every map mask with the crop model."""
+    from persistence.vis import load_model
+
+    _, ds, pr, _ = tiny
+    out = tmp_path / "crop.pt"
+    rc = cli.main(["vis", "train", str(ds), "--priors", str(pr), "--out", str(out), "--offline",
+                   "--image-size", "48,64", "--epochs", "1", "--instances-per-epoch", "64", "--batch-size", "32",
+                   "--context-crop", "32", "--context-margin", "3", "--no-progress", "--threads", "1"])
+    assert rc == 0, capsys.readouterr().err
+    model, _, doc = load_model(out)
+    assert doc["config"]["context_crop"] == 32 and doc["config"]["context_margin"] == 3.0
+    torch.manual_seed(doc["train_config"]["seed"])
+    init = VisModel(VisConfig.from_dict(doc["config"]))  # train() seeds torch the same way before building
+    assert not torch.equal(init.crop_proj[1].weight, model.crop_proj[1].weight)
+    priors = tmp_path / "crop.jsonl"
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(out), "--out", str(priors)]) == 0
+    recs = read_priors(priors)
+    assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
+    assert all(r.q75 > r.q25 > 0 and np.isfinite(r.q25) for r in recs)
