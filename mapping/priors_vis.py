@@ -340,7 +340,7 @@ def offline_training_data(seeds: Iterable[int], work: str | Path,
 def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
     """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
     trained on that very seed (then one is trained in ``work`` with the shipped recipe on as many
-    other seeds, ~13 min of CPU plus ~1-2 min per store), or the file is missing."""
+    other seeds, ~19 min of CPU plus ~1-2 min per store), or the file is missing."""
     from persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_MODEL, OFFLINE_TRAIN, TRAIN_SEEDS
 
     if seed not in TRAIN_SEEDS and DEFAULT_CHECKPOINT.exists():

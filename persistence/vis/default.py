@@ -38,10 +38,10 @@ OFFLINE_TRAIN: dict[str, Any] = {
     "batch_size": 256,
     "masks_per_image": 64,
     "instances_per_epoch": 8192,
-    # 5760 steps, ~0.13 s of CPU each (1 thread; ~13 min): 60 epochs (1920 steps) were far from
-    # converged (balanced validation loss 1.19 there, 0.70 after 180 epochs, otherwise the same
-    # recipe) and placed carts 18x and shoppers 20x too long-lived on the held-out store (3.5x, 5.6x).
-    "epochs": 180,
+    # 9600 steps, ~0.115 s of CPU each (1 thread; ~19 min): 60 epochs (1920 steps) were far from
+    # converged (balanced validation loss 1.19 there, 0.70 after 180, 0.58 after 300, otherwise
+    # the same recipe); on the held-out store carts went 18x -> 3.5x -> 2.3x too long-lived.
+    "epochs": 300,
     "patience": 200,  # no early stop: the cosine lr is small at the end and the best epoch is kept
     # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
     # 1.0 (every bin the same) places the rare contexts a bit better but shelf stock 2.6x short and
