@@ -313,13 +313,6 @@ class QueryEvidence:
     p_false: float | np.ndarray  # one rate, or one per row (detector "graded")
 
 
-def window_distance(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
-                    radius_px: float, k: int = 32) -> np.ndarray:
-    """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
-    within ``radius_px`` of ``uv`` (inf: no keypoint there); :func:`window_match` without offsets."""
-    return window_match(uv, map_desc, kp, qdesc, radius_px, k)[0]
-
-
 def window_match(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
                  radius_px: float, k: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """Per projected point: the smallest descriptor distance (L2 of unit rows) to a query keypoint
@@ -380,13 +373,13 @@ def query_evidence(pmap: Any, views: MapViews, cam_from_map: np.ndarray, K: np.n
             raise EvidenceError(f"the {model.detector} detector needs the query's keypoints and descriptors and the "
                                 "map's descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
         cand = np.flatnonzero(vis.expected & ~det)
-        dwin, owin = window_match(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
         if model.detector == "graded":
-            inl_rows = np.flatnonzero(det)
-            inl_off = None
-            if model.uses_offset:
-                inl_off = inlier_offsets(vis.uv, inlier_rows, inlier_kp, inl_rows)
-            return _graded(model, vis, inl_rows, cand, dwin, owin, inl_off)
+            rows = np.concatenate([np.flatnonzero(det), cand])
+            is_inl = det[rows]
+            d, off = search_rows(vis.uv, rows, is_inl, map_desc, kp, qdesc, model.radius_px,
+                                 inlier_rows, inlier_kp, with_offset=model.uses_offset)
+            return _graded(model, vis, rows, is_inl, d, off if model.uses_offset else None)
+        dwin, _ = window_match(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
         det[cand[dwin <= model.max_distance]] = True
         testable = None
     d_rows = np.flatnonzero(det)
@@ -418,16 +411,30 @@ def inlier_offsets(uv: np.ndarray, inlier_rows: np.ndarray, inlier_kp: np.ndarra
     return err[inlier_rows if rows is None else np.asarray(rows, dtype=np.int64)]
 
 
-def _graded(model: DetectionModel, vis: Any, inl_rows: np.ndarray, cand: np.ndarray, dwin: np.ndarray,
-            owin: np.ndarray | None = None, inl_off: np.ndarray | None = None) -> QueryEvidence:
+def search_rows(uv: np.ndarray, rows: np.ndarray, is_inlier: np.ndarray, map_desc: np.ndarray, kp: np.ndarray,
+                qdesc: np.ndarray, radius_px: float, inlier_rows: np.ndarray, inlier_kp: np.ndarray | None,
+                with_offset: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(distance, offset) of the search after the pose for map ``rows`` (``uv``: projections of
+    all rows): an inlier has distance 0 and, ``with_offset``, its reprojection error as offset;
+    any other row the nearest descriptor in the window and that keypoint's offset
+    (:func:`window_match`; inf: no keypoint). The one definition of a graded outcome's inputs,
+    for the evidence step and for its calibration."""
+    rows, is_inlier = np.asarray(rows, dtype=np.int64), np.asarray(is_inlier, dtype=bool)
+    d, off = np.zeros(rows.size), np.full(rows.size, np.inf)
+    c = rows[~is_inlier]
+    d[~is_inlier], off[~is_inlier] = window_match(uv[c], map_desc[c], kp, qdesc, radius_px)
+    if with_offset:
+        off[is_inlier] = inlier_offsets(uv, inlier_rows, inlier_kp, rows[is_inlier])
+    return d, off
+
+
+def _graded(model: DetectionModel, vis: Any, rows: np.ndarray, is_inlier: np.ndarray, distance: np.ndarray,
+            offset: np.ndarray | None) -> QueryEvidence:
     """Every inlier and every searched point with its outcome's likelihoods L1 = P(outcome | present),
     L0 = P(outcome | departed), written exactly as the filter reads an observation: a detection
     with P_M = 1 - L1, P_F = L0 where L1 >= L0 (the outcome speaks for the point), else a miss
     with P_M = L1, P_F = 1 - L0."""
-    rows = np.concatenate([inl_rows, cand])
-    offset = None if not model.uses_offset else np.r_[inl_off, owin]
-    out = model.outcomes(np.r_[np.ones(inl_rows.size, bool), np.zeros(cand.size, bool)],
-                         np.r_[np.zeros(inl_rows.size), dwin], offset)
+    out = model.outcomes(is_inlier, distance, offset)
     ai, si = model.bins(vis.angle_deg[rows], vis.scale[rows])
     l1 = np.asarray(model.p_outcome["present"], np.float64)[out, ai, si]
     l0 = np.asarray(model.p_outcome["departed"], np.float64)[out, ai, si]
@@ -838,15 +845,13 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         K, dist, size = query_intrinsics(pmap, ds, im)
         vis = visibility(pmap.xyz, views, np.asarray(loc.last_pose), K, dist, size, vis_conf)
         e = np.flatnonzero(vis.expected)
-        d, off = np.full(e.size, np.inf), np.full(e.size, np.inf)
         inl = np.isin(e, loc.last_inlier_rows)
-        d[inl] = 0.0
         if detector in ("guided", "graded"):
-            c = e[~inl]
-            d[~inl], off[~inl] = window_match(vis.uv[c], loc.desc[c], loc.last_match["kp"], loc.last_match["qdesc"],
-                                              base.radius_px)
-            if use_off:
-                off[inl] = inlier_offsets(vis.uv, loc.last_inlier_rows, loc.last_inlier_kp, e[inl])
+            d, off = search_rows(vis.uv, e, inl, loc.desc, loc.last_match["kp"], loc.last_match["qdesc"],
+                                 base.radius_px, loc.last_inlier_rows, getattr(loc, "last_inlier_kp", None),
+                                 with_offset=use_off)
+        else:  # inliers only: no search
+            d, off = np.where(inl, 0.0, np.inf), np.full(e.size, np.inf)
         ai, si = base.bins(vis.angle_deg[e], vis.scale[e])
         bins_all.append(ai * shape[1] + si)
         present_all.append(truth.present(im.time)[e])
@@ -887,8 +892,8 @@ def calibrate(pmap: Any, ds: Any, localize_conf: Any = None, feature_cache: str 
         nokp = np.bincount(b[pres & np.isinf(d)], minlength=n_bins).reshape(shape)
     else:
         detected = inl
-    n_vis = np.bincount(b[pres], minlength=int(np.prod(shape))).reshape(shape)
-    n_miss = np.bincount(b[pres & ~detected], minlength=int(np.prod(shape))).reshape(shape)
+    n_vis = np.bincount(b[pres], minlength=n_bins).reshape(shape)
+    n_miss = np.bincount(b[pres & ~detected], minlength=n_bins).reshape(shape)
     gone_vis, gone_det = int((~pres).sum()), int((~pres & detected).sum())
     overall = (n_miss.sum() + 1) / (n_vis.sum() + 2)
     table = np.where(n_vis >= min_count, (n_miss + 1) / (n_vis + 2), overall)

@@ -334,7 +334,10 @@ def test_guided_pruned_points_can_be_refound(guided, tmp_path):
 
 
 def test_window_distance_is_the_nearest_descriptor_inside_the_radius():
-    from reloc.evidence import window_distance
+    from reloc.evidence import window_match
+
+    def window_distance(*a, **kw):
+        return window_match(*a, **kw)[0]
 
     rng = np.random.default_rng(3)
     md = _unit(rng, 3)
