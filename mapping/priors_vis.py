@@ -210,6 +210,9 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
                    help="not in the paper: add a PX-pixel crop around each mask's box, encoded by the same backbone, "
                         "to its object query (0 = off, the default)")
     m.add_argument("--context-margin", type=float, metavar="F", help="context crop side = F x the box's longer side (2.5)")
+    m.add_argument("--surround", type=int, metavar="N",
+                   help="not in the paper: add the pooled tokens of a ring of N patch cells around each mask to its "
+                        "object query (0 = off, the default)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
     o.add_argument("--lr", type=float)
@@ -224,6 +227,11 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     o.add_argument("--lr-schedule", choices=("constant", "cosine"), help="constant (default) | cosine decay over the epochs")
     o.add_argument("--confidence-target", choices=("error", "label"),
                    help="error (default): 1 when the prediction is within δ of the label; label: the teacher's confidence")
+    o.add_argument("--color-jitter", type=float, metavar="S",
+                   help="photometric augmentation: log-normal brightness, contrast, saturation and channel gains "
+                        "of sigma S (0 = off, the default)")
+    o.add_argument("--channel-shuffle", type=float, metavar="P",
+                   help="permute a training image's colour channels with probability P (0 = off, the default)")
     o.add_argument("--seed", type=int)
     o.add_argument("--no-progress", action="store_true")
 
@@ -252,7 +260,7 @@ def _train_configs(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
         tcfg.update(PAPER)
     for flag, key in (("backbone", "backbone"), ("weights", "weights"), ("image_size", "image_size"),
                       ("adapters", "adapters"), ("lora_rank", "lora_rank"), ("context_crop", "context_crop"),
-                      ("context_margin", "context_margin")):
+                      ("context_margin", "context_margin"), ("surround", "surround")):
         if getattr(args, flag) is not None:
             mcfg[key] = getattr(args, flag)
     if args.weights is not None:
@@ -266,7 +274,7 @@ def _train_configs(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, 
     if args.mask_geometry is not None:
         mcfg["mask_geometry"] = args.mask_geometry
     for key in ("lr", "batch_size", "masks_per_image", "instances_per_epoch", "epochs", "patience", "val_fraction",
-                "balance", "lr_schedule", "confidence_target", "seed"):
+                "balance", "lr_schedule", "confidence_target", "color_jitter", "channel_shuffle", "seed"):
         if getattr(args, key) is not None:
             tcfg[key] = getattr(args, key)
     return mcfg, tcfg

@@ -3,10 +3,11 @@
 No DINOv2 weights can be downloaded on the machines this project is built on, so the model that
 ``presist priors vis`` and ``presist demo`` use by default is the paper's "no pretrained backbone"
 ablation at a CPU size: a 4-block ViT (patch 16, width 96) trained end to end on synthetic
-stores of other seeds than the one it is evaluated on, with two changes that make it learn the
-contexts at all in CPU-minutes: the training balances the masks by target (log-q25 bin), and the
-object query also sees the mask's own geometry (size and place on the patch grid; not in the
-paper's model). ``scripts/train_vis_default.py`` is the exact recipe of the shipped
+stores of other seeds than the one it is evaluated on, with changes that make it learn the
+contexts at all in CPU-minutes: the training balances the masks by target (log-q25 bin) and
+jitters the images' colours, and the object query also sees the mask's own geometry (size and
+place on the patch grid) and the ring of patch cells around it (neither is in the paper's
+model). ``scripts/train_vis_default.py`` is the exact recipe of the shipped
 ``persistence/data/vis_default.pt``.
 """
 from __future__ import annotations
@@ -28,6 +29,10 @@ OFFLINE_MODEL: dict[str, Any] = {
     "heads": 4,
     "hidden": 128,
     "mask_geometry": True,  # the mask's size and place: what a from-scratch backbone cannot learn in minutes
+    # The tokens of the cells around the mask (one cell, 16 px on the 240 x 320 input): with the
+    # colour jitter below, shoppers on the held-out seed-0 store went from 5.6-48x too long-lived
+    # to 2.6-4x, and items in a hand from 150-310x to 60-130x (README: PreSIST-Vis recipes).
+    "surround": 1,
 }
 
 OFFLINE_TRAIN: dict[str, Any] = {
@@ -47,6 +52,10 @@ OFFLINE_TRAIN: dict[str, Any] = {
     # 1.0 (every bin the same) places the rare contexts a bit better but shelf stock 2.6x short and
     # the priors' MAE / Brier worse than `table` (measured: README).
     "balance": 0.75,
+    # Every store has its own shirts, boxes and posters: without it the model remembers the few
+    # training shoppers' colours (measured: README, PreSIST-Vis recipes).
+    "color_jitter": 0.3,
+    "channel_shuffle": 0.5,
 }
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.

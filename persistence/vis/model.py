@@ -18,6 +18,11 @@ its tokens, averaged, are projected and added to the object query. On a 15x20 pa
 product in a hand covers a patch or two; the crop sees it at patch-sized detail next to what
 holds it (a hand, a cart's wire, a shelf edge).
 
+Optional (``surround``, not in the paper's model; the offline default uses it): the tokens of
+the ring of patch cells within ``surround`` cells of the mask (a dilation of its patch weights
+minus the mask), averaged, projected and added to the object query: what lies next to an object
+in a few cells, which the global cross-attention of a from-scratch backbone rarely finds.
+
 Targets are z1 = log q25, z2 = log(q75/q25 - 1), standardized with training statistics kept in
 the checkpoint; decoding q25 = e^ẑ1, q75 = q25 (1 + e^ẑ2) is ordered by construction.
 
@@ -92,6 +97,11 @@ class VisConfig(DictConfig):
     # pixels (a multiple of the patch), encoded by the same backbone, pooled, added to the query.
     context_crop: int = 0
     context_margin: float = 2.5  # crop side = this x the box's longer side (at least context_crop / 2 px)
+    # Addition (not in the paper): the mask's surroundings. 0 = off; else a ring of this many
+    # patch cells around the mask: its tokens, pooled, are added to the query. What lies next to
+    # an object (a shopper's arm beside a held item, a cart's wire around its contents) tells its
+    # context; the cross-attention could find it, a from-scratch backbone's rarely does.
+    surround: int = 0
 
     _error = VisError
 
@@ -109,6 +119,11 @@ class VisConfig(DictConfig):
                            f"{self.context_crop}, {self.context_margin}")
         if self.context_crop and (self.dense or self.masked_only):
             raise VisError("context_crop adds the mask's surroundings to the per-mask object query; the dense "
+                           "ablation has no such query and masked_only must not see the scene: turn one of them off")
+        if self.surround < 0:
+            raise VisError(f"surround must be >= 0 patch cells (0 = off), got {self.surround}")
+        if self.surround and (self.dense or self.masked_only):
+            raise VisError("surround adds the mask's surroundings to the per-mask object query; the dense "
                            "ablation has no such query and masked_only must not see the scene: turn one of them off")
         if self.pretrained and not self.weights:
             raise VisError(
@@ -188,6 +203,17 @@ def mask_geometry(weights: torch.Tensor) -> torch.Tensor:
     sy = (py @ ys**2 - cy**2).clamp_min(0).sqrt().clamp_min(1.0 / gh)
     sx = (px @ xs**2 - cx**2).clamp_min(0).sqrt().clamp_min(1.0 / gw)
     return torch.stack([torch.log(mass / (gh * gw)), cx, cy, torch.log(sx), torch.log(sy)], dim=1)
+
+
+def surround_weights(weights: torch.Tensor, radius: int) -> torch.Tensor:
+    """(M, gh, gw) soft patch weights -> (M, gh, gw) weights of the ring of cells within
+    ``radius`` cells of the mask (a dilation, max over the neighbourhood) minus the mask itself,
+    each summing to 1 (all zero where the mask leaves no cell around it)."""
+    from torch.nn import functional as F
+
+    dil = F.max_pool2d(weights[:, None], 2 * radius + 1, stride=1, padding=radius)[:, 0]
+    ring = (dil - weights).clamp_min(0)
+    return ring / ring.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
 def crop_boxes(image: torch.Tensor, boxes: torch.Tensor, size: int, margin: float) -> torch.Tensor:
@@ -293,6 +319,7 @@ class VisModel(nn.Module):
         if cfg.context_crop and cfg.context_crop % self.patch[0] + cfg.context_crop % self.patch[1]:
             raise VisError(f"context_crop {cfg.context_crop} must be a multiple of the backbone's patch {self.patch}")
         self.crop_proj = (nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim)) if cfg.context_crop else None)
+        self.surround_proj = (nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim)) if cfg.surround else None)
         self.head = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, 3))
         # Start at the training mean (standardized 0) and confidence 0.5: a random last layer starts
         # O(1) away, and Adam's ~lr-sized steps take thousands of steps to walk that back.
@@ -385,6 +412,9 @@ class VisModel(nn.Module):
             if crop is None:
                 raise VisError("this model takes a context crop per mask (crop_features) and got none")
             q = q + self.crop_proj(crop)
+        if self.surround_proj is not None:
+            ring = surround_weights(weights.to(tokens.device, torch.float32), self.cfg.surround)
+            q = q + self.surround_proj(ring.reshape(m, -1) @ tokens)
         ctx = self._attend(q[None], tokens[None])[0]
         return self.head(q + ctx)
 

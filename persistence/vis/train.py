@@ -19,6 +19,8 @@ constant or cosine lr. Validation on whole held-out images; the best epoch's wei
 training stops after ``patience`` epochs without improvement. After every epoch the whole state
 (model, optimizer, epoch, best weights, history) is saved next to the output, so an interrupted
 run resumes where it stopped; epoch ``e`` draws from ``seed + e``, so resuming changes nothing.
+Augmentation: horizontal mirroring (``hflip``) and, optionally, photometric jitter
+(``color_jitter``, ``channel_shuffle``; drawn from the same stream, only when on).
 """
 from __future__ import annotations
 
@@ -64,6 +66,13 @@ class TrainConfig(DictConfig):
     # small batches instead of jumping between minibatch optima; early stopping still applies)
     lr_schedule: str = "constant"
     hflip: bool = True  # mirror images (and their masks) half of the time
+    # Photometric augmentation, per training image: log-normal brightness, contrast, saturation
+    # and per-channel gains of this sigma (0 = off), and the colour channels permuted with
+    # probability ``channel_shuffle``. Why: a store's shirts, boxes and posters have their own
+    # colours, and a from-scratch backbone remembers the colours of the few shoppers it saw
+    # rather than their shape.
+    color_jitter: float = 0.0
+    channel_shuffle: float = 0.0
     # Target balancing: a mask weighs count(its log-q25 bin)^-balance (bins of ``balance_bin``
     # natural-log units over the training masks, mean weight 1). 0 = off (every image equally
     # likely, masks averaged within it). With one context holding most masks (shelf stock: 86 %
@@ -85,6 +94,9 @@ class TrainConfig(DictConfig):
                 raise VisError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or len(self.huber_delta) != 2 or min(self.huber_delta) <= 0:
             raise VisError("lr and both huber_delta values must be > 0")
+        if self.color_jitter < 0 or not 0.0 <= self.channel_shuffle <= 1.0:
+            raise VisError(f"color_jitter must be >= 0 and channel_shuffle a probability in [0, 1], got "
+                           f"{self.color_jitter}, {self.channel_shuffle}")
         if not 0.0 <= self.balance <= 1.0 or self.balance_bin <= 0:
             raise VisError(f"balance must be in [0, 1] (0 = off, 1 = every log-q25 bin weighs the same) and "
                            f"balance_bin > 0, got {self.balance}, {self.balance_bin}")
@@ -111,13 +123,22 @@ def state_path(out: str | os.PathLike[str]) -> Path:
     return out.with_name(out.name + ".train-state")
 
 
+# Options added after checkpoints were shipped: at these values they change nothing, and leaving
+# them out of the fingerprint keeps older finished trainings recognised.
+_LATER_DEFAULTS: dict[str, Any] = {"surround": 0, "color_jitter": 0.0, "channel_shuffle": 0.0}
+
+
 def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig) -> str:
+    def items(d: dict[str, Any], free: tuple[str, ...] = ()) -> list[tuple[str, Any]]:
+        return sorted((k, v) for k, v in d.items()
+                      if k not in free and not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k]))
+
     h = hashlib.sha1()
-    h.update(repr(sorted(mcfg.to_dict().items())).encode())
+    h.update(repr(items(mcfg.to_dict())).encode())
     # epochs / patience may change between runs: more epochs continue a finished training (not
     # with the cosine schedule, whose every step depends on the number of epochs).
     free = ("patience",) if tcfg.lr_schedule == "cosine" else ("epochs", "patience")
-    h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in free)).encode())
+    h.update(repr(items(tcfg.to_dict(), free)).encode())
     for im in images:
         h.update(im.name.encode())
         h.update(np.ascontiguousarray(im.z).tobytes())
@@ -170,11 +191,14 @@ def balance_weights(train: Sequence[VisImage], others: Sequence[VisImage], tcfg:
 def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]], stats_t: tuple[torch.Tensor, torch.Tensor],
                 tcfg: TrainConfig, device: torch.device, cache: _TokenCache | None = None,
                 weights: dict[int, np.ndarray] | None = None,
-                outputs: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                outputs: list[torch.Tensor] | None = None,
+                colors: list[np.ndarray] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     mean, std = stats_t
     delta = torch.tensor(tcfg.huber_delta, device=device)
     losses, reg_parts, conf_parts = [], [], []
     imgs = torch.stack([torch.from_numpy(im.image) for im, _, _ in batch]).to(device)
+    if colors is not None:
+        imgs = recolor(imgs, colors)
     flips = [f for _, _, f in batch]
     if any(flips):
         imgs = torch.stack([im.flip(-1) if f else im for im, f in zip(imgs, flips)])
@@ -224,6 +248,32 @@ def _batch_loss(model: VisModel, batch: list[tuple[VisImage, np.ndarray, bool]],
         conf_parts.append(float(conf.detach().mean()))
     loss = torch.stack(losses).mean()  # every image weighs the same
     return loss, {"reg": float(np.mean(reg_parts)), "conf": float(np.mean(conf_parts))}
+
+
+def color_params(rng: np.random.Generator, tcfg: TrainConfig) -> np.ndarray:
+    """One training image's photometric augmentation: (7,) = log brightness, log contrast,
+    log saturation, three log channel gains, and the channel permutation's index (0 = none)."""
+    s = tcfg.color_jitter
+    logs = rng.normal(0.0, s, size=6) if s > 0 else np.zeros(6)
+    perm = int(rng.integers(1, 6)) if tcfg.channel_shuffle > 0 and rng.random() < tcfg.channel_shuffle else 0
+    return np.append(logs, perm)
+
+
+_PERMS = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+
+
+def recolor(imgs: torch.Tensor, params: list[np.ndarray]) -> torch.Tensor:
+    """(B, 3, H, W) images in [0, 255] and B ``color_params`` -> float images in [0, 255]."""
+    out = []
+    for x, p in zip(imgs.float(), params):
+        b, c, sat, *gain, perm = (float(v) for v in p)
+        x = x[list(_PERMS[int(perm)])] * torch.tensor(np.exp(gain), dtype=torch.float32, device=x.device).view(3, 1, 1)
+        gray = x.mean(dim=0, keepdim=True)
+        x = gray + math.exp(sat) * (x - gray)
+        m = x.mean()
+        x = (m + math.exp(c) * (x - m)) * math.exp(b)
+        out.append(x.clamp(0.0, 255.0))
+    return torch.stack(out)
 
 
 def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainConfig, device: torch.device,
@@ -318,6 +368,9 @@ def train(
             f"({sum(im.n_masks for im in tr)} / {sum(im.n_masks for im in va)} masks), "
             f"{n_trainable:,} trainable parameters, device {dev}")
     cache = _TokenCache(model, dev) if _frozen_backbone(model) else None
+    if cache is not None and (tcfg.color_jitter > 0 or tcfg.channel_shuffle > 0):
+        raise VisError("color_jitter / channel_shuffle recolour the images the backbone sees, but a frozen backbone "
+                       "(adapters none) encodes each image once: use adapters lora or full, or turn them off")
     if start_epoch == 0:
         # The zero-initialised head predicts the training mean: the loss to beat.
         base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal)
@@ -343,13 +396,16 @@ def train(
                 k = min(tcfg.masks_per_image, im.n_masks)
                 sel = np.sort(rng.choice(im.n_masks, size=k, replace=False))
                 batch.append((im, sel, bool(tcfg.hflip and rng.random() < 0.5)))
+            # Drawn only when on, so that runs without it keep their random stream.
+            colors = ([color_params(rng, tcfg) for _ in batch] if tcfg.color_jitter > 0 or tcfg.channel_shuffle > 0
+                      else None)
             step = epoch * steps + len(run_loss)
             lr = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
             if tcfg.lr_schedule == "cosine":
                 lr *= 0.5 * (1.0 + math.cos(math.pi * step / (tcfg.epochs * steps)))
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev, cache, bal)
+            loss, _ = _batch_loss(model, batch, stats_t, tcfg, dev, cache, bal, colors=colors)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

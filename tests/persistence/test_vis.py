@@ -337,3 +337,96 @@ def test_context_crop_config_errors() -> None:
         VisConfig.from_dict({**MICRO, "context_crop": 16, "context_margin": 0})
     with pytest.raises(VisError, match="multiple of the backbone's patch"):
         VisModel(VisConfig.from_dict({**MICRO, "context_crop": 12}))
+
+
+def test_surround_weights_are_the_ring_around_the_mask() -> None:
+    from persistence.vis.model import surround_weights
+
+    w = torch.zeros(3, 5, 6)
+    w[0, 2, 2] = 1.0  # one whole cell: its 8 neighbours, 1/8 each
+    w[1] = 1.0  # the whole grid: nothing around it
+    w[2, 0, 0], w[2, 0, 1] = 0.25, 1.0  # at the corner, fractions: dilation takes the neighbourhood's max
+    r = surround_weights(w, 1)
+    expect = torch.zeros(5, 6)
+    expect[1:4, 1:4] = 1 / 8
+    expect[2, 2] = 0
+    torch.testing.assert_close(r[0], expect)
+    assert torch.equal(r[1], torch.zeros(5, 6))
+    ring = torch.zeros(5, 6)
+    ring[0, 0], ring[0, 2], ring[1, :3] = 0.75, 1.0, 1.0
+    torch.testing.assert_close(r[2], ring / ring.sum())
+    torch.testing.assert_close(surround_weights(w.flip(-1), 1), r.flip(-1))  # mirrors with the image
+    r2 = surround_weights(w[:1], 2)
+    assert (r2[0] > 0).sum() == 5 * 5 - 1 and r2[0, 2, 2] == 0
+
+
+SURROUND = {**MICRO, "surround": 1, "mask_geometry": True}
+
+
+def test_surround_reaches_the_query_from_the_ring_only(tmp_path) -> None:
+    """With the cross-attention silenced (its output projection zeroed), a mask's prediction
+    depends on its own cells and its ring: a token in the ring changes it, a token farther away
+    does not; the same model without ``surround`` ignores the ring too. Round trip."""
+    torch.manual_seed(0)
+    model = VisModel(VisConfig.from_dict(SURROUND)).eval()
+    torch.nn.init.normal_(model.head[-1].weight)
+    torch.nn.init.zeros_(model.attn.out_proj.weight)
+    gh, gw = model.grid
+    tokens = torch.randn(gh * gw, model.backbone.embed_dim)
+    w = torch.zeros(1, gh, gw)
+    w[0, 2, 2] = 1.0
+    ring_cell, far_cell = 3 * gw + 3, 5 * gw + 7
+    with torch.no_grad():
+        out = model.forward_tokens(tokens, w)
+        for cell, changes in ((ring_cell, True), (far_cell, False)):
+            t2 = tokens.clone()
+            t2[cell] = torch.randn(t2.shape[1]) * 5  # (not a constant shift: the LayerNorms remove those)
+            assert torch.allclose(out, model.forward_tokens(t2, w)) is not changes, cell
+        plain = VisModel(VisConfig.from_dict({**SURROUND, "surround": 0})).eval()
+        plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("surround_proj")})
+        t2 = tokens.clone()
+        t2[ring_cell] = torch.randn(t2.shape[1]) * 5
+        torch.testing.assert_close(plain.forward_tokens(tokens, w), plain.forward_tokens(t2, w))
+    path = tmp_path / "s.pt"
+    save_checkpoint(path, model, TargetStats())
+    back, _, doc = load_model(path)
+    assert doc["config"]["surround"] == 1
+    with torch.no_grad():
+        torch.testing.assert_close(back.forward_tokens(tokens, w), out)
+
+
+def test_surround_config_errors() -> None:
+    with pytest.raises(VisError, match="surround must be >= 0"):
+        VisConfig.from_dict({**MICRO, "surround": -1})
+    with pytest.raises(VisError, match="dense ablation"):
+        VisConfig.from_dict({**MICRO, "surround": 1, "dense": True})
+    with pytest.raises(VisError, match="masked_only"):
+        VisConfig.from_dict({**MICRO, "surround": 1, "masked_only": True})
+
+
+def test_recolor_identity_permutation_and_range() -> None:
+    from persistence.vis.train import TrainConfig, color_params, recolor
+
+    img = torch.from_numpy(_scene()[0].transpose(2, 0, 1).copy())[None]
+    ident = np.zeros(7)
+    torch.testing.assert_close(recolor(img, [ident]), img.float())
+    perm = ident.copy()
+    perm[6] = 5  # (2, 1, 0): RGB -> BGR
+    torch.testing.assert_close(recolor(img, [perm])[0], img[0].flip(0).float())
+    strong = np.array([1.0, 1.0, 1.0, 1.0, -1.0, 0.5, 3])
+    out = recolor(img, [strong])
+    assert out.min() >= 0 and out.max() <= 255 and not torch.allclose(out, img.float())
+    gray = np.zeros(7)
+    gray[2] = -50.0  # saturation ~0: every channel the pixel's mean
+    g = recolor(img, [gray])[0]
+    torch.testing.assert_close(g[0], g[1])
+    torch.testing.assert_close(g[0], img[0].float().mean(dim=0), atol=1e-3, rtol=0)
+    cfg = TrainConfig(color_jitter=0.3, channel_shuffle=1.0)
+    a, b = (color_params(np.random.default_rng(4), cfg) for _ in range(2))
+    np.testing.assert_array_equal(a, b)
+    assert 1 <= a[6] <= 5  # shuffle probability 1: never the identity permutation
+    assert not color_params(np.random.default_rng(4), TrainConfig()).any()
+    with pytest.raises(VisError, match="channel_shuffle"):
+        TrainConfig(channel_shuffle=1.5)
+    with pytest.raises(VisError, match="color_jitter"):
+        TrainConfig(color_jitter=-0.1)

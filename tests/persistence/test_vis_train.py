@@ -204,3 +204,54 @@ def test_context_crop_trains_through_the_cli_and_predicts(tiny, tmp_path, capsys
     recs = read_priors(priors)
     assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
     assert all(r.q75 > r.q25 > 0 and np.isfinite(r.q25) for r in recs)
+
+
+def test_surround_and_colour_augmentation_train_through_the_cli(tiny, tmp_path, capsys) -> None:
+    """`--surround`, `--color-jitter`, `--channel-shuffle` reach the configs; the ring branch's
+    weights move; the augmentation changes the trained weights (same seed, same draws otherwise);
+    with a frozen backbone the augmentation is refused (it would be silently lost)."""
+    from persistence.vis import load_model
+
+    _, ds, pr, images = tiny
+    base = ["vis", "train", str(ds), "--priors", str(pr), "--offline", "--image-size", "48,64", "--epochs", "1",
+            "--instances-per-epoch", "64", "--batch-size", "32", "--surround", "1", "--no-progress", "--threads", "1"]
+    plain, aug = tmp_path / "plain.pt", tmp_path / "aug.pt"
+    # --offline trains with the augmentation: the plain run turns it off.
+    assert cli.main([*base, "--out", str(plain), "--color-jitter", "0", "--channel-shuffle", "0"]) == 0, \
+        capsys.readouterr().err
+    assert cli.main([*base, "--out", str(aug), "--color-jitter", "0.3", "--channel-shuffle", "0.5"]) == 0
+    m_plain, _, doc_plain = load_model(plain)
+    m_aug, _, doc = load_model(aug)
+    assert doc["config"]["surround"] == 1 and doc_plain["train_config"]["color_jitter"] == 0
+    assert doc["train_config"]["color_jitter"] == 0.3 and doc["train_config"]["channel_shuffle"] == 0.5
+    assert doc_plain["fingerprint"] != doc["fingerprint"]
+    torch.manual_seed(doc["train_config"]["seed"])
+    init = VisModel(VisConfig.from_dict(doc["config"]))
+    assert not torch.equal(init.surround_proj[1].weight, m_aug.surround_proj[1].weight)
+    assert not torch.equal(m_plain.surround_proj[1].weight, m_aug.surround_proj[1].weight)
+    frozen = {**MICRO, "adapters": "none"}
+    with pytest.raises(VisError, match="frozen backbone"):
+        train(images[:2], tmp_path / "f.pt", frozen, {**TRAIN, "epochs": 1, "color_jitter": 0.2}, device="cpu",
+              progress=False, log=lambda s: None)
+
+
+def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
+    """A finished training from before `surround` / `color_jitter` / `channel_shuffle` existed is
+    still recognised (reused, not retrained): at their off values they are not hashed."""
+    import hashlib
+
+    from persistence.vis.train import TrainConfig, _fingerprint
+
+    images = tiny[3][:3]
+    mcfg, tcfg = VisConfig.from_dict(MICRO), TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine"})
+    later = ("surround", "color_jitter", "channel_shuffle")
+    h = hashlib.sha1()  # the fingerprint as it was computed before these options
+    h.update(repr(sorted((k, v) for k, v in mcfg.to_dict().items() if k not in later)).encode())
+    h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in (*later, "patience"))).encode())
+    for im in images:
+        h.update(im.name.encode())
+        h.update(np.ascontiguousarray(im.z).tobytes())
+        h.update(np.ascontiguousarray(im.weights[:, ::4, ::4]).tobytes())
+    assert _fingerprint(images, mcfg, tcfg) == h.hexdigest()
+    on = TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine", "color_jitter": 0.1})
+    assert _fingerprint(images, mcfg, on) != h.hexdigest()
