@@ -212,7 +212,7 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     m.add_argument("--context-margin", type=float, metavar="F", help="context crop side = F x the box's longer side (2.5)")
     m.add_argument("--surround", type=int, metavar="N",
                    help="not in the paper: add the pooled tokens of a ring of N patch cells around each mask to its "
-                        "object query (0 = off, the default)")
+                        "object query (0 = off, the default; --offline: 1)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
     o.add_argument("--lr", type=float)
@@ -229,9 +229,9 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
                    help="error (default): 1 when the prediction is within δ of the label; label: the teacher's confidence")
     o.add_argument("--color-jitter", type=float, metavar="S",
                    help="photometric augmentation: log-normal brightness, contrast, saturation and channel gains "
-                        "of sigma S (0 = off, the default)")
+                        "of sigma S (0 = off, the default; --offline: 0.3)")
     o.add_argument("--channel-shuffle", type=float, metavar="P",
-                   help="permute a training image's colour channels with probability P (0 = off, the default)")
+                   help="permute a training image's colour channels with probability P (0 = off, the default; --offline: 0.5)")
     o.add_argument("--seed", type=int)
     o.add_argument("--no-progress", action="store_true")
 
