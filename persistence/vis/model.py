@@ -117,14 +117,12 @@ class VisConfig(DictConfig):
         if self.context_crop < 0 or self.context_margin <= 0:
             raise VisError(f"context_crop must be >= 0 (0 = off) and context_margin > 0, got "
                            f"{self.context_crop}, {self.context_margin}")
-        if self.context_crop and (self.dense or self.masked_only):
-            raise VisError("context_crop adds the mask's surroundings to the per-mask object query; the dense "
-                           "ablation has no such query and masked_only must not see the scene: turn one of them off")
         if self.surround < 0:
             raise VisError(f"surround must be >= 0 patch cells (0 = off), got {self.surround}")
-        if self.surround and (self.dense or self.masked_only):
-            raise VisError("surround adds the mask's surroundings to the per-mask object query; the dense "
-                           "ablation has no such query and masked_only must not see the scene: turn one of them off")
+        for name in ("context_crop", "surround"):
+            if getattr(self, name) and (self.dense or self.masked_only):
+                raise VisError(f"{name} adds the mask's surroundings to the per-mask object query; the dense "
+                               "ablation has no such query and masked_only must not see the scene: turn one of them off")
         if self.pretrained and not self.weights:
             raise VisError(
                 f"backbone {self.backbone!r}: pretrained weights come from a local file only (no model hub here); "
@@ -399,7 +397,8 @@ class VisModel(nn.Module):
         """One image's patch tokens (P, D), its masks' patch weights (M, gh, gw) and, with a context
         crop, the masks' pooled crop tokens (M, D) (``crop_features``) -> (M, 3)."""
         m = weights.shape[0]
-        w = weights.reshape(m, -1).to(tokens.device, torch.float32)
+        wf = weights.to(tokens.device, torch.float32)
+        w = wf.reshape(m, -1)
         w = w / w.sum(dim=1, keepdim=True)
         if self.cfg.dense:
             # Ablation: every patch predicts for itself (with the scene context), then the mask pools.
@@ -407,13 +406,13 @@ class VisModel(nn.Module):
             return w @ per_patch
         q = w @ tokens  # (M, D) object queries
         if self.geometry is not None:
-            q = q + self.geometry(mask_geometry(weights.to(tokens.device, torch.float32)))
+            q = q + self.geometry(mask_geometry(wf))
         if self.crop_proj is not None:
             if crop is None:
                 raise VisError("this model takes a context crop per mask (crop_features) and got none")
             q = q + self.crop_proj(crop)
         if self.surround_proj is not None:
-            ring = surround_weights(weights.to(tokens.device, torch.float32), self.cfg.surround)
+            ring = surround_weights(wf, self.cfg.surround)
             q = q + self.surround_proj(ring.reshape(m, -1) @ tokens)
         ctx = self._attend(q[None], tokens[None])[0]
         return self.head(q + ctx)

@@ -101,6 +101,11 @@ class TrainConfig(DictConfig):
             raise VisError(f"balance must be in [0, 1] (0 = off, 1 = every log-q25 bin weighs the same) and "
                            f"balance_bin > 0, got {self.balance}, {self.balance_bin}")
 
+    @property
+    def recolors(self) -> bool:
+        """Whether training images get the photometric augmentation."""
+        return self.color_jitter > 0 or self.channel_shuffle > 0
+
     def to_dict(self) -> dict[str, Any]:
         d = super().to_dict()
         d["huber_delta"] = list(self.huber_delta)
@@ -368,7 +373,7 @@ def train(
             f"({sum(im.n_masks for im in tr)} / {sum(im.n_masks for im in va)} masks), "
             f"{n_trainable:,} trainable parameters, device {dev}")
     cache = _TokenCache(model, dev) if _frozen_backbone(model) else None
-    if cache is not None and (tcfg.color_jitter > 0 or tcfg.channel_shuffle > 0):
+    if cache is not None and tcfg.recolors:
         raise VisError("color_jitter / channel_shuffle recolour the images the backbone sees, but a frozen backbone "
                        "(adapters none) encodes each image once: use adapters lora or full, or turn them off")
     if start_epoch == 0:
@@ -397,8 +402,7 @@ def train(
                 sel = np.sort(rng.choice(im.n_masks, size=k, replace=False))
                 batch.append((im, sel, bool(tcfg.hflip and rng.random() < 0.5)))
             # Drawn only when on, so that runs without it keep their random stream.
-            colors = ([color_params(rng, tcfg) for _ in batch] if tcfg.color_jitter > 0 or tcfg.channel_shuffle > 0
-                      else None)
+            colors = [color_params(rng, tcfg) for _ in batch] if tcfg.recolors else None
             step = epoch * steps + len(run_loss)
             lr = tcfg.lr * min(1.0, (step + 1) / max(tcfg.warmup_steps, 1))
             if tcfg.lr_schedule == "cosine":
