@@ -353,11 +353,12 @@ def _parse_pose(value: Any) -> np.ndarray | None | str:
     return a
 
 
-def load(path: str | os.PathLike, check_files: bool = True) -> Dataset:
+def load(path: str | os.PathLike, check_files: bool = True, tracks: bool = True) -> Dataset:
     """Load and validate a dataset; raises DatasetError listing every problem.
 
     ``check_files`` also checks that every image exists and every mask matches its
     image's size and lists all its ids in the JSON (reads headers and mask PNGs).
+    ``tracks=False`` never opens tracks.jsonl (the ground truth): for stages that must not see it.
     """
     root = Path(path)
     problems: list[str] = []
@@ -428,8 +429,9 @@ def load(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     if not images and not any(p.startswith("images.jsonl") for p in problems):
         problems.append("images.jsonl: no images listed")
 
+    read_tracks = tracks
     tracks: dict[str, Track] = {}
-    if (root / "tracks.jsonl").exists():
+    if read_tracks and (root / "tracks.jsonl").exists():
         known = {f.name for f in Track.__dataclass_fields__.values()} - {"extra"}
         for lineno, row in read_jsonl_objects(root / "tracks.jsonl", "tracks.jsonl", problems):
             where = f"tracks.jsonl:{lineno}"

@@ -17,7 +17,7 @@ from presist.mapping.stage_cli import run_stage
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("presist.mapping.synth.cli", "generate the synthetic multi-day grocery store dataset"),
     "priors": ("presist.mapping.priors", "predict per-mask survival priors (q25, q75) -> priors.jsonl"),
-    "vis": ("presist.mapping.priors_vis", "PreSIST-Vis: train the vision-only prior predictor (vis train) -> checkpoint"),
+    "vis": ("presist.reloc.vis_cli", "PreSIST-Vis: train the vision-only prior predictor, predict, adapt it to a map's evidence"),
     "map": ("presist.mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "attach": ("presist.mapping.attach", "persistence for an existing COLMAP / hloc model (no SfM) -> MAPDIR"),
     "localize": ("presist.reloc.localize_cli", "localize query images with survival pruning + EPnP RANSAC"),

@@ -18,7 +18,7 @@ import torch
 from presist.persistence.atomic import atomic_write_bytes
 from presist.persistence.vis.model import TargetStats, VisConfig, VisError, VisModel
 
-__all__ = ["FORMAT", "VERSION", "load_checkpoint", "load_model", "save_checkpoint", "versions"]
+__all__ = ["FORMAT", "VERSION", "file_sha1", "load_checkpoint", "load_model", "save_checkpoint", "versions"]
 
 FORMAT = "presist-vis"
 VERSION = 1
@@ -29,6 +29,17 @@ def versions() -> dict[str, str]:
 
     # str(): torch.__version__ is a TorchVersion, which weights_only loading refuses.
     return {"torch": str(torch.__version__), "timm": str(timm.__version__), "format": f"{FORMAT}/{VERSION}"}
+
+
+def file_sha1(path: str | os.PathLike[str]) -> str:
+    """SHA-1 of a file (hex), read in chunks: a backbone weights file is ~1 GB."""
+    import hashlib
+
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def model_state(model: VisModel) -> dict[str, torch.Tensor]:

@@ -15,7 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_MODEL", "OFFLINE_TRAIN", "TRAIN_SEEDS"]
+__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES", "TRAIN_SEEDS",
+           "VAL_SEEDS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
 
@@ -48,6 +49,10 @@ OFFLINE_TRAIN: dict[str, Any] = {
     # the same recipe); on the held-out store carts went 18x -> 3.5x -> 2.3x too long-lived.
     "epochs": 300,
     "patience": 200,  # no early stop: the cosine lr is small at the end and the best epoch is kept
+    # The kept epoch: the lowest balanced validation loss on a store never trained on (VAL_SEEDS).
+    # Not the plain median |log q25 error|: 86 % of a store's masks are shelf stock, so it is shelf
+    # stock's error, and the training mean (epoch 0) scores 0.15 on it while placing no other context.
+    "select": "loss",
     # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
     # 1.0 (every bin the same) places the rare contexts a bit better but shelf stock 2.6x short and
     # the priors' MAE / Brier worse than `table` (measured: CHANGELOG.md, 0.1.0).
@@ -58,5 +63,15 @@ OFFLINE_TRAIN: dict[str, Any] = {
     "channel_shuffle": 0.5,
 }
 
+# The labels: `presist priors oracle`, the true remaining life at each image's time (what the paper
+# predicts and `presist eval` scores); 0.1.0 trained on `oracle-context` (lifetimes from
+# placement), which overstates the life left of objects whose lifetimes age. Either way the model is
+# supervised on the synthetic generator's truth, and its card (checkpoint metadata) says so.
+OFFLINE_LABEL = "oracle"
+
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
 TRAIN_SEEDS = (1, 2, 3)
+# The validation store (never trained on): early stopping on random frames of the training stores
+# sees near-duplicates of its training frames. OFFLINE_VAL_IMAGES of its images, evenly spaced.
+VAL_SEEDS = (4,)
+OFFLINE_VAL_IMAGES = 80

@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from presist.persistence.vis.checkpoint import load_model
+from presist.persistence.vis.checkpoint import file_sha1, load_model
 from presist.persistence.vis.data import VisImage, prepare_image
-from presist.persistence.vis.model import TargetStats, VisModel, decode
+from presist.persistence.vis.model import TargetStats, VisError, VisModel, decode
 
 __all__ = ["Prediction", "VisPredictor"]
 
@@ -30,6 +30,16 @@ class VisPredictor:
         self.model: VisModel
         self.stats: TargetStats
         self.model, self.stats, self.doc = load_model(checkpoint, weights)
+        # The frozen pretrained backbone is not in the checkpoint: its weights file is part of the
+        # model, and another file under the same name would silently predict something else.
+        self.weights_sha1: str | None = None
+        if self.model.cfg.pretrained and self.model.cfg.weights:
+            self.weights_sha1 = file_sha1(self.model.cfg.weights)
+            want = (self.doc.get("card") or {}).get("backbone_weights_sha1")
+            if want and want != self.weights_sha1:
+                raise VisError(f"checkpoint {checkpoint} was trained with backbone weights of SHA-1 {want[:16]}, but "
+                               f"{self.model.cfg.weights} has {self.weights_sha1[:16]}: pass the weights file it was "
+                               "trained with (--weights PATH)")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model.to(self.device)
         self.checkpoint = str(checkpoint)

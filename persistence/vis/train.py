@@ -42,7 +42,10 @@ from presist.persistence.vis.checkpoint import load_checkpoint, model_state, sav
 from presist.persistence.vis.data import VisImage, split_by_image
 from presist.persistence.vis.model import TargetStats, VisConfig, VisError, VisModel, flip_boxes
 
-__all__ = ["PAPER", "TrainConfig", "TrainResult", "balance_weights", "state_path", "train"]
+__all__ = ["PAPER", "SELECT", "TrainConfig", "TrainResult", "balance_weights", "state_path", "train"]
+
+# Stopping rules (TrainConfig.select) -> the history column each one minimizes (None: the last epoch).
+SELECT: dict[str, str | None] = {"loss": "val_loss", "median": "val_median_abs_log_q25", "last": None}
 
 # The paper's values (PreSIST-Vis on DINOv2 ViT-L with LoRA); the defaults below are CPU-sized.
 PAPER: dict[str, Any] = {"lr": 1e-5, "batch_size": 32, "instances_per_epoch": 64_000, "epochs": 100, "patience": 10}
@@ -57,7 +60,13 @@ class TrainConfig(DictConfig):
     instances_per_epoch: int = 1024
     epochs: int = 20
     patience: int = 10  # epochs without validation gain before stopping
-    val_fraction: float = 0.15
+    val_fraction: float = 0.15  # random whole images held out, when no validation images are given
+    # The epoch kept (and what ``patience`` counts): "loss" = the lowest validation loss (balanced
+    # when ``balance`` > 0: the training objective, every log-q25 bin weighed as in training);
+    # "median" = the lowest median |log q25 error| over the validation masks (plain: on a store
+    # 86 % shelf stock it is shelf stock's error, and the training mean already scores well);
+    # "last" = the last epoch (no early stop). Every epoch's history records all of them.
+    select: str = "loss"
     huber_delta: tuple[float, float] = (1.0, 1.0)  # per target, standardized units
     confidence_weight: float = 0.2
     confidence_target: str = "error"  # error | label
@@ -87,6 +96,8 @@ class TrainConfig(DictConfig):
         self.huber_delta = tuple(float(v) for v in self.huber_delta)  # type: ignore[assignment]
         if self.lr_schedule not in ("constant", "cosine"):
             raise VisError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if self.select not in SELECT:
+            raise VisError(f"select must be one of {', '.join(SELECT)}, got {self.select!r}")
         if self.confidence_target not in ("error", "label"):
             raise VisError(f"confidence_target must be 'error' or 'label', got {self.confidence_target!r}")
         for name in ("batch_size", "masks_per_image", "instances_per_epoch", "epochs"):
@@ -130,10 +141,11 @@ def state_path(out: str | os.PathLike[str]) -> Path:
 
 # Options added after checkpoints were shipped: at these values they change nothing, and leaving
 # them out of the fingerprint keeps older finished trainings recognised.
-_LATER_DEFAULTS: dict[str, Any] = {"surround": 0, "color_jitter": 0.0, "channel_shuffle": 0.0}
+_LATER_DEFAULTS: dict[str, Any] = {"surround": 0, "color_jitter": 0.0, "channel_shuffle": 0.0, "select": "loss"}
 
 
-def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig) -> str:
+def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig,
+                 val_images: Sequence[VisImage] | None = None) -> str:
     def items(d: dict[str, Any], free: tuple[str, ...] = ()) -> list[tuple[str, Any]]:
         return sorted((k, v) for k, v in d.items()
                       if k not in free and not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k]))
@@ -144,10 +156,16 @@ def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig)
     # with the cosine schedule, whose every step depends on the number of epochs).
     free = ("patience",) if tcfg.lr_schedule == "cosine" else ("epochs", "patience")
     h.update(repr(items(tcfg.to_dict(), free)).encode())
-    for im in images:
-        h.update(im.name.encode())
-        h.update(np.ascontiguousarray(im.z).tobytes())
-        h.update(np.ascontiguousarray(im.weights[:, ::4, ::4]).tobytes())
+    def add(ims: Sequence[VisImage]) -> None:
+        for im in ims:
+            h.update(im.name.encode())
+            h.update(np.ascontiguousarray(im.z).tobytes())
+            h.update(np.ascontiguousarray(im.weights[:, ::4, ::4]).tobytes())
+
+    add(images)
+    if val_images is not None:  # a validation set of its own (split by store); absent: the older hash
+        h.update(b"\0validation\0")
+        add(val_images)
     return h.hexdigest()
 
 
@@ -286,7 +304,7 @@ def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainC
     """Validation loss: mean over images; balanced, the weighted mean over all masks (the training
     objective, so that the kept epoch is not the one that predicts the dominant context best)."""
     model.eval()
-    vals, wsum, logerr = [], [], []
+    vals, wsum, errs, mw = [], [], [], []
     with torch.no_grad():
         for im in images:
             sel = np.arange(im.n_masks)
@@ -295,9 +313,21 @@ def _evaluate(model: VisModel, images: Sequence[VisImage], stats_t, tcfg: TrainC
             vals.append(float(loss))
             wsum.append(1.0 if weights is None else float(weights[id(im)].sum()))
             z1 = outs[0][:, 0] * stats_t[1][0] + stats_t[0][0]
-            logerr.append(float(torch.median((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs())))
+            errs.append((z1 - torch.from_numpy(im.z[:, 0]).to(device)).abs().double().cpu().numpy())
+            mw.append(np.ones(im.n_masks) if weights is None else weights[id(im)])
     model.train()
-    return {"val_loss": float(np.average(vals, weights=wsum)), "val_median_abs_log_q25": float(np.median(logerr))}
+    err, w = np.concatenate(errs), np.concatenate(mw)
+    # Over all validation masks (the older history took the median of per-image medians): the
+    # plain median is the typical mask's error, the balanced one weighs each mask as the loss does.
+    return {"val_loss": float(np.average(vals, weights=wsum)), "val_median_abs_log_q25": float(np.median(err)),
+            "val_median_abs_log_q25_balanced": weighted_median(err, w)}
+
+
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The smallest value whose cumulative weight reaches half the total."""
+    order = np.argsort(values, kind="stable")
+    cum = np.cumsum(np.asarray(weights, dtype=np.float64)[order])
+    return float(np.asarray(values)[order][np.searchsorted(cum, 0.5 * cum[-1])])
 
 
 def train(
@@ -309,8 +339,16 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] = print,
     provenance: dict[str, Any] | None = None,
+    val_images: Sequence[VisImage] | None = None,
+    card: dict[str, Any] | None = None,
 ) -> TrainResult:
-    """Train (or resume, or reuse a finished) checkpoint at ``out`` from prepared images with targets."""
+    """Train (or resume, or reuse a finished) checkpoint at ``out`` from prepared images with targets.
+
+    ``val_images``: the validation set (e.g. the images of a store not trained on); without it,
+    ``val_fraction`` of the training images are held out at random. Near-duplicate frames of a
+    walk through one store land on both sides of a random split, so early stopping on it looks
+    better than it is on a new store. ``card``: the model card stored in the checkpoint (what it
+    was trained on and how to describe it)."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -319,13 +357,17 @@ def train(
     images = [im for im in images if im.n_masks > 0]
     if not images:
         raise VisError("no training images with masks and targets")
-    for im in images:
+    if val_images is not None:
+        val_images = [im for im in val_images if im.n_masks > 0]
+        if not val_images:
+            raise VisError("the validation images have no masks with targets")
+    for im in [*images, *(val_images or [])]:
         if im.z is None:
             raise VisError(f"{im.name}: training needs targets (q25, q75) for every mask")
         if mcfg.masked_only and im.labels is None:
             raise VisError(f"{im.name}: masked_only needs the label image (prepare with keep_labels=True)")
     out = Path(out)
-    fp = _fingerprint(images, mcfg, tcfg)
+    fp = _fingerprint(images, mcfg, tcfg, val_images)
     if out.exists():
         doc = load_checkpoint(out)
         t = doc.get("train", {})
@@ -337,9 +379,13 @@ def train(
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(tcfg.seed)
     model = VisModel(mcfg).to(dev)
-    is_val = split_by_image([im.name for im in images], tcfg.val_fraction, tcfg.seed)
-    tr = [im for im, v in zip(images, is_val) if not v]
-    va = [im for im, v in zip(images, is_val) if v]
+    if val_images is None:
+        is_val = split_by_image([im.name for im in images], tcfg.val_fraction, tcfg.seed)
+        tr = [im for im, v in zip(images, is_val) if not v]
+        va = [im for im, v in zip(images, is_val) if v]
+    else:
+        tr, va = list(images), list(val_images)
+    split = "given" if val_images is not None else ("frames" if va else "none")
     stats = TargetStats.fit(np.concatenate([im.z for im in tr]))
     bal = balance_weights(tr, va, tcfg) if tcfg.balance > 0 else None
     # Balanced: an image is drawn in proportion to its masks' weight sum (with the weighted mean
@@ -350,6 +396,7 @@ def train(
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
 
+    metric = SELECT[tcfg.select]
     sp = state_path(out)
     start_epoch, best_val, best_epoch, bad, history = 0, math.inf, -1, 0, []
     best_state = model_state(model)
@@ -380,9 +427,10 @@ def train(
         # The zero-initialised head predicts the training mean: the loss to beat.
         base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal)
         history.append({"epoch": 0, "train_loss": float("nan"), **base})
-        best_val, best_epoch = base["val_loss"], 0
+        best_val, best_epoch = (base[metric] if metric else math.inf), 0
         log(f"vis epoch 0 (predicts the training mean): val {base['val_loss']:.4f}  "
-            f"median |log q25 err| {base['val_median_abs_log_q25']:.3f}")
+            f"median |log q25 err| {base['val_median_abs_log_q25']:.3f} "
+            f"(balanced {base['val_median_abs_log_q25_balanced']:.3f})")
     model.train()
     epoch = start_epoch
     for epoch in range(start_epoch, tcfg.epochs):
@@ -419,8 +467,8 @@ def train(
         row = {"epoch": epoch + 1, "train_loss": float(np.mean(run_loss))}
         row.update(_evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal))
         history.append(row)
-        if row["val_loss"] < best_val:
-            best_val, best_epoch, bad = row["val_loss"], epoch + 1, 0
+        if metric is None or row[metric] < best_val:
+            best_val, best_epoch, bad = (row[metric] if metric else row["val_loss"]), epoch + 1, 0
             best_state = model_state(model)
         else:
             bad += 1
@@ -428,7 +476,8 @@ def train(
                         best_val=best_val, best_epoch=best_epoch, bad_epochs=bad, history=history,
                         best_model=best_state)
         log(f"vis epoch {epoch + 1}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
-            f"median |log q25 err| {row['val_median_abs_log_q25']:.3f}" + ("  *" if bad == 0 else ""))
+            f"median |log q25 err| {row['val_median_abs_log_q25']:.3f} "
+            f"(balanced {row['val_median_abs_log_q25_balanced']:.3f})" + ("  *" if bad == 0 else ""))
     epochs_run = len(history) - 1
     stopped_early = bad >= tcfg.patience
     model.load_state_dict(best_state, strict=False)
@@ -436,6 +485,7 @@ def train(
     save_checkpoint(out, model, stats, fingerprint=fp, finished=True, train_config=tcfg.to_dict(),
                     train={"epochs_run": epochs_run, "stopped_early": stopped_early, "best_epoch": best_epoch, "best_val": best_val,
                            "history": history, "n_train_images": len(tr), "n_val_images": len(va),
-                           "val_images": [im.name for im in va]},
-                    provenance=provenance or {})
+                           "val_images": [im.name for im in va], "val_split": split, "select": tcfg.select,
+                           "select_metric": metric or "last epoch"},
+                    provenance=provenance or {}, card=card or {})
     return TrainResult(out, epochs_run, best_epoch, best_val, history, resumed_from, time.perf_counter() - t_start)

@@ -80,11 +80,21 @@ def test_training_lowers_the_loss_and_resumes_exactly(tiny, tmp_path) -> None:
 
 
 def test_priors_vis_writes_the_shared_format_and_resumes(tiny, tmp_path, capsys) -> None:
+    from presist.mapping.priors_vis import train_on_datasets
+
     root, ds, pr, images = tiny
     ckpt = tmp_path / "m.pt"
-    train(images, ckpt, MICRO, {**TRAIN, "epochs": 1}, device="cpu", progress=False, log=lambda s: None)
+    train_on_datasets([str(ds)], [str(pr)], ckpt, MICRO, {**TRAIN, "epochs": 1}, device="cpu", progress=False,
+                      log=lambda s: None)
     out = tmp_path / "vis.jsonl"
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    # Trained on this very store with its ground truth: refused unless asked for, then a warning.
+    capsys.readouterr()
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "trained on: synth-store-tiny-seed0 (train)" in err and "--allow-train-store" in err and not out.exists()
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out), "--allow-train-store"]) == 0
+    printed = capsys.readouterr().out
+    assert "warning" in printed and "supervised on the generator's truth" in printed
     recs = read_priors(out)
     assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
     assert all(r.source == "vis" and 0 < r.confidence < 1 and r.q75 > r.q25 > 0 for r in recs)
@@ -94,12 +104,13 @@ def test_priors_vis_writes_the_shared_format_and_resumes(tiny, tmp_path, capsys)
     last = json.loads(lines[-1])["image"]
     out.write_text("\n".join(l for l in lines if json.loads(l)["image"] != last) + "\n")
     capsys.readouterr()
-    info = predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None)
+    info = predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
     assert info["predicted_images"] == 1 and out.read_text() == first
     # The `presist vis train` CLI, and a clear error for a broken checkpoint.
     bad = tmp_path / "bad.pt"
     bad.write_bytes(ckpt.read_bytes()[:1000])
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(bad), "--out", str(tmp_path / "x.jsonl")]) == 2
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(bad), "--out", str(tmp_path / "x.jsonl"),
+                     "--allow-train-store"]) == 2
     assert "truncated" in capsys.readouterr().err
 
 
@@ -200,7 +211,8 @@ def test_context_crop_trains_through_the_cli_and_predicts(tiny, tmp_path, capsys
     init = VisModel(VisConfig.from_dict(doc["config"]))  # train() seeds torch the same way before building
     assert not torch.equal(init.crop_proj[1].weight, model.crop_proj[1].weight)
     priors = tmp_path / "crop.jsonl"
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(out), "--out", str(priors)]) == 0
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(out), "--out", str(priors),
+                     "--allow-train-store"]) == 0
     recs = read_priors(priors)
     assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
     assert all(r.q75 > r.q25 > 0 and np.isfinite(r.q25) for r in recs)
@@ -236,7 +248,7 @@ def test_surround_and_colour_augmentation_train_through_the_cli(tiny, tmp_path, 
 
 
 def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
-    """A finished training from before `surround` / `color_jitter` / `channel_shuffle` existed is
+    """A finished training from before `surround` / `color_jitter` / `channel_shuffle` / `select` existed is
     still recognised (reused, not retrained): at their off values they are not hashed."""
     import hashlib
 
@@ -244,7 +256,7 @@ def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
 
     images = tiny[3][:3]
     mcfg, tcfg = VisConfig.from_dict(MICRO), TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine"})
-    later = ("surround", "color_jitter", "channel_shuffle")
+    later = ("surround", "color_jitter", "channel_shuffle", "select")
     h = hashlib.sha1()  # the fingerprint as it was computed before these options
     h.update(repr(sorted((k, v) for k, v in mcfg.to_dict().items() if k not in later)).encode())
     h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in (*later, "patience"))).encode())
