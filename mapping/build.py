@@ -92,6 +92,11 @@ def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str
         "lines": len(records),
         "sources": dict(Counter(r.source for r in records)),
     }
+    # What a learned source was supervised on (PreSIST-Vis writes its model card's kind per line),
+    # so that reports on this map can say so.
+    sup = {f"{r.source}: {r.extra['supervision']}" for r in records if isinstance(r.extra.get("supervision"), str)}
+    if sup:
+        info["supervision"] = sorted(sup)
     return table, info
 
 

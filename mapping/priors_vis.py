@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import sys
 import time
 from collections import defaultdict
@@ -27,8 +28,8 @@ import numpy as np
 from presist.mapping.dataset import Dataset, DatasetError, load
 from presist.persistence.priors_file import PriorRecord, PriorsFileError, read_priors, write_priors
 
-__all__ = ["add_arguments", "demo_checkpoint", "load_training_images", "offline_training_data", "predict_dataset", "run",
-           "train_on_datasets"]
+__all__ = ["add_arguments", "demo_checkpoint", "load_training_images", "model_summary", "offline_training_data",
+           "predict_dataset", "run", "train_offline", "train_on_datasets"]
 
 SOURCE_HELP = {"vis": "PreSIST-Vis: a ViT predicts (q25, q75, confidence) per mask from the image (offline default model shipped)"}
 ROLES = ("map", "query", "all")
@@ -167,6 +168,9 @@ def predict_dataset(dataset: str | Path, out: str | Path, checkpoint: str | Path
                                   "elsewhere, or --allow-train-store to predict it anyway (and say so)")
         log(f"vis: warning: {msg}" + (" (--allow-train-store)" if strict else ""))
     cid = checkpoint_id(ckpt, pred.weights_sha1)
+    # Per line, beside the checkpoint: what the model was supervised on (the map records it, the
+    # report says it), and whether it was adapted to a map's evidence.
+    extra = {"checkpoint": cid, "supervision": card.get("supervision", "other") + (" + map evidence" if card.get("adapted") else "")}
     out = Path(out)
     records: list[PriorRecord] = []
     if out.exists():
@@ -190,7 +194,7 @@ def predict_dataset(dataset: str | Path, out: str | Path, checkpoint: str | Path
         ts = time.perf_counter()
         p = pred.predict(name, _rgb(ds, name), labels, ids)
         t_model += time.perf_counter() - ts
-        records.extend(PriorRecord(name, int(m), float(a), float(b), "vis", float(c), {"checkpoint": cid})
+        records.extend(PriorRecord(name, int(m), float(a), float(b), "vis", float(c), extra)
                        for m, a, b, c in zip(p.mask_ids, p.q25, p.q75, p.confidence))
         if time.perf_counter() - last_flush > FLUSH_EVERY_S and i + 1 < len(todo):
             write_priors(out, records)  # atomic: an interrupted run resumes from here
@@ -214,11 +218,13 @@ def spaced(items: list[Any], n: int | None) -> list[Any]:
 def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, model_cfg: dict[str, Any],
                       train_cfg: dict[str, Any], device: str | None = None, progress: bool = True,
                       log: Callable[[str], None] = print, val_datasets: list[str] | None = None,
-                      val_priors: list[str] | None = None, val_max_images: int | None = None):
+                      val_priors: list[str] | None = None, val_max_images: int | None = None,
+                      init: str | Path | None = None):
     """Load the datasets' images and priors, then ``persistence.vis.train``.
 
     ``val_datasets`` (with ``val_priors``): validate on these stores (at most ``val_max_images``
-    of their images, evenly spaced) instead of random frames of the training stores."""
+    of their images, evenly spaced) instead of random frames of the training stores. ``init``:
+    fine-tune that checkpoint (its card's labels and stores carry over into the new card)."""
     from presist.persistence.vis.card import model_card
     from presist.persistence.vis.checkpoint import file_sha1
     from presist.persistence.vis.model import VisConfig, VisModel
@@ -247,10 +253,25 @@ def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, m
             "val_priors": [str(Path(p).resolve()) for p in val_priors or []]}
     stores = [store_entry(load(d), "train") for d in datasets] + [store_entry(load(d), "val") for d in val_datasets or []]
     wsha = file_sha1(cfg.weights) if cfg.pretrained and cfg.weights else None
-    card = model_card({r.source for p in all_priors for r in read_priors(p)}, stores, wsha)
+    sources = {r.source for p in all_priors for r in read_priors(p)}
+    extra: dict[str, Any] = {}
+    if init is not None:
+        from presist.persistence.vis.card import card_of
+        from presist.persistence.vis.checkpoint import load_checkpoint
+
+        init_card = card_of(load_checkpoint(init))
+        sources |= set(init_card.get("labels", {}))
+        # A store of the init's card that is one of these (same hash, or the same folder name when
+        # the init's card predates hashes) is listed once, with this training's role.
+        known = {st["sha1"] for st in stores} | {Path(st["path"]).name for st in stores}
+        stores += [st for st in init_card.get("stores", [])
+                   if st.get("sha1") not in known and Path(str(st.get("path") or "")).name not in known]
+        extra["fine_tuned_from"] = {"checkpoint": str(Path(init).resolve()), "id": checkpoint_id(init),
+                                    "summary": init_card.get("summary")}
+    card = model_card(sources, stores, wsha, **extra)
     log(f"vis train: model card: {card['summary']}")
     return train(images, out, cfg, train_cfg, device=device, progress=progress, log=log, provenance=prov,
-                 val_images=val, card=card)
+                 val_images=val, card=card, init=init)
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -286,6 +307,9 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     t.add_argument("--priors", nargs="+", required=True, metavar="P",
                    help="one priors.jsonl per dataset, same order (Lang pseudo-labels; oracle on synthetic stores)")
     t.add_argument("--out", required=True, metavar="CKPT", help="checkpoint to write; CKPT.train-state makes a rerun resume")
+    t.add_argument("--init", metavar="CKPT",
+                   help="fine-tune this checkpoint (same model config; its weights and target statistics) instead "
+                        "of starting from random weights")
     t.add_argument("--val", nargs="+", metavar="DATASET",
                    help="validate on these stores (never trained on) instead of random frames of the training "
                         "stores, whose near-duplicate frames flatter early stopping")
@@ -351,6 +375,10 @@ def add_arguments(parser: argparse.ArgumentParser, source: str | None = None) ->
     sub = parser.add_subparsers(dest="vis_command", metavar="ACTION", required=True)
     t = sub.add_parser("train", help="train PreSIST-Vis on datasets + priors files -> checkpoint")
     _add_train_arguments(t)
+    c = sub.add_parser("card", help="print a checkpoint's model card: what it was supervised on, its stores, "
+                                    "the training's kept epoch")
+    c.add_argument("checkpoint", nargs="?", metavar="CKPT", help="default: the shipped offline model")
+    c.add_argument("--json", action="store_true", help="the card and the training summary as JSON")
     pr = sub.add_parser("predict", help="the same as `presist priors vis`")
     pr.add_argument("dataset", metavar="DATASET", help="presist dataset folder")
     pr.add_argument("--out", required=True, metavar="PRIORS_JSONL", help="where to write priors.jsonl")
@@ -403,8 +431,24 @@ def run(args: argparse.Namespace) -> int:
             return run(args)
         finally:
             torch.set_num_threads(before)
-    prog = "presist vis train" if action == "train" else "presist priors vis" if action is None else "presist vis predict"
+    prog = "presist vis train" if action == "train" else "presist priors vis" if action is None else f"presist vis {action}"
     try:
+        if action == "card":
+            doc = model_summary(args.checkpoint)
+            if args.json:
+                print(json.dumps(doc, indent=2))
+            else:
+                print(f"{doc['checkpoint']}: {doc['card'].get('summary', '')}")
+                t = doc.get("training") or {}
+                start = "the initial model" if t.get("init") else "the training mean"
+                for key, what in (("epoch_0", f"epoch 0 ({start})"), ("kept", "kept epoch")):
+                    if key in t:
+                        r = t[key]
+                        print(f"  {what} {r.get('epoch') if key == 'kept' else ''}: val loss {r.get('val_loss', float('nan')):.4f}, "
+                              f"median |log q25 err| {r.get('val_median_abs_log_q25', float('nan')):.3f}".replace(" :", ":"))
+                if t:
+                    print(f"  validation: {t.get('val_split')}, kept by {t.get('select')}")
+            return 0
         if action == "train":
             mcfg, tcfg = _train_configs(args)
             if bool(args.val) != bool(args.val_priors) or (args.val and len(args.val) != len(args.val_priors)):
@@ -412,7 +456,7 @@ def run(args: argparse.Namespace) -> int:
                                  f"(got {len(args.val or [])} datasets, {len(args.val_priors or [])} priors files)")
             res = train_on_datasets(args.datasets, args.priors, args.out, mcfg, tcfg, device=args.device,
                                     progress=not args.no_progress, val_datasets=args.val, val_priors=args.val_priors,
-                                    val_max_images=args.val_max_images)
+                                    val_max_images=args.val_max_images, init=args.init)
             best = res.history[res.best_epoch] if res.history else {}
             print(f"{prog}: {res.path}: kept epoch {res.best_epoch}/{res.epochs_run} "
                   f"(val loss {best.get('val_loss', float('nan')):.4f}, median |log q25 err| "
@@ -429,6 +473,32 @@ def run(args: argparse.Namespace) -> int:
           f"{1000 * info['model_s'] / n_img:.0f} ms per image; predictor time {info['seconds']:.2f} s)")
     print(f"{prog}: model: {info['card']}" + ("  [WARNING: a store it was trained on]" if info["train_store"] else ""))
     return 0
+
+
+def model_summary(checkpoint: str | Path | None = None) -> dict[str, Any]:
+    """A checkpoint's card and its training's epoch 0 / kept epoch (``presist vis card``)."""
+    from presist.persistence.vis.card import card_of
+    from presist.persistence.vis.checkpoint import load_checkpoint
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT
+
+    ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    doc = load_checkpoint(ckpt)
+    t = doc.get("train") or {}
+    hist = t.get("history") or []
+    training: dict[str, Any] = {}
+    if hist:
+        kept = int(t.get("best_epoch", len(hist) - 1))
+        training = {"epoch_0": hist[0], "kept": hist[min(kept, len(hist) - 1)], "epochs_run": t.get("epochs_run"),
+                    # Checkpoints before 0.2.0 held out random frames and kept the lowest loss.
+                    "val_split": t.get("val_split", "frames"), "select": t.get("select", "loss"),
+                    "n_train_images": t.get("n_train_images"), "n_val_images": t.get("n_val_images"),
+                    "init": t.get("init")}
+    out = {"checkpoint": str(ckpt), "id": checkpoint_id(ckpt), "card": card_of(doc), "training": training,
+           "train_config": doc.get("train_config"), "config": doc.get("config")}
+    if doc.get("adapt"):
+        a = doc["adapt"]
+        out["adapt"] = {k: a.get(k) for k in ("epochs_run", "best_epoch", "best_val", "masks_bounded", "base_sha1")}
+    return out
 
 
 def offline_training_data(seeds: Iterable[int], work: str | Path, label: str = "oracle",
@@ -463,19 +533,52 @@ def offline_training_data(seeds: Iterable[int], work: str | Path, label: str = "
     return datasets, priors
 
 
-def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
-    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
-    trained on that very seed (then one is trained in ``work`` with the shipped recipe on as many
-    other seeds, ~19 min of CPU plus ~1-2 min per store), or the file is missing."""
+def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None = None,
+                  val_seeds: Iterable[int] | None = None, label: str | None = None, init: str | Path | None = None,
+                  from_scratch: bool = False, train_seed: int | None = None, log: Callable[[str], None] = print):
+    """The shipped offline model's recipe (``persistence.vis.default``) on stores of ``seeds``
+    (default TRAIN_SEEDS), validated on ``val_seeds`` (VAL_SEEDS), made in ``work``:
+
+    1. stage 1, the 0.1.0 model: OFFLINE_TRAIN on PRETRAIN_LABEL priors, random validation frames
+       (into ``work/stage1.pt``; skipped when ``init`` names it);
+    2. OFFLINE_FINETUNE from it on ``label`` (OFFLINE_LABEL) priors, validated on the val stores.
+
+    ``from_scratch``: one stage, OFFLINE_TRAIN on ``label`` from random weights. Returns the
+    TrainResult of the last stage."""
     from presist.persistence.vis.default import (
-        DEFAULT_CHECKPOINT,
+        OFFLINE_FINETUNE,
         OFFLINE_LABEL,
         OFFLINE_MODEL,
         OFFLINE_TRAIN,
         OFFLINE_VAL_IMAGES,
+        PRETRAIN_LABEL,
         TRAIN_SEEDS,
         VAL_SEEDS,
     )
+
+    seeds = list(TRAIN_SEEDS if seeds is None else seeds)
+    val_seeds = list(VAL_SEEDS if val_seeds is None else val_seeds)
+    label = label or OFFLINE_LABEL
+    datasets, priors = offline_training_data(seeds, work, label, log=log)
+    val_d, val_p = offline_training_data(val_seeds, work, label, log=log)
+    if not from_scratch and init is None:
+        init = Path(work) / "stage1.pt"
+        d1, p1 = offline_training_data(seeds, work, PRETRAIN_LABEL, log=log)
+        log(f"vis: stage 1 ({PRETRAIN_LABEL} labels, random validation frames) -> {init}")
+        train_on_datasets(d1, p1, init, OFFLINE_MODEL, OFFLINE_TRAIN, log=log)
+    tcfg = dict(OFFLINE_TRAIN if from_scratch else OFFLINE_FINETUNE)
+    if train_seed is not None:
+        tcfg["seed"] = train_seed
+    return train_on_datasets(datasets, priors, out, OFFLINE_MODEL, tcfg, log=log, val_datasets=val_d, val_priors=val_p,
+                             val_max_images=OFFLINE_VAL_IMAGES, init=None if from_scratch else init)
+
+
+def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:
+    """The checkpoint ``presist demo`` uses for a store of ``seed``: the shipped one, unless it was
+    trained or validated on that very seed (then one is trained in ``work`` with the shipped
+    recipe on as many other seeds: hours of CPU, see ``persistence.vis.default``), or the file is
+    missing."""
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, TRAIN_SEEDS, VAL_SEEDS
 
     seen = (*TRAIN_SEEDS, *VAL_SEEDS)
     if seed not in seen and DEFAULT_CHECKPOINT.exists():
@@ -484,11 +587,8 @@ def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = pr
     seeds, val_seeds = others[:len(TRAIN_SEEDS)], others[len(TRAIN_SEEDS):]
     why = "it was trained or validated on this seed" if seed in seen else f"{DEFAULT_CHECKPOINT} is missing"
     log(f"vis: training a checkpoint on stores of seeds {seeds}, validated on {val_seeds} ({why})")
-    datasets, priors = offline_training_data(seeds, work, OFFLINE_LABEL, log=log)
-    val_d, val_p = offline_training_data(val_seeds, work, OFFLINE_LABEL, log=log)
     out = Path(work) / "vis.pt"
-    train_on_datasets(datasets, priors, out, OFFLINE_MODEL, OFFLINE_TRAIN, log=log, val_datasets=val_d,
-                      val_priors=val_p, val_max_images=OFFLINE_VAL_IMAGES)
+    train_offline(work, out, seeds, val_seeds, log=log)
     return out
 
 

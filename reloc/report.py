@@ -67,6 +67,25 @@ def plot_vs_days(rows: list[dict[str, Any]], key: str, ylabel: str, path: Path, 
     return True
 
 
+def priors_notes(rows: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """method -> what its map's learned priors were supervised on (map.json priors.supervision,
+    written from PreSIST-Vis priors lines), for the methods whose map records it."""
+    out: dict[str, list[str]] = {}
+    seen: dict[str, list[str] | None] = {}
+    for r in rows:
+        m = r.get("map")
+        if not isinstance(m, str):
+            continue
+        if m not in seen:
+            try:
+                seen[m] = (json.loads((Path(m) / "map.json").read_text()).get("priors") or {}).get("supervision")
+            except (OSError, ValueError):
+                seen[m] = None
+        if seen[m]:
+            out.setdefault(str(r.get("method")), sorted(set(seen[m])))
+    return out
+
+
 def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
                  maps: list[str | os.PathLike] | None = None, heatmaps: int = 2) -> dict[str, Any]:
     out = Path(out_dir)
@@ -75,6 +94,9 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
     if not rows:
         raise ResultsFileError(f"no results lines in {', '.join(map(str, results))}")
     rep = summarize(rows)
+    notes = priors_notes(rows)
+    if notes:
+        rep["priors_supervision"] = notes
     plots = {}
     for key, label, scale, fname in (
         ("inlier_ratio", "inlier ratio (%)", 100.0, "inlier_ratio_vs_days.png"),
@@ -97,6 +119,10 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
         "the Sim3, median / max: the floor under t and R.",
         "",
     ]
+    if notes:
+        md += ["What the learned priors were supervised on (the maps' priors files): "
+               + "; ".join(f"`{m}`: {', '.join(v)}" for m, v in notes.items())
+               + " — a model supervised on the generator's truth is not zero-shot.", ""]
     md += [f"![{k}]({v})" for k, v in plots.items()]
     atomic_write_text(out / "report.md", "\n".join(md) + "\n")
     # report.html: everything above plus map quality, heat-maps (maps) and --viz drawings, self-contained.

@@ -138,7 +138,7 @@ METHOD_TEXT = {
     "table": "class-only prior (per-label table)",
     "oracle": "true remaining-life prior (ground truth)",
     "oracle-context": "true per-context prior (ground truth)",
-    "vis": "PreSIST-Vis, the shipped offline model",
+    "vis": "PreSIST-Vis, the shipped offline model (supervised on the generator's truth; not zero-shot)",
     "lang": "PreSIST-Lang",
     "table+evidence": "class prior + the evidence loop",
     "oracle+evidence": "true prior + the evidence loop",
@@ -367,6 +367,38 @@ def vis_contexts(ctx: Ctx, args: list[str]) -> str:
     doc = _load(path)
     md = _script("eval_vis_contexts").markdown(doc)
     return md + "\n\n" + measured(ctx, doc.get("run"), [path])
+
+
+VIS_ADAPT_COMMAND = ("presist demo --out /tmp/vis27/demo_s5 --seed 5 && python scripts/eval_vis_adapt.py "
+                     "/tmp/vis27/demo_s5 --work /tmp/vis27/adapt --base BASE=CKPT ... --truth TRUTH=CKPT ... "
+                     "--out docs/results/vis/adapt.json")
+
+
+@block("vis-adapt", "FILE (default results/vis/adapt.json): base / adapted / generator-truth models on a held-out store")
+def vis_adapt(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/vis/adapt.json")
+    if not path.exists():
+        return missing(ctx, path, VIS_ADAPT_COMMAND)
+    doc = _load(path)
+    return _script("eval_vis_adapt").markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("vis-labels", "FILE (default results/vis/adapt.json): median q25 per context vs the true remaining life")
+def vis_labels(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/vis/adapt.json")
+    if not path.exists():
+        return missing(ctx, path, VIS_ADAPT_COMMAND)
+    doc = _load(path)
+    return _script("eval_vis_adapt").contexts_markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("vis-training", "FILE (default results/vis/training.json): scripts/vis_training.py --out")
+def vis_training(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/vis/training.json")
+    if not path.exists():
+        return missing(ctx, path, f"python scripts/vis_training.py NAME=CKPT ... --out {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("vis_training").markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
 
 
 @block("incontext", "DIR/incontext.json (default results/incontext): in-context baselines")

@@ -1,17 +1,25 @@
 """Train the offline default PreSIST-Vis model shipped as persistence/data/vis_default.pt.
 
-The exact recipe: synthetic stores (default preset) of the seeds in
-``persistence.vis.default.TRAIN_SEEDS`` (never the demo's seed 0), their ``OFFLINE_LABEL`` priors
-of all images (``oracle``: the true remaining life at each image's time; why:
-``mapping.priors_vis.offline_training_data``), validated on the store of ``VAL_SEEDS`` (at most
-``OFFLINE_VAL_IMAGES`` of its images), the small random-init ViT of ``OFFLINE_MODEL`` trained with
-``OFFLINE_TRAIN``. The model is supervised on the generator's truth, and its card says so.
-Resumable (stores, priors and training each). Prints the wall and the CPU time of the training (on
-a machine shared with other jobs, the CPU time is the cost). ``--label`` / ``--train-seed`` train
-the comparisons of docs/vis.md (``oracle-context`` labels, a class-table teacher, a second seed).
+The exact recipe (``persistence.vis.default``), two stages on synthetic stores (default preset) of
+the seeds in ``TRAIN_SEEDS`` (never the demo's seed 0):
+
+1. the 0.1.0 model: the small random-init ViT of ``OFFLINE_MODEL`` trained with ``OFFLINE_TRAIN``
+   on ``PRETRAIN_LABEL`` (``oracle-context``) priors of all images, validated on random frames
+   of the training stores, as 0.1.0 was (``--init CKPT`` skips it: the 0.1.0 checkpoint is its
+   result);
+2. fine-tuned with ``OFFLINE_FINETUNE`` on ``OFFLINE_LABEL`` (``oracle``: the true remaining life
+   at each image's time; why: ``mapping.priors_vis.offline_training_data``) priors of the same
+   stores, validated on the store of ``VAL_SEEDS`` (at most ``OFFLINE_VAL_IMAGES`` images).
+
+Both labels are the generator's truth: the model is not zero-shot, and its card says so.
+``--from-scratch`` trains ``--label`` from random weights with ``OFFLINE_TRAIN`` and the
+validation store instead (> 10 h on this project's shared machine; the comparison for a quiet
+one). ``--label`` / ``--train-seed`` train the comparisons of docs/vis.md (the ``oracle-context``
+control, a second seed). Resumable (stores, priors and each training). Prints the wall and the
+CPU time (on a machine shared with other jobs, the CPU time is the cost).
 
     python scripts/train_vis_default.py [--work /tmp/vis_work] [--out persistence/data/vis_default.pt] [--threads 1]
-        [--label oracle|oracle-context|table] [--train-seed N]
+        [--init STAGE1.pt | --from-scratch] [--label oracle|oracle-context|table] [--train-seed N]
 """
 from __future__ import annotations
 
@@ -26,44 +34,34 @@ sys.path.insert(0, str(ROOT))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from presist.mapping.priors_vis import offline_training_data, train_on_datasets
-    from presist.persistence.vis.default import (
-        DEFAULT_CHECKPOINT,
-        OFFLINE_LABEL,
-        OFFLINE_MODEL,
-        OFFLINE_TRAIN,
-        OFFLINE_VAL_IMAGES,
-        TRAIN_SEEDS,
-        VAL_SEEDS,
-    )
+    from presist.mapping.priors_vis import train_offline
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_LABEL, TRAIN_SEEDS, VAL_SEEDS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", default="/tmp/vis_work", help="stores and priors go here (reused by a rerun)")
+    ap.add_argument("--work", default="/tmp/vis_work", help="stores, priors and stage 1 go here (reused by a rerun)")
     ap.add_argument("--out", default=str(DEFAULT_CHECKPOINT))
     ap.add_argument("--seeds", type=int, nargs="+", default=list(TRAIN_SEEDS), help="training stores' seeds")
     ap.add_argument("--val-seeds", type=int, nargs="+", default=list(VAL_SEEDS), help="validation stores' seeds")
-    ap.add_argument("--label", default=OFFLINE_LABEL, help=f"presist priors source of the labels (default {OFFLINE_LABEL})")
-    ap.add_argument("--train-seed", type=int, help="the training's own seed (default: OFFLINE_TRAIN's)")
+    ap.add_argument("--label", default=OFFLINE_LABEL, help=f"presist priors source of stage 2's labels (default {OFFLINE_LABEL})")
+    ap.add_argument("--train-seed", type=int, help="stage 2's own seed (default: the recipe's)")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--init", metavar="STAGE1", help="stage 1's checkpoint (default: train it into WORK/stage1.pt)")
+    g.add_argument("--from-scratch", action="store_true", help="one stage: --label from random weights, OFFLINE_TRAIN")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a busy 2-core machine)")
     args = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
-    datasets, priors = offline_training_data(args.seeds, args.work, args.label)
-    val_d, val_p = offline_training_data(args.val_seeds, args.work, args.label)
-    tcfg = dict(OFFLINE_TRAIN)
-    if args.train_seed is not None:
-        tcfg["seed"] = args.train_seed
     c0, load0 = time.process_time(), os.getloadavg()[0]
-    res = train_on_datasets(datasets, priors, args.out, OFFLINE_MODEL, tcfg, val_datasets=val_d, val_priors=val_p,
-                            val_max_images=OFFLINE_VAL_IMAGES)
+    res = train_offline(args.work, args.out, args.seeds, args.val_seeds, args.label, args.init, args.from_scratch,
+                        args.train_seed)
     cpu = time.process_time() - c0
     kept = res.history[res.best_epoch]
     print(f"train_vis_default: {args.out}: kept epoch {res.best_epoch}/{res.epochs_run} (val loss {kept['val_loss']:.4f}, "
           f"median |log q25 err| {kept['val_median_abs_log_q25']:.3f}; epoch 0: {res.history[0]['val_loss']:.4f}, "
-          f"{res.history[0]['val_median_abs_log_q25']:.3f}), "
-          f"training {res.seconds:.0f} s wall / {cpu:.0f} s CPU (load average {load0:.1f} -> {os.getloadavg()[0]:.1f}), "
+          f"{res.history[0]['val_median_abs_log_q25']:.3f}), last stage {res.seconds:.0f} s wall; "
+          f"{cpu:.0f} s CPU in all (load average {load0:.1f} -> {os.getloadavg()[0]:.1f}), "
           f"total {time.perf_counter() - t0:.0f} s, {Path(args.out).stat().st_size / 1e6:.2f} MB")
     return 0
 

@@ -61,8 +61,8 @@ def model_card(sources: Iterable[str], stores: list[dict[str, Any]], backbone_we
         "backbone_weights_sha1": backbone_weights_sha1,
         "zero_shot": kind not in ("generator truth",),
     }
-    card["summary"] = describe(card)
     card.update(extra)
+    card["summary"] = describe(card)
     return card
 
 
@@ -83,6 +83,8 @@ def describe(card: dict[str, Any]) -> str:
         text += f"; trained on {', '.join(by_role['train'])}"
     if by_role.get("val"):
         text += f"; validated on {', '.join(by_role['val'])}"
+    if card.get("fine_tuned_from"):
+        text += "; fine-tuned from a model " + str(card["fine_tuned_from"].get("summary") or "?").split(";")[0]
     if kind == "generator truth":
         text += "; not zero-shot"
     if card.get("adapted"):
@@ -96,7 +98,7 @@ def card_of(doc: dict[str, Any]) -> dict[str, Any]:
     """The checkpoint's card; for a checkpoint written before cards, one derived from its provenance."""
     card = doc.get("card")
     if card:
-        return card
+        return {**card, "summary": describe(card)}  # the wording of this version
     prov = doc.get("provenance") or {}
     stores = [{"name": None, "path": p, "role": "train"} for p in prov.get("datasets", [])]
     return model_card(prov.get("priors_sources", []), stores)

@@ -15,8 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES", "TRAIN_SEEDS",
-           "VAL_SEEDS"]
+__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_FINETUNE", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES",
+           "PRETRAIN_LABEL", "TRAIN_SEEDS", "VAL_SEEDS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
 
@@ -61,6 +61,23 @@ OFFLINE_TRAIN: dict[str, Any] = {
     # training shoppers' colours (measured: CHANGELOG.md, 0.1.0).
     "color_jitter": 0.3,
     "channel_shuffle": 0.5,
+}
+
+# 0.2.0's recipe has two stages. Stage 1 is the 0.1.0 model: OFFLINE_TRAIN on PRETRAIN_LABEL
+# labels, validated on random frames of the training stores (what 0.1.0 did; the shipped 0.1.0
+# checkpoint is its result, bit for bit reproducible with this code). Stage 2 fine-tunes it with
+# OFFLINE_FINETUNE on OFFLINE_LABEL labels of the same stores, validated on the VAL_SEEDS store.
+# Why two stages: a from-scratch 300-epoch training on the remaining-life labels took > 10 h of
+# this project's shared 2-core machine (measured: 2.5 s per step under load, 0.115 s alone), the
+# fine-tune 30 epochs. scripts/train_vis_default.py --from-scratch trains stage 2's labels from
+# random weights with OFFLINE_TRAIN (the comparison to run on a quiet machine).
+PRETRAIN_LABEL = "oracle-context"
+OFFLINE_FINETUNE: dict[str, Any] = {
+    **OFFLINE_TRAIN,
+    "lr": 3e-4,  # a third of the from-scratch peak: the features are there, the targets move
+    "warmup_steps": 50,
+    "epochs": 30,
+    "patience": 200,
 }
 
 # The labels: `presist priors oracle`, the true remaining life at each image's time (what the paper

@@ -341,6 +341,7 @@ def train(
     provenance: dict[str, Any] | None = None,
     val_images: Sequence[VisImage] | None = None,
     card: dict[str, Any] | None = None,
+    init: str | os.PathLike[str] | None = None,
 ) -> TrainResult:
     """Train (or resume, or reuse a finished) checkpoint at ``out`` from prepared images with targets.
 
@@ -348,7 +349,8 @@ def train(
     ``val_fraction`` of the training images are held out at random. Near-duplicate frames of a
     walk through one store land on both sides of a random split, so early stopping on it looks
     better than it is on a new store. ``card``: the model card stored in the checkpoint (what it
-    was trained on and how to describe it)."""
+    was trained on and how to describe it). ``init``: fine-tune a trained checkpoint (same model
+    config; its weights and target statistics) instead of starting from random weights."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -368,6 +370,10 @@ def train(
             raise VisError(f"{im.name}: masked_only needs the label image (prepare with keep_labels=True)")
     out = Path(out)
     fp = _fingerprint(images, mcfg, tcfg, val_images)
+    init_sha1 = None
+    if init is not None:
+        init_sha1 = hashlib.sha1(Path(init).read_bytes()).hexdigest()
+        fp = hashlib.sha1(f"{fp}:init:{init_sha1}".encode()).hexdigest()
     if out.exists():
         doc = load_checkpoint(out)
         t = doc.get("train", {})
@@ -379,6 +385,19 @@ def train(
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(tcfg.seed)
     model = VisModel(mcfg).to(dev)
+    init_doc = None
+    if init is not None:
+        # Fine-tuning: the weights and the target statistics of a trained checkpoint (its head's
+        # outputs keep their meaning, so training starts where that model predicts).
+        from presist.persistence.vis.checkpoint import model_from_doc
+
+        init_doc = load_checkpoint(init)
+        if VisConfig.from_dict(init_doc["config"]).to_dict() != mcfg.to_dict():
+            raise VisError(f"--init {init}: its model config differs from this training's; fine-tune with its "
+                           "config (the same --offline / model flags it was trained with)")
+        init_model, init_stats = model_from_doc(init_doc, where=f"checkpoint {init}")
+        model.load_state_dict(init_model.state_dict())
+        model.to(dev)
     if val_images is None:
         is_val = split_by_image([im.name for im in images], tcfg.val_fraction, tcfg.seed)
         tr = [im for im, v in zip(images, is_val) if not v]
@@ -386,7 +405,7 @@ def train(
     else:
         tr, va = list(images), list(val_images)
     split = "given" if val_images is not None else ("frames" if va else "none")
-    stats = TargetStats.fit(np.concatenate([im.z for im in tr]))
+    stats = TargetStats.fit(np.concatenate([im.z for im in tr])) if init_doc is None else init_stats
     bal = balance_weights(tr, va, tcfg) if tcfg.balance > 0 else None
     # Balanced: an image is drawn in proportion to its masks' weight sum (with the weighted mean
     # within it, every mask's expected weight is its own); unbalanced: uniformly.
@@ -428,7 +447,8 @@ def train(
         base = _evaluate(model, va or tr, stats_t, tcfg, dev, cache, bal)
         history.append({"epoch": 0, "train_loss": float("nan"), **base})
         best_val, best_epoch = (base[metric] if metric else math.inf), 0
-        log(f"vis epoch 0 (predicts the training mean): val {base['val_loss']:.4f}  "
+        log(f"vis epoch 0 ({'the initial model' if init is not None else 'predicts the training mean'}): "
+            f"val {base['val_loss']:.4f}  "
             f"median |log q25 err| {base['val_median_abs_log_q25']:.3f} "
             f"(balanced {base['val_median_abs_log_q25_balanced']:.3f})")
     model.train()
@@ -486,6 +506,7 @@ def train(
                     train={"epochs_run": epochs_run, "stopped_early": stopped_early, "best_epoch": best_epoch, "best_val": best_val,
                            "history": history, "n_train_images": len(tr), "n_val_images": len(va),
                            "val_images": [im.name for im in va], "val_split": split, "select": tcfg.select,
-                           "select_metric": metric or "last epoch"},
+                           "select_metric": metric or "last epoch",
+                           "init": None if init is None else {"path": str(Path(init).resolve()), "sha1": init_sha1[:16]}},
                     provenance=provenance or {}, card=card or {})
     return TrainResult(out, epochs_run, best_epoch, best_val, history, resumed_from, time.perf_counter() - t_start)

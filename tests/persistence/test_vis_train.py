@@ -267,3 +267,50 @@ def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
     assert _fingerprint(images, mcfg, tcfg) == h.hexdigest()
     on = TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine", "color_jitter": 0.1})
     assert _fingerprint(images, mcfg, on) != h.hexdigest()
+
+
+def test_card_records_backbone_weights_and_the_resume_key_follows_them(tiny, tmp_path) -> None:
+    """A pretrained backbone is not in the checkpoint: its weights file's SHA-1 is (the card), the
+    priors' resume key includes it, and another file under the same name is refused."""
+    import timm
+
+    from presist.mapping.priors_vis import checkpoint_id, train_on_datasets
+    from presist.persistence.vis.checkpoint import file_sha1
+
+    _, ds, pr, _ = tiny
+    kw = {"depth": 1, "embed_dim": 32, "num_heads": 2, "patch_size": 8, "img_size": (48, 64)}
+    torch.manual_seed(0)
+    weights = tmp_path / "backbone.pth"
+    torch.save(timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, **kw).state_dict(), weights)
+    cfg = {**MICRO, "pretrained": True, "weights": str(weights), "adapters": "lora", "lora_rank": 2,
+           "backbone_kwargs": {k: v for k, v in kw.items() if k != "img_size"}}
+    ckpt = tmp_path / "lora.pt"
+    train_on_datasets([str(ds)], [str(pr)], ckpt, cfg, {**TRAIN, "epochs": 1}, device="cpu", progress=False,
+                      log=lambda s: None)
+    sha = file_sha1(weights)
+    assert load_checkpoint(ckpt)["card"]["backbone_weights_sha1"] == sha
+    out = tmp_path / "p.jsonl"
+    predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
+    key = checkpoint_id(ckpt, sha)
+    assert key != checkpoint_id(ckpt) and {r.extra["checkpoint"] for r in read_priors(out)} == {key}
+    assert {r.extra["supervision"] for r in read_priors(out)} == {"generator truth"}
+    torch.manual_seed(1)  # same shapes, other weights, same file name
+    torch.save(timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, **kw).state_dict(), weights)
+    with pytest.raises(VisError, match="trained with backbone weights of SHA-1"):
+        predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
+
+
+def test_seen_stores_match_by_hash_synthetic_seed_or_folder(tiny) -> None:
+    from presist.mapping.priors_vis import seen_stores, store_entry
+
+    _, ds, _, _ = tiny
+    me = store_entry(load(ds), "train")
+    assert me["preset"] == "tiny" and me["seed"] == 0 and len(me["sha1"]) == 16
+    def doc(*stores):
+        return {"card": {"supervision": "generator truth", "labels": {}, "stores": list(stores)}}
+    other = {"name": "x", "role": "train", "preset": "tiny", "seed": 1, "sha1": "0" * 16, "path": "/elsewhere"}
+    assert seen_stores(doc(other), load(ds)) == []
+    assert seen_stores(doc({**other, "sha1": me["sha1"]}), load(ds))  # the same files
+    assert seen_stores(doc({**other, "seed": 0}), load(ds))  # the same synthetic store, regenerated
+    assert seen_stores(doc({**other, "path": me["path"]}), load(ds))  # the same folder
+    assert seen_stores(doc({**other, "sha1": me["sha1"], "role": "adapt"}), load(ds)) == []  # adapted to it: its use
