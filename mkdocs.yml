@@ -46,6 +46,7 @@ nav:
   - Survival priors:
       - Prior sources: priors.md
       - PreSIST-Vis: vis.md
+      - "PreSIST-Vis: adapting to a map's evidence": vis-adapt.md
       - PreSIST-Lang: lang.md
       - Evaluating priors: evaluation.md
   - The evidence loop: evidence.md

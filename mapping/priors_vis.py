@@ -53,8 +53,12 @@ def _ids_with_pixels(ds: Dataset, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_training_images(datasets: Iterable[str | Path], priors: Iterable[str | Path], image_size: tuple[int, int],
-                         patch: tuple[int, int], keep_labels: bool = False, progress: bool = True) -> list[Any]:
-    """VisImages with targets: every image of each dataset with a line in its priors file."""
+                         patch: tuple[int, int], keep_labels: bool = False, progress: bool = True,
+                         balance_priors: Iterable[str | Path] | None = None) -> list[Any]:
+    """VisImages with targets: every image of each dataset with a line in its priors file.
+
+    ``balance_priors`` (one per dataset): each mask's balance bin comes from that file's q25
+    instead of its own label's (``VisImage.balance_key``); it must cover every labelled mask."""
     from tqdm import tqdm
 
     from presist.persistence.vis.data import prepare_image
@@ -64,9 +68,19 @@ def load_training_images(datasets: Iterable[str | Path], priors: Iterable[str | 
     if len(datasets) != len(priors):
         raise ValueError(f"need one priors file per dataset: {len(datasets)} datasets, {len(priors)} priors files "
                          "(--priors P1 P2 ... in the order of the datasets)")
-    for d, p in zip(datasets, priors):
+    bal = list(balance_priors) if balance_priors is not None else [None] * len(datasets)
+    if len(bal) != len(datasets):
+        raise ValueError(f"need one balance priors file per dataset: {len(datasets)} datasets, {len(bal)} files "
+                         "(--balance-priors B1 B2 ... in the order of the datasets)")
+    for d, p, b in zip(datasets, priors, bal):
         ds = load(d)
         recs = read_priors(p, known=set(ds.mask_keys(None)))
+        keys = None if b is None else {r.key: r.q25 for r in read_priors(b, known=set(ds.mask_keys(None)))}
+        if keys is not None:
+            lack = [r.key for r in recs if r.key not in keys]
+            if lack:
+                raise ValueError(f"{b}: no line for {len(lack)} of the masks {p} labels, e.g. {lack[0]}; the balance "
+                                 "priors must cover every labelled mask (make it with --role all)")
         by_image: dict[str, list[PriorRecord]] = defaultdict(list)
         for r in recs:
             by_image[r.image].append(r)
@@ -76,10 +90,13 @@ def load_training_images(datasets: Iterable[str | Path], priors: Iterable[str | 
             if labels is None:
                 raise DatasetError(ds.root, [f"masks/{name}.png: missing but {p} has priors for it"])
             conf = np.array([np.nan if r.confidence is None else r.confidence for r in rs], dtype=np.float32)
-            out.append(prepare_image(
+            im = prepare_image(
                 f"{ds.root.name}/{name}", _rgb(ds, name), labels, np.array([r.mask_id for r in rs]),
                 image_size, patch, q25=np.array([r.q25 for r in rs]), q75=np.array([r.q75 for r in rs]),
-                confidence=conf, keep_labels=keep_labels))
+                confidence=conf, keep_labels=keep_labels)
+            if keys is not None:
+                im.balance_key = np.log(np.array([keys[r.key] for r in rs], dtype=np.float64)).astype(np.float32)
+            out.append(im)
     return out
 
 
@@ -219,12 +236,15 @@ def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, m
                       train_cfg: dict[str, Any], device: str | None = None, progress: bool = True,
                       log: Callable[[str], None] = print, val_datasets: list[str] | None = None,
                       val_priors: list[str] | None = None, val_max_images: int | None = None,
-                      init: str | Path | None = None):
+                      init: str | Path | None = None, balance_priors: list[str] | None = None,
+                      val_balance_priors: list[str] | None = None):
     """Load the datasets' images and priors, then ``persistence.vis.train``.
 
     ``val_datasets`` (with ``val_priors``): validate on these stores (at most ``val_max_images``
     of their images, evenly spaced) instead of random frames of the training stores. ``init``:
-    fine-tune that checkpoint (its card's labels and stores carry over into the new card)."""
+    fine-tune that checkpoint (its card's labels and stores carry over into the new card).
+    ``balance_priors`` / ``val_balance_priors``: the files whose q25 bins balance the masks
+    (``load_training_images``)."""
     from presist.persistence.vis.card import model_card
     from presist.persistence.vis.checkpoint import file_sha1
     from presist.persistence.vis.model import VisConfig, VisModel
@@ -235,11 +255,15 @@ def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, m
     patch = VisModel(cfg).patch
     t0 = time.perf_counter()
     images = load_training_images(datasets, priors, cfg.image_size, patch, keep_labels=cfg.masked_only,
-                                  progress=progress)
+                                  progress=progress, balance_priors=balance_priors)
     val = None
     if val_datasets:
+        if bool(balance_priors) != bool(val_balance_priors):
+            raise ValueError("--balance-priors and --val-balance-priors go together (the validation loss is "
+                             "balanced like the training's)")
         val = spaced(load_training_images(val_datasets, val_priors or [], cfg.image_size, patch,
-                                          keep_labels=cfg.masked_only, progress=progress), val_max_images)
+                                          keep_labels=cfg.masked_only, progress=progress,
+                                          balance_priors=val_balance_priors), val_max_images)
     elif len(datasets) > 1:
         log("vis train: validation on random frames of the training stores; near-duplicate frames of one walk "
             "make early stopping look better than it is on a new store (--val DATASET --val-priors P)")
@@ -250,7 +274,8 @@ def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, m
     prov = {"datasets": [str(Path(d).resolve()) for d in datasets], "priors": [str(Path(p).resolve()) for p in priors],
             "priors_sources": sorted({r.source for p in priors for r in read_priors(p)}),
             "val_datasets": [str(Path(d).resolve()) for d in val_datasets or []],
-            "val_priors": [str(Path(p).resolve()) for p in val_priors or []]}
+            "val_priors": [str(Path(p).resolve()) for p in val_priors or []],
+            "balance_priors": [str(Path(p).resolve()) for p in balance_priors or []]}
     stores = [store_entry(load(d), "train") for d in datasets] + [store_entry(load(d), "val") for d in val_datasets or []]
     wsha = file_sha1(cfg.weights) if cfg.pretrained and cfg.weights else None
     sources = {r.source for p in all_priors for r in read_priors(p)}
@@ -314,6 +339,10 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
                    help="validate on these stores (never trained on) instead of random frames of the training "
                         "stores, whose near-duplicate frames flatter early stopping")
     t.add_argument("--val-priors", nargs="+", metavar="P", help="one priors.jsonl per --val dataset, same order")
+    t.add_argument("--balance-priors", nargs="+", metavar="B",
+                   help="one priors.jsonl per dataset whose q25 bins balance the masks instead of their own labels' "
+                        "(with remaining-life labels: the oracle-context priors, one bin per context)")
+    t.add_argument("--val-balance-priors", nargs="+", metavar="B", help="the same for the --val datasets")
     t.add_argument("--val-max-images", type=int, metavar="N",
                    help="validate on at most N images of the --val stores, evenly spaced (default: all)")
     t.add_argument("--device", help="torch device (default: cuda when present, else cpu)")
@@ -456,7 +485,8 @@ def run(args: argparse.Namespace) -> int:
                                  f"(got {len(args.val or [])} datasets, {len(args.val_priors or [])} priors files)")
             res = train_on_datasets(args.datasets, args.priors, args.out, mcfg, tcfg, device=args.device,
                                     progress=not args.no_progress, val_datasets=args.val, val_priors=args.val_priors,
-                                    val_max_images=args.val_max_images, init=args.init)
+                                    val_max_images=args.val_max_images, init=args.init,
+                                    balance_priors=args.balance_priors, val_balance_priors=args.val_balance_priors)
             best = res.history[res.best_epoch] if res.history else {}
             print(f"{prog}: {res.path}: kept epoch {res.best_epoch}/{res.epochs_run} "
                   f"(val loss {best.get('val_loss', float('nan')):.4f}, median |log q25 err| "
@@ -535,7 +565,8 @@ def offline_training_data(seeds: Iterable[int], work: str | Path, label: str = "
 
 def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None = None,
                   val_seeds: Iterable[int] | None = None, label: str | None = None, init: str | Path | None = None,
-                  from_scratch: bool = False, train_seed: int | None = None, log: Callable[[str], None] = print):
+                  from_scratch: bool = False, train_seed: int | None = None, balance_label: str | None = "",
+                  log: Callable[[str], None] = print):
     """The shipped offline model's recipe (``persistence.vis.default``) on stores of ``seeds``
     (default TRAIN_SEEDS), validated on ``val_seeds`` (VAL_SEEDS), made in ``work``:
 
@@ -543,9 +574,11 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
        (into ``work/stage1.pt``; skipped when ``init`` names it);
     2. OFFLINE_FINETUNE from it on ``label`` (OFFLINE_LABEL) priors, validated on the val stores.
 
-    ``from_scratch``: one stage, OFFLINE_TRAIN on ``label`` from random weights. Returns the
-    TrainResult of the last stage."""
+    Stage 2's masks are balanced by the bins of ``balance_label`` priors (default
+    OFFLINE_BALANCE_LABEL; None: by their own labels). ``from_scratch``: one stage, OFFLINE_TRAIN
+    on ``label`` from random weights. Returns the TrainResult of the last stage."""
     from presist.persistence.vis.default import (
+        OFFLINE_BALANCE_LABEL,
         OFFLINE_FINETUNE,
         OFFLINE_LABEL,
         OFFLINE_MODEL,
@@ -556,6 +589,8 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
         VAL_SEEDS,
     )
 
+    if balance_label == "":
+        balance_label = OFFLINE_BALANCE_LABEL
     seeds = list(TRAIN_SEEDS if seeds is None else seeds)
     val_seeds = list(VAL_SEEDS if val_seeds is None else val_seeds)
     label = label or OFFLINE_LABEL
@@ -569,8 +604,13 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
     tcfg = dict(OFFLINE_TRAIN if from_scratch else OFFLINE_FINETUNE)
     if train_seed is not None:
         tcfg["seed"] = train_seed
+    bal = val_bal = None
+    if balance_label and balance_label != label:
+        bal = offline_training_data(seeds, work, balance_label, log=log)[1]
+        val_bal = offline_training_data(val_seeds, work, balance_label, log=log)[1]
     return train_on_datasets(datasets, priors, out, OFFLINE_MODEL, tcfg, log=log, val_datasets=val_d, val_priors=val_p,
-                             val_max_images=OFFLINE_VAL_IMAGES, init=None if from_scratch else init)
+                             val_max_images=OFFLINE_VAL_IMAGES, init=None if from_scratch else init,
+                             balance_priors=bal, val_balance_priors=val_bal)
 
 
 def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:

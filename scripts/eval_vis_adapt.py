@@ -48,7 +48,7 @@ def _rows(path: Path) -> list[dict[str, Any]]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
-ROLE_TEXT = {"base": "base", "adapted": "base + `vis adapt`", "truth": "generator truth"}
+ROLE_TEXT = {"base": "base", "adapted": "base + `vis adapt`", "truth": "generator truth", "other": "reference"}
 
 
 def _spread(vals: list[float]) -> str:
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("demo", help="a presist demo folder of the held-out store (dataset/, sfm_work/, query_features/, results/)")
     ap.add_argument("--work", required=True, help="priors, maps, results, evidence, adapted models go here")
     ap.add_argument("--base", nargs="*", default=[], metavar="NAME=CKPT", help="models to adapt (and evaluate)")
-    ap.add_argument("--truth", nargs="*", default=[], metavar="NAME=CKPT", help="other models to evaluate")
+    ap.add_argument("--truth", nargs="*", default=[], metavar="NAME=CKPT", help="generator-truth models to evaluate")
+    ap.add_argument("--other", nargs="*", default=[], metavar="NAME=CKPT", help="more models to evaluate (references)")
     ap.add_argument("--adapt-seeds", type=int, nargs="*", help="adapt seed per --base (default 0, 1, ...)")
     ap.add_argument("--adapt", nargs="*", default=[], metavar="KEY=VALUE", help="presist vis adapt options (AdaptConfig)")
     ap.add_argument("--threads", type=int, default=1)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = demo / "query_features"
     for d in ("priors", "maps", "results", "evidence", "models", "eval"):
         (work / d).mkdir(parents=True, exist_ok=True)
-    bases, truths = _pairs(args.base), _pairs(args.truth)
+    bases, truths, others = _pairs(args.base), _pairs(args.truth), _pairs(args.other)
     adapt_seeds = args.adapt_seeds if args.adapt_seeds else list(range(len(bases)))
     acfg: dict[str, Any] = {}
     for kv in args.adapt:
@@ -181,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         models[f"{name}+adapt"] = {"role": "adapted", "checkpoint": str(adapted), "base": name, "adapt_seed": aseed,
                                    "adapt": {k: info[k] for k in ("epochs_run", "best_epoch", "val_loss", "val_loss_base",
                                                                   "masks_interval", "masks_right", "masks")}, **da}
-    for name, ckpt in truths.items():
-        models[name] = {"role": "truth", "checkpoint": str(Path(ckpt).resolve()), **deploy(name, ckpt)}
+    for role, group in (("truth", truths), ("other", others)):
+        for name, ckpt in group.items():
+            models[name] = {"role": role, "checkpoint": str(Path(ckpt).resolve()), **deploy(name, ckpt)}
 
     # presist eval on the same masks, with the reference sources of the same store.
     refs = {}

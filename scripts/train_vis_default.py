@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--init", metavar="STAGE1", help="stage 1's checkpoint (default: train it into WORK/stage1.pt)")
     g.add_argument("--from-scratch", action="store_true", help="one stage: --label from random weights, OFFLINE_TRAIN")
+    ap.add_argument("--balance-by-label", action="store_true",
+                    help="balance stage 2's masks by their own labels' bins, not OFFLINE_BALANCE_LABEL's (the ablation)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a busy 2-core machine)")
     args = ap.parse_args(argv)
     import torch
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     c0, load0 = time.process_time(), os.getloadavg()[0]
     res = train_offline(args.work, args.out, args.seeds, args.val_seeds, args.label, args.init, args.from_scratch,
-                        args.train_seed)
+                        args.train_seed, balance_label=None if args.balance_by_label else "")
     cpu = time.process_time() - c0
     kept = res.history[res.best_epoch]
     print(f"train_vis_default: {args.out}: kept epoch {res.best_epoch}/{res.epochs_run} (val loss {kept['val_loss']:.4f}, "

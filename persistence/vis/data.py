@@ -31,6 +31,12 @@ class VisImage:
     # (M, 4) float32 bounding boxes (x0, y0, x1, y1) as fractions of the image's width / height
     # (pixel edges, from the full-resolution mask): where the context crop of each mask is taken.
     boxes: np.ndarray | None = None
+    # (M,) float32 log q25 that decides each mask's balance bin in training (None: its own target's).
+    # Why another one: with remaining-life labels an object's label depends on its unseen age, and
+    # weighing a mask by how rare its own label is upweights the shelf items that happen to have
+    # little life left, which pulls the whole context's prediction down; binned by its context's
+    # lifetime (oracle-context), every context is balanced and within one the fit stays a median.
+    balance_key: np.ndarray | None = None
 
     @property
     def n_masks(self) -> int:

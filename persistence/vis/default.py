@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_FINETUNE", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES",
+__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_BALANCE_LABEL", "OFFLINE_FINETUNE", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES",
            "PRETRAIN_LABEL", "TRAIN_SEEDS", "VAL_SEEDS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
@@ -85,6 +85,11 @@ OFFLINE_FINETUNE: dict[str, Any] = {
 # placement), which overstates the life left of objects whose lifetimes age. Either way the model is
 # supervised on the synthetic generator's truth, and its card (checkpoint metadata) says so.
 OFFLINE_LABEL = "oracle"
+# The balance bins of stage 2: the oracle-context priors (each context's lifetime), so every context
+# weighs as in 0.1.0, not each mask by how rare its own remaining life is. Binned by the label
+# itself, the shelf items that happen to have little life left are upweighted and shelf stock as a
+# whole is predicted about half its remaining life on the held-out store (docs/vis.md).
+OFFLINE_BALANCE_LABEL = "oracle-context"
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
 TRAIN_SEEDS = (1, 2, 3)

@@ -83,8 +83,8 @@ class TrainConfig(DictConfig):
     color_jitter: float = 0.0
     channel_shuffle: float = 0.0
     # Target balancing: a mask weighs count(its log-q25 bin)^-balance (bins of ``balance_bin``
-    # natural-log units over the training masks, mean weight 1). 0 = off (every image equally
-    # likely, masks averaged within it). With one context holding most masks (shelf stock: 86 %
+    # natural-log units over the training masks, mean weight 1; the bin of the image's
+    # ``balance_key`` when it has one). 0 = off (every image equally likely, masks averaged within it). With one context holding most masks (shelf stock: 86 %
     # of a store's), an unbalanced Huber fit learns that context's value for everything.
     balance: float = 0.0
     balance_bin: float = 1.0
@@ -161,6 +161,8 @@ def _fingerprint(images: Sequence[VisImage], mcfg: VisConfig, tcfg: TrainConfig,
             h.update(im.name.encode())
             h.update(np.ascontiguousarray(im.z).tobytes())
             h.update(np.ascontiguousarray(im.weights[:, ::4, ::4]).tobytes())
+            if im.balance_key is not None:  # absent: the older hash
+                h.update(b"\0balance\0" + np.ascontiguousarray(im.balance_key, dtype=np.float32).tobytes())
 
     add(images)
     if val_images is not None:  # a validation set of its own (split by store); absent: the older hash
@@ -195,7 +197,8 @@ def balance_weights(train: Sequence[VisImage], others: Sequence[VisImage], tcfg:
     over the training masks. A bin no training mask falls in (validation only) takes the rarest
     training bin's weight. ``balance == 0``: all ones."""
     def bins(im: VisImage) -> np.ndarray:
-        return np.floor(im.z[:, 0] / tcfg.balance_bin).astype(np.int64)
+        key = im.z[:, 0] if im.balance_key is None else im.balance_key
+        return np.floor(key / tcfg.balance_bin).astype(np.int64)
 
     if tcfg.balance == 0:
         return {id(im): np.ones(im.n_masks) for im in [*train, *others]}
