@@ -8,6 +8,9 @@ MAPDIR/
                     FilterBank arrays (k, lam, t0, log_lik, log_ratio, last_time, n_obs)
   descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids; optional
                     for maps made by `presist attach` without --database/--hloc-features
+  descriptor_index.faiss + .json   the matcher's HNSW graph over the descriptors and its
+                    fingerprint (mapping.descriptor_index): built by save, opened by
+                    PersistentMap.descriptor_index (memory-mapped), rebuilt once when missing/stale
 ```
 Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees
 a half-written map.
@@ -17,7 +20,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import tempfile
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,6 +35,8 @@ from presist.persistence.filter import FilterBank
 
 if TYPE_CHECKING:
     import pycolmap
+
+    from presist.mapping.descriptor_index import DescriptorIndex, IndexConfig
 
 FORMAT = "presist-map"
 VERSION = 1
@@ -54,6 +62,9 @@ class PersistentMap:
     descriptors: np.ndarray | None  # (N, 128) uint8, as mapping.features.extract_sift returns; None: none
     sim3: Sim3 | None = None  # gt_from_map
     meta: dict[str, Any] = field(default_factory=dict)
+    # Seconds PersistentMap.load took to read the map (None: made in memory); the descriptor index
+    # is opened lazily and reports its own time (DescriptorIndex.time_s).
+    load_s: float | None = field(default=None, compare=False, repr=False)
 
     def __len__(self) -> int:
         return int(len(self.point_ids))
@@ -94,6 +105,45 @@ class PersistentMap:
             cached = (self.descriptors, descriptors_to_float(self.descriptors))
             object.__setattr__(self, "_unit_cache", cached)
         return cached[1]
+
+    def descriptor_index(self, conf: IndexConfig | dict[str, Any] | None = None, write_back: bool = True,
+                         log: Callable[[str], None] | None = None) -> DescriptorIndex:
+        """The HNSW graph over :meth:`unit_descriptors` (``mapping.descriptor_index``): the one saved
+        in MAPDIR (memory-mapped) when it is current, else rebuilt once (with a message on stderr,
+        or through ``log``) and, with ``write_back``, saved into MAPDIR. Held per descriptor array."""
+        from presist.mapping import descriptor_index as di
+
+        conf = di.IndexConfig.from_dict(conf)
+        if self.descriptors is None:
+            raise MapError(f"{self.root}: the map has no descriptors, so it has no descriptor index")
+        cached = getattr(self, "_index_cache", None)
+        if (cached is not None and cached[0] is self.descriptors and cached[1] is self.point_ids
+                and cached[2] == conf):
+            return cached[3]
+        root = Path(self.root) if self.root is not None and (Path(self.root) / "map.json").is_file() else None
+        idx = di.open_index(root, self.point_ids, self.descriptors, self.unit_descriptors, conf,
+                            write_back=write_back, log=log if log is not None else _stderr)
+        object.__setattr__(self, "_index_cache", (self.descriptors, self.point_ids, conf, idx))
+        return idx
+
+    def _index_to_save(self, conf: IndexConfig) -> DescriptorIndex:
+        """The graph save writes: the held one, or the one in MAPDIR, when either is for exactly these
+        point ids and descriptors (fingerprints compared, so arrays changed in place are caught);
+        else a fresh build."""
+        from presist.mapping import descriptor_index as di
+
+        fp = di.fingerprint(self.point_ids, self.descriptors)
+        cached = getattr(self, "_index_cache", None)
+        if cached is not None and cached[2] == conf and cached[3].fingerprint == fp:
+            return cached[3]
+        root = Path(self.root) if self.root is not None and (Path(self.root) / "map.json").is_file() else None
+        # No write-back: ``root`` is the map being replaced (or another one), never the one being written.
+        idx = di.open_index(root, self.point_ids, self.descriptors, self.unit_descriptors, conf,
+                            write_back=False, log=None, fp=fp)
+        if idx.source == "rebuilt":
+            idx.source, idx.note = "built", None
+        object.__setattr__(self, "_index_cache", (self.descriptors, self.point_ids, conf, idx))
+        return idx
 
     def survival_of(self, point3D_ids: np.ndarray | list[int], t: float) -> np.ndarray:
         """Posterior P(still there at ``t``) of the given point3D ids (unknown ids: MapError)."""
@@ -150,8 +200,15 @@ class PersistentMap:
         return out
 
     # ------------------------------------------------------------------ io
-    def save(self, root: str | os.PathLike | None = None) -> Path:
-        """Write the map to ``root`` (default: self.root) atomically: temp dir, then rename."""
+    def save(self, root: str | os.PathLike | None = None,
+             index: IndexConfig | dict[str, Any] | bool = True) -> Path:
+        """Write the map to ``root`` (default: self.root) atomically: temp dir, then rename.
+
+        ``index``: with descriptors, also write the matcher's HNSW graph over them
+        (``mapping.descriptor_index``; True: the default settings, or an IndexConfig / dict; False:
+        none, it is then built when a query first needs it). A graph held or saved for exactly
+        these descriptors is written as it is, else it is built here (its time in map.json
+        ``descriptor_index.build_s``)."""
         root = Path(root if root is not None else self.root)
         root.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
@@ -173,9 +230,21 @@ class PersistentMap:
                 votes=np.asarray(self.votes, dtype=np.int32),
                 **arrays,
             )
+            meta = dict(self.meta)
             if self.descriptors is not None:  # attached maps may have none (pruning API only)
                 np.save(tmp / "descriptors.npy", np.ascontiguousarray(self.descriptors))
-            meta = dict(self.meta)
+                meta.pop("descriptor_index", None)
+                if index is not False and len(self):
+                    from presist.mapping import descriptor_index as di
+
+                    conf = di.IndexConfig() if index is True else di.IndexConfig.from_dict(index)
+                    t0 = time.perf_counter()
+                    idx = self._index_to_save(conf)
+                    di.write(tmp, idx)
+                    meta["descriptor_index"] = {"file": di.INDEX_FILE, "m": conf.m,
+                                                "ef_construction": conf.ef_construction,
+                                                "build_s": idx.build_s, "reused": idx.source == "file",
+                                                "time_s": time.perf_counter() - t0}
             meta.update(format=FORMAT, version=VERSION, num_points=len(self))
             meta["sim3"] = None if self.sim3 is None else self.sim3.to_json()
             (tmp / "map.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
@@ -199,6 +268,7 @@ class PersistentMap:
     def load(cls, root: str | os.PathLike) -> PersistentMap:
         import pycolmap
 
+        t_load = time.perf_counter()
         root = Path(root)
         mj = root / "map.json"
         if not mj.is_file():
@@ -247,6 +317,7 @@ class PersistentMap:
             descriptors=desc,
             sim3=sim3,
             meta=meta,
+            load_s=time.perf_counter() - t_load,
         )
 
 
@@ -263,6 +334,10 @@ def _load_descriptors(root: Path, meta: dict[str, Any]) -> np.ndarray | None:
     if (meta.get("descriptors") or {}).get("kind") == "none":
         return None
     raise MapError(f"{root}: missing descriptors.npy (incomplete map; rebuild with `presist map`)")
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 def _json_default(o: Any) -> Any:

@@ -182,6 +182,11 @@ def write_html(
     parts.append("<p class='note'>Inl. % and Iter. are means over queries; t (ground-truth units) and R are "
                  "medians over the localized queries; query time is matching + pruning + RANSAC per query; "
                  "S_T time is the map's survival aggregation time.</p>")
+    from .summary import LATENCY_COLUMNS, LATENCY_NOTE, latency_rows
+
+    parts.append("<h3 id='latency'>Query latency</h3>")
+    parts.append(table(list(LATENCY_COLUMNS), latency_rows(rep["methods"]), "latency"))
+    parts.append(f"<p class='note'>{_e(LATENCY_NOTE)}</p>")
     header, day_rows = per_day_rows(rows)
     if day_rows:
         parts.append("<h3>Per day since mapping (inlier % / mean iterations)</h3>")

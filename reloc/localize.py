@@ -119,6 +119,10 @@ class QueryResult:
     threshold: float | None  # survival threshold the query was pruned at (None: not pruned)
     prune_before_matching: bool
     given: bool = False  # correspondences given by another matcher (reloc.correspondences)
+    # Position of the query in its run (0: the first one after the map was loaded; set by
+    # iter_localize) and, on that first query only, what loading the map cost (Localizer.prepare).
+    run_index: int | None = None
+    map_load: dict[str, Any] | None = None
     time_features_s: float | None = None  # SIFT extraction (None: given correspondences or features)
     match_info: dict[str, Any] = field(default_factory=dict)  # candidates, retrieval, fallback, cache
     # Row fields added by the hook that ran after the query (reloc.evidence: time_evidence_s).
@@ -205,6 +209,8 @@ class QueryResult:
             "prune_before_matching": self.prune_before_matching,
             "match_info": {k: v for k, v in self.match_info.items() if k != "cache"},
             "cam_from_map": None if pose is None else np.round(pose, 9).tolist(),
+            "run_query": self.run_index,
+            "map_load": self.map_load,
             **(fields or {}),
             **self.extra,
         }
@@ -288,6 +294,7 @@ class Localizer:
         conf: LocalizeConfig | dict[str, Any] | None = None,
         feature_cache: str | os.PathLike | None = None,
     ):
+        t_init = time.perf_counter()
         self.pmap = pmap
         # Query SIFT is the same for every method run on one dataset: cache it when asked (demo).
         self.feature_cache = Path(feature_cache) if feature_cache is not None else None
@@ -301,6 +308,8 @@ class Localizer:
         self.t_map = map_time(pmap)
         self.st_time = map_st_time(pmap)
         self._map_matcher: MapMatcher | None = None
+        self.load_info: dict[str, Any] | None = None  # set by prepare()
+        self._init_s = time.perf_counter() - t_init  # unit descriptors (part of loading the map)
 
     @property
     def matcher(self) -> DescriptorMatcher:
@@ -313,8 +322,40 @@ class Localizer:
             from .retrieval import map_visibility
 
             self.require_descriptors()
-            self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap))
+            graph = None
+            if callable(getattr(self.pmap, "descriptor_index", None)):
+                # The map's saved HNSW graph (memory-mapped; rebuilt once when missing or stale).
+                def graph() -> Any:
+                    return self._descriptor_index().index
+            self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap),
+                                           hnsw_index=graph)
         return self._map_matcher
+
+    def _descriptor_index(self) -> Any:
+        mc = self.conf.match
+        return self.pmap.descriptor_index({"m": mc.hnsw_m, "ef_construction": mc.hnsw_ef_construction})
+
+    def prepare(self) -> dict[str, Any]:
+        """Open or build everything a query needs (the map's search index, the retrieval index), so
+        that no query pays for a build; returns (and keeps as ``load_info``) what loading cost:
+        ``read_s`` (PersistentMap.load, None for a map made in memory), ``prepare_s`` (this call and
+        the unit descriptors the constructor made),
+        ``index`` (the HNSW graph: source file / rebuilt / built, its time, memory-mapped or not),
+        ``retrieval_s``, ``total_s``."""
+        t0 = time.perf_counter()
+        parts: dict[str, float] = {}
+        search, index_info = None, None
+        if self.desc is not None and self.desc.shape[1] == 128:
+            mm = self.map_matcher
+            parts = mm.prepare(self.conf.prune.prunes_before(mm.search_method))
+            search = mm._full.search_name if mm._full is not None else None
+            if mm._full is not None and mm._full.method == "hnsw" and callable(getattr(self.pmap, "descriptor_index", None)):
+                index_info = self._descriptor_index().info()  # held by the map: opened once
+        prep = time.perf_counter() - t0 + self._init_s
+        read = getattr(self.pmap, "load_s", None)
+        self.load_info = {"read_s": read, "prepare_s": prep, "total_s": prep + (read or 0.0), "search": search,
+                          "index": index_info, **parts}
+        return self.load_info
 
     def require_descriptors(self) -> None:
         """SIFT matching needs the map's 128-D descriptors; say what to do when it has none."""
@@ -398,7 +439,8 @@ class Localizer:
             days_since_map=(float(im.time) - self.t_map) / DAY, st_time_s=self.st_time,
             estimator=conf.estimator, refine=rconf.refine,
             threshold=conf.prune.threshold if conf.prune.enabled else None,
-            prune_before_matching=bool(conf.prune.prunes_before(conf.match.method) and given_rows is None),
+            prune_before_matching=bool(given_rows is None and conf.prune.prunes_before(
+                self.map_matcher.search_method if self._map_matcher is not None else conf.match.method)),
             given=given_rows is not None, match_info=info,
         )
 
@@ -448,11 +490,15 @@ def iter_localize(
     disable = None if progress is None else not progress
     if hook is not None:
         workers = 1  # the map changes after each query: serial, in time order
-    if workers > 1 and len(queries) > 1:
-        loc.map_matcher.prepare(loc.conf.prune.prunes_before(loc.conf.match.method))  # once, before forking
+    # Once, before the first query (and before forking workers): no query pays for an index.
+    load_info = loc.prepare() if queries else None
     # Lazy: each result is made after the previous one was handled (by the hook, when there is one).
     results = ordered_map(lambda i: loc.localize_one(dataset, queries[i]), len(queries), workers)
-    for res in tqdm(results, total=len(queries), desc=f"localize [{loc.conf.method}]", unit="img", disable=disable):
+    for i, res in enumerate(tqdm(results, total=len(queries), desc=f"localize [{loc.conf.method}]", unit="img",
+                                 disable=disable)):
+        res.run_index = i
+        if i == 0:
+            res.map_load = load_info
         if hook is not None:
             res.extra.update(hook.after_query(res, dataset) or {})
         yield res

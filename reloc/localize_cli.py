@@ -47,9 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "flann: OpenCV kd-trees; auto: brute up to 50000 points, else flann")
     parser.add_argument("--hnsw-ef", type=int, default=MatchConfig.hnsw_ef_search,
                         help=f"hnsw: candidates kept while searching ({MatchConfig.hnsw_ef_search}); more: closer to exact, slower")
-    parser.add_argument("--backend", choices=("numpy", "torch"), default="numpy",
-                        help="exact search (--matcher brute; retrieval candidate sets) on numpy (BLAS) or torch "
-                             "(CPU threads, CUDA when present)")
+    parser.add_argument("--backend", choices=("auto", "numpy", "torch"), default="auto",
+                        help="auto (default): on a machine where torch sees a CUDA GPU, every search is exact on "
+                             "it (torch); elsewhere numpy and --matcher. numpy / torch: exact search (--matcher "
+                             "brute; retrieval candidate sets) on numpy (BLAS) or torch (CPU threads, CUDA when present)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device (auto)")
     parser.add_argument("--retrieval", choices=("none", "bow"), default="none",
                         help="bow: match only against the points of the --retrieval-k most similar map images "

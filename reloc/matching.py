@@ -28,6 +28,8 @@ from retrieval (a few thousand rows, new every query) are searched exactly.
 """
 from __future__ import annotations
 
+import functools
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +37,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from presist.mapping.descriptor_index import IndexConfig, build_hnsw, faiss_module
 from presist.persistence.config import DictConfig
 
 from .retrieval import RetrievalConfig
@@ -45,7 +48,7 @@ if TYPE_CHECKING:
 
 METHODS = ("auto", "brute", "flann", "hnsw")
 FLANN_MASK_KNN = 8  # neighbours a masked FLANN search takes before dropping the masked ones
-BACKENDS = ("numpy", "torch")
+BACKENDS = ("auto", "numpy", "torch")
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -63,12 +66,17 @@ class MatchConfig(DictConfig):
     flann_above: int = 50000  # auto: FLANN (approximate, not bit-reproducible) above this many searched points
     flann_trees: int = 4
     flann_checks: int = 256
-    hnsw_m: int = 16  # HNSW graph degree (faiss M): more -> better recall, slower build and search
-    hnsw_ef_construction: int = 80  # candidates kept while inserting a point (build quality)
+    # HNSW graph degree (faiss M) and build quality: the map's saved graph is built with the defaults
+    # (mapping.descriptor_index.IndexConfig); other values build this run's own graph at load time
+    hnsw_m: int = IndexConfig.m
+    hnsw_ef_construction: int = IndexConfig.ef_construction
     hnsw_ef_search: int = 12  # candidates kept while searching (recall vs time); at least 2 are used
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
-    backend: str = "numpy"  # exact search on numpy | torch
+    # auto: torch on CUDA when torch sees a GPU -- every search is then exact there (one matrix product
+    # over the map costs less on a GPU than the CPU graph walk), in place of hnsw / brute -- else
+    # numpy with ``method``; numpy | torch: exact search (brute, retrieval candidates) on that backend
+    backend: str = "auto"
     device: str = "auto"  # torch device: auto (cuda when present, else cpu) | cpu | cuda
     recache_fraction: float = 0.1  # prune before matching: re-gather the cached kept rows when more than
     # this fraction of them is masked (pruned since they were gathered) or a pruned row came back
@@ -113,6 +121,38 @@ def _as_f32(d: np.ndarray, what: str) -> np.ndarray:
     return np.ascontiguousarray(d, dtype=np.float32)
 
 
+@functools.lru_cache(maxsize=1)
+def cuda_available() -> bool:
+    """Whether torch sees a CUDA (or ROCm) GPU. Without an NVIDIA / AMD device node torch is not
+    imported to ask (its import costs seconds on a loaded CPU machine); with one, or with torch
+    already imported, ``torch.cuda.is_available()`` answers."""
+    import glob
+    import sys
+
+    if "torch" not in sys.modules and not (glob.glob("/dev/nvidia[0-9]*") or os.path.exists("/dev/kfd")):
+        return False
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())
+
+
+def resolve_search(conf: MatchConfig) -> tuple[str, str, str]:
+    """(method, backend, device) that ``conf`` runs: ``backend: auto`` is torch on CUDA when a GPU is
+    there (method hnsw / brute / auto then exact on it; flann stays flann), else numpy."""
+    method, backend, device = conf.method, conf.backend, conf.device
+    if backend == "auto":
+        if device != "cpu" and method != "flann" and cuda_available():
+            return "brute", "torch", "cuda"
+        backend = "numpy"
+    if backend == "torch":
+        device = torch_device(device)
+    else:
+        device = "cpu"
+    return method, backend, device
+
+
 def torch_device(name: str = "auto") -> str:
     """``auto``: CUDA when torch sees a GPU, else CPU; ``cuda`` without a GPU is an error."""
     import torch
@@ -135,6 +175,8 @@ class ExactIndex:
                  block_entries: int = 4_000_000, sqnorm: np.ndarray | None = None):
         ref = _as_f32(ref, "map descriptors")
         self.n, self.dim = ref.shape
+        if backend == "auto":
+            backend = "torch" if device != "cpu" and cuda_available() else "numpy"
         self.backend = backend
         self.block_entries = int(block_entries)
         self.sqnorm = (ref * ref).sum(1) if sqnorm is None else np.asarray(sqnorm, np.float32)
@@ -256,12 +298,9 @@ class ExactIndex:
 
 def _faiss() -> Any:
     try:
-        import faiss
-    except ImportError as e:  # pragma: no cover - faiss-cpu is a dependency
-        raise MatchConfigError(
-            "method: 'hnsw' needs faiss (pip install faiss-cpu, a dependency of presist); "
-            "or use match.method 'brute' (exact, --matcher brute)") from e
-    return faiss
+        return faiss_module()
+    except ValueError as e:  # pragma: no cover - faiss-cpu is a dependency
+        raise MatchConfigError(f"method: 'hnsw': {e}") from e
 
 
 class HnswIndex:
@@ -273,19 +312,17 @@ class HnswIndex:
     goes through masked rows but returns only kept ones.
     """
 
-    def __init__(self, ref: np.ndarray, m: int = 16, ef_construction: int = 80, ef_search: int = 12):
-        faiss = _faiss()
-        ref = _as_f32(ref, "map descriptors")
-        self.n, self.dim = ref.shape
+    def __init__(self, ref: np.ndarray | None, m: int = IndexConfig.m, ef_construction: int = IndexConfig.ef_construction,
+                 ef_search: int = 12, index: Any = None):
+        """``index``: an already built graph over ``ref``'s rows (``mapping.descriptor_index``: the
+        map's saved one); else one is built here (the same build)."""
+        if index is None:
+            if ref is None:
+                raise ValueError("HnswIndex: give the rows (ref) or a built faiss index")
+            index = build_hnsw(_as_f32(ref, "map descriptors"), IndexConfig(m=int(m), ef_construction=int(ef_construction)))
+        self.index = index
+        self.n, self.dim = int(index.ntotal), int(index.d)
         self.ef_search = max(int(ef_search), 2)
-        self.index = faiss.IndexHNSWFlat(self.dim, int(m))
-        self.index.hnsw.efConstruction = int(ef_construction)
-        threads = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(1)
-        try:
-            self.index.add(ref)
-        finally:
-            faiss.omp_set_num_threads(threads)
 
     def __len__(self) -> int:
         return self.n
@@ -341,26 +378,40 @@ def ratio_matches(idx: np.ndarray, d2: np.ndarray, ratio: float, unique_map_poin
 class DescriptorMatcher:
     """Matches query descriptors against one fixed set of map descriptors (index built once)."""
 
-    def __init__(self, map_descriptors: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None):
+    def __init__(self, map_descriptors: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None,
+                 hnsw_index: Any = None):
+        """``hnsw_index``: the map's built faiss graph over these rows (``PersistentMap.descriptor_index``),
+        used when the search is HNSW; without it the graph is built here."""
         self.conf = MatchConfig.from_dict(conf)
         self.ref = _as_f32(map_descriptors, "map descriptors")
-        method = self.conf.method
+        method, backend, device = resolve_search(self.conf)
         if method == "auto":
             method = "flann" if len(self.ref) > self.conf.flann_above else "brute"
         self.method = method
+        self.backend, self.device = backend, device
         self._flann = None
         self._exact: ExactIndex | None = None
         self._hnsw: HnswIndex | None = None
         if method == "hnsw":
             c = self.conf
-            self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search)
+            if hnsw_index is not None and (hnsw_index.ntotal, hnsw_index.d) != self.ref.shape:
+                raise ValueError(f"hnsw_index: {hnsw_index.ntotal} x {hnsw_index.d} rows, the descriptors "
+                                 f"{self.ref.shape[0]} x {self.ref.shape[1]}")
+            self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search, index=hnsw_index)
         elif method == "flann" and len(self.ref) >= 2:
             import cv2
 
             # FLANN_INDEX_KDTREE = 1
             self._flann = cv2.flann_Index(self.ref, {"algorithm": 1, "trees": self.conf.flann_trees})
         else:
-            self._exact = ExactIndex(self.ref, self.conf.backend, self.conf.device, self.conf.block_entries)
+            self._exact = ExactIndex(self.ref, backend, device, self.conf.block_entries)
+
+    @property
+    def search_name(self) -> str:
+        """What searched: ``hnsw``, ``flann``, ``exact numpy``, ``exact torch cpu`` / ``cuda``."""
+        if self.method in ("hnsw", "flann"):
+            return self.method
+        return f"exact {self.backend}" + (f" {self.device}" if self.backend == "torch" else "")
 
     def __len__(self) -> int:
         return len(self.ref)
@@ -442,10 +493,15 @@ class MapMatcher:
     """
 
     def __init__(self, desc: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None,
-                 visibility: Callable[[], list[np.ndarray]] | None = None):
+                 visibility: Callable[[], list[np.ndarray]] | None = None,
+                 hnsw_index: Callable[[], Any] | None = None):
+        """``hnsw_index``: returns the map's built graph over ``desc`` (``PersistentMap.descriptor_index``),
+        called once, when the whole-map search is HNSW; without it the graph is built here."""
         self.conf = MatchConfig.from_dict(conf)
         self.desc = _as_f32(desc, "map descriptors")
         self._visibility = visibility
+        self._hnsw_index = hnsw_index
+        self._resolved = resolve_search(self.conf)
         self._full: DescriptorMatcher | None = None
         self._retrieval: BowIndex | None = None
         self._retrieval_ready = False
@@ -456,9 +512,18 @@ class MapMatcher:
         return len(self.desc)
 
     @property
+    def search_method(self) -> str:
+        """The whole-map search ``conf`` resolves to here (``hnsw``, ``brute``, ``flann``, ``auto``):
+        ``backend: auto`` on a GPU searches exactly (``brute``)."""
+        return self._resolved[0]
+
+    @property
     def full(self) -> DescriptorMatcher:
         if self._full is None:
-            self._full = DescriptorMatcher(self.desc, self.conf)
+            graph = None
+            if self._hnsw_index is not None and self.search_method == "hnsw":
+                graph = self._hnsw_index()
+            self._full = DescriptorMatcher(self.desc, self.conf, hnsw_index=graph)
         return self._full
 
     @property
@@ -475,12 +540,20 @@ class MapMatcher:
                     self._retrieval = BowIndex(self.desc, image_rows, rc)
         return self._retrieval
 
-    def prepare(self, prune_before: bool = False) -> None:
-        """Build what every query needs now (e.g. before forking worker processes)."""
-        if self.conf.retrieval.method != "none":
+    def prepare(self, prune_before: bool = False) -> dict[str, float]:
+        """Build or open what every query needs, now (at map load, before the first query; before
+        forking worker processes). Returns the seconds each part took (``retrieval_s``: the
+        bag-of-words index; ``search_s``: the whole-map search index, the saved HNSW graph opened)."""
+        out: dict[str, float] = {}
+        if self.conf.retrieval.method != "none" and not self._retrieval_ready:
+            t0 = time.perf_counter()
             _ = self.retrieval
-        if self.retrieval is None or self.conf.retrieval.min_matches > 0:
+            out["retrieval_s"] = time.perf_counter() - t0
+        if (self.retrieval is None or self.conf.retrieval.min_matches > 0) and self._full is None:
+            t0 = time.perf_counter()
             _ = self.full
+            out["search_s"] = time.perf_counter() - t0
+        return out
 
     def _sub_matcher(self, rows: np.ndarray) -> DescriptorMatcher:
         conf = self.conf
@@ -491,8 +564,12 @@ class MapMatcher:
             m = DescriptorMatcher.__new__(DescriptorMatcher)
             m.conf, m.ref, m.method, m._flann, m._hnsw = conf, self.desc[rows], "brute", None, None
             full = self._full
-            m._exact = (full._exact.take(rows) if full is not None and full._exact is not None
-                        else ExactIndex(m.ref, conf.backend, conf.device, conf.block_entries))
+            if full is not None and full._exact is not None:
+                m._exact = full._exact.take(rows)
+            else:
+                _, backend, device = resolve_search(conf)
+                m._exact = ExactIndex(m.ref, backend, device, conf.block_entries)
+            m.backend, m.device = m._exact.backend, m._exact.device
             return m
         return DescriptorMatcher(self.desc[rows], conf)
 
@@ -525,7 +602,7 @@ class MapMatcher:
 
         t_prune = 0.0
         t0 = time.perf_counter()
-        before = bool(prune_conf is not None and prune_conf.prunes_before(self.conf.method))
+        before = bool(prune_conf is not None and prune_conf.prunes_before(self.search_method))
         if before:
             pr = prune(bank, t, rows if rows is not None else None, prune_conf)
             t_prune = pr.time_s
@@ -539,17 +616,21 @@ class MapMatcher:
             if matcher is None:
                 q_idx, map_idx = np.zeros(0, np.int64), np.zeros(0, np.int64)
             else:
+                info["search"] = matcher.search_name
                 m = matcher.match(q, mask)
                 q_idx = m.query_idx
                 map_idx = m.map_idx if searched is None else searched[m.map_idx]
             t_match = (t1 - t0 - pr.time_s) + (time.perf_counter() - t1)
             return MatchStep(q_idx, map_idx, len(q_idx), t_match, t_prune, info)
         if rows is None:
+            info["search"] = self.full.search_name
             m = self.full.match(q)
             q_idx, map_idx = m.query_idx, m.map_idx
             info["n_searched"] = len(self.desc)
         elif len(rows):
-            m = self._sub_matcher(rows).match(q)
+            sub = self._sub_matcher(rows)
+            info["search"] = sub.search_name
+            m = sub.match(q)
             q_idx, map_idx = m.query_idx, rows[m.map_idx]
             info["n_searched"] = int(len(rows))
         else:

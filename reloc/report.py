@@ -27,7 +27,10 @@ from presist.persistence.atomic import atomic_write_bytes, atomic_write_text
 
 from .summary import (  # re-exported: presist.reloc.report keeps its public names
     COLUMNS,
+    LATENCY_NOTE,
     ResultsFileError,
+    latency_markdown_table,
+    latency_text_table,
     map_quality,
     markdown_table,
     read_results,
@@ -97,6 +100,7 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
         "the Sim3, median / max: the floor under t and R.",
         "",
     ]
+    md += ["## Query latency", "", latency_markdown_table(rep["methods"]), "", LATENCY_NOTE, ""]
     md += [f"![{k}]({v})" for k, v in plots.items()]
     atomic_write_text(out / "report.md", "\n".join(md) + "\n")
     # report.html: everything above plus map quality, heat-maps (maps) and --viz drawings, self-contained.
@@ -122,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"presist report: {e}", file=sys.stderr)
         return 2
     print(text_table(rep["methods"]))
+    print(latency_text_table(rep["methods"]))
     print(f"report: {Path(args.out) / 'report.html'}, report.md ({len(rep['per_query'])} query lines, "
           f"{len(rep['methods'])} method(s), plots: {', '.join(rep['plots'].values()) or 'none'})")
     return 0

@@ -123,9 +123,46 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "time_prune_s": _mean([_num(r.get("time_prune_s")) for r in rs]),
             "time_ransac_s": _mean([_num(r.get("time_ransac_s")) for r in rs]),
             "map": _map_of(rs),
+            "latency": latency_stats(rs),
         }
     per_query = sorted(rows, key=lambda r: (str(r["method"]), _num(r.get("time")) or 0.0, str(r["image"])))
     return {"methods": methods, "per_query": per_query}
+
+
+def time_stats(vals: list[float | None]) -> dict[str, Any] | None:
+    """median, p90, p99, max, mean and n of per-query times (seconds); None without any."""
+    v = np.array([x for x in vals if x is not None], dtype=np.float64)
+    if not v.size:
+        return None
+    p50, p90, p99 = np.percentile(v, [50, 90, 99])
+    return {"median": float(p50), "p90": float(p90), "p99": float(p99), "max": float(v.max()),
+            "mean": float(v.mean()), "n": int(v.size)}
+
+
+def latency_stats(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Query latency of one method: the first query of each run (``run_query`` 0: right after the map
+    was loaded) apart from the rest, whose time (matching + pruning + RANSAC) and matching time get
+    median / p90 / p99 / max; and the map load time (``map_load.total_s`` of each run's first line).
+    Lines without ``run_query`` (older files): the method's earliest query is its first."""
+    if any(r.get("run_query") is not None for r in rs):
+        first = [r for r in rs if r.get("run_query") == 0]
+    else:
+        first = sorted(rs, key=lambda r: (_num(r.get("time")) or 0.0, str(r["image"])))[:1]
+    ids = {id(r) for r in first}
+    rest = [r for r in rs if id(r) not in ids]
+    loads = [r["map_load"] for r in first if isinstance(r.get("map_load"), dict)]
+    index = next((ld.get("index") for ld in reversed(loads) if isinstance(ld.get("index"), dict)), None)
+    return {
+        "query_s": time_stats([_num(r.get("time_s")) for r in rest]),
+        "match_s": time_stats([_num(r.get("time_match_s")) for r in rest]),
+        "first_query_s": _median([_num(r.get("time_s")) for r in first]),
+        "first_match_s": _median([_num(r.get("time_match_s")) for r in first]),
+        "runs": len(first),
+        "map_load_s": _median([_num(ld.get("total_s")) for ld in loads]),
+        "map_read_s": _median([_num(ld.get("read_s")) for ld in loads]),
+        "index": None if index is None else {k: index.get(k) for k in ("source", "time_s", "build_s", "mmap", "note")},
+        "search": next((ld.get("search") for ld in reversed(loads) if ld.get("search")), None),
+    }
 
 
 def _fmt(v: float | None, spec: str, scale: float = 1.0) -> str:
@@ -167,6 +204,45 @@ def table_rows(methods: dict[str, Any]) -> list[list[str]]:
     return out
 
 
+LATENCY_COLUMNS = ("Filtering", "Search", "Map load", "First query", "Median", "p90", "p99", "Max",
+                   "Match med. / p99", "Queries")
+
+
+def _ms(v: float | None) -> str:
+    return "—" if v is None else f"{v * 1e3:.1f} ms"
+
+
+def latency_rows(methods: dict[str, Any]) -> list[list[str]]:
+    """One row per method: map load, first query, then median / p90 / p99 / max of the rest."""
+    out = []
+    for name, m in methods.items():
+        lat = m.get("latency") or {}
+        q = lat.get("query_s") or {}
+        mt = lat.get("match_s") or {}
+        load = lat.get("map_load_s")
+        idx = lat.get("index") or {}
+        load_s = "—" if load is None else f"{load:.2f} s"
+        if idx.get("source") in ("rebuilt", "built"):
+            load_s += f" (index {idx['source']})"
+        out.append([name, str(lat.get("search") or "—"), load_s, _ms(lat.get("first_query_s")), _ms(q.get("median")),
+                    _ms(q.get("p90")), _ms(q.get("p99")), _ms(q.get("max")),
+                    f"{_ms(mt.get('median'))} / {_ms(mt.get('p99'))}" if mt else "—",
+                    f"{q.get('n', 0)} + {lat.get('runs', 0)} first"])
+    return out
+
+
+LATENCY_NOTE = ("Query time is matching + pruning + RANSAC (query SIFT apart). First query: the first query "
+                "of each run, right after the map was loaded (median over runs), apart from the rest; median, "
+                "p90, p99 and max are over the rest. Map load: reading MAPDIR plus opening the search index "
+                "(the saved HNSW graph, memory-mapped) and building the retrieval index, before any query.")
+
+
+def latency_markdown_table(methods: dict[str, Any]) -> str:
+    lines = ["| " + " | ".join(LATENCY_COLUMNS) + " |", "|" + "---|" * len(LATENCY_COLUMNS)]
+    lines += ["| " + " | ".join(r) + " |" for r in latency_rows(methods)]
+    return "\n".join(lines)
+
+
 def markdown_table(methods: dict[str, Any]) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(methods)]
@@ -174,8 +250,16 @@ def markdown_table(methods: dict[str, Any]) -> str:
 
 
 def text_table(methods: dict[str, Any]) -> str:
-    rows = [list(COLUMNS)] + table_rows(methods)
-    widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
+    return _text(list(COLUMNS), table_rows(methods))
+
+
+def latency_text_table(methods: dict[str, Any]) -> str:
+    return _text(list(LATENCY_COLUMNS), latency_rows(methods))
+
+
+def _text(columns: list[str], body: list[list[str]]) -> str:
+    rows = [columns] + body
+    widths = [max(len(r[i]) for r in rows) for i in range(len(columns))]
 
     def fmt(r: list[str]) -> str:
         return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))

@@ -32,7 +32,7 @@ import sys
 import time
 import tracemalloc
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from presist.persistence.filter import FilterBank  # noqa: E402
 from presist.reloc.matching import MapMatcher  # noqa: E402
 from presist.reloc.pruning import PruneConfig  # noqa: E402
 from presist.reloc.ransac import RansacConfig, estimate_pose  # noqa: E402
+
+if TYPE_CHECKING:
+    from presist.mapping.dataset import Dataset, ImageRecord
 
 DAY = 86400.0
 F = 500.0
@@ -59,7 +62,47 @@ def _mean(v: list[float]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _tails(seconds: list[float]) -> dict[str, float]:
+    """median / p90 / p99 / max / mean in ms (presist report's statistics: reloc.summary.time_stats)."""
+    from presist.reloc.summary import time_stats
+
+    st = time_stats(list(seconds)) or {}
+    return {k: 1e3 * st[k] for k in ("median", "p90", "p99", "max", "mean")} if st else \
+        {k: float("nan") for k in ("median", "p90", "p99", "max", "mean")}
+
+
 # ----------------------------------------------------------------------------- demo map
+
+
+def cold_start(map_dir: Path, ds: Dataset, queries: list[ImageRecord],
+               feats: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, Any]:
+    """What a robot that has just loaded its map sees, with the default configuration: a fresh
+    ``PersistentMap.load``, ``Localizer.prepare`` (the saved graph opened, memory-mapped), then
+    every query in order, the first apart from the rest. ``lazy_build_s``: what the first query paid
+    when the graph was built inside it (a one-thread build of the same graph, timed here)."""
+    from presist.mapping import PersistentMap
+    from presist.mapping.descriptor_index import build_hnsw
+    from presist.reloc.localize import LocalizeConfig, Localizer, query_intrinsics
+
+    t0 = time.perf_counter()
+    pmap = PersistentMap.load(map_dir)
+    read = time.perf_counter() - t0
+    loc = Localizer(pmap, LocalizeConfig())
+    info = loc.prepare()
+    times, match = [], []
+    for im in queries:
+        kp, desc = feats[im.name]
+        Kq, dist, size = query_intrinsics(pmap, ds, im)
+        res = loc.localize_features(im, kp, desc, Kq, dist, size)
+        times.append(res.time_s)
+        match.append(res.time_match_s)
+    t0 = time.perf_counter()
+    build_hnsw(pmap.unit_descriptors())
+    lazy = time.perf_counter() - t0
+    return {"read_s": read, "prepare_s": info["prepare_s"], "load_s": read + info["prepare_s"],
+            "index": info.get("index"), "search": info.get("search"),
+            "first_ms": 1e3 * times[0], "first_match_ms": 1e3 * match[0],
+            "rest": _tails(times[1:]), "rest_match": _tails(match[1:]), "lazy_build_s": lazy, "load": _load()}
 
 EXACT = "exact numpy"  # the reference row of each pruning choice
 
@@ -89,6 +132,8 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
 
     ds = load(demo_dir / "dataset")
     pmap = PersistentMap.load(demo_dir / map_name)
+    # The map's saved HNSW graph: a map written before it existed gets it now (once, with a message).
+    first_open = pmap.descriptor_index().info()
     queries = select_queries(ds)
     if n_queries and n_queries < len(queries):
         # Evenly over the days, so every day since mapping is in.
@@ -99,7 +144,9 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         feats[im.name] = probe.features(ds, im.name)
     n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
     out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
-                           "features_per_query": n_feat, "k": ks, "load_before": _load(), "rows": {}}
+                           "features_per_query": n_feat, "k": ks, "load_before": _load(),
+                           "index_first_open": first_open, "rows": {}}
+    out["cold"] = cold_start(demo_dir / map_name, ds, queries, feats)
     configs = demo_configs(ks, efs)
     if only:
         # The exact full-map row of each pruning choice stays: the others are compared with it.
@@ -114,13 +161,14 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         conf = LocalizeConfig(prune=spec["prune"], match=match)
         loc = Localizer(pmap, conf)
         t0 = time.perf_counter()
-        loc.map_matcher.prepare(conf.prune.prunes_before(conf.match.method))
+        loc.prepare()  # what presist localize does before its first query
         built.append((label, match, loc, time.perf_counter() - t0))
     # Interleaved: each query runs every configuration in turn, so a busy spell of the shared
     # machine slows all rows alike instead of whichever row happened to run then.
     # Interleaving leaves each configuration's index cold in the caches (the one before evicted
     # it); ``interleave=False`` runs each configuration over all queries, as ``presist localize`` does.
     per_row: dict[str, list[dict[str, Any]]] = {label: [] for label, *_ in built}
+    first: dict[str, dict[str, Any]] = {}  # each configuration's first query after prepare()
     groups = [built] if interleave else [[b] for b in built]
     passes = [(group, rep) for group in groups for rep in range(repeats)]
     for group, rep in passes:
@@ -132,14 +180,22 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
                 res = loc.localize_features(im, kp, desc, Kq, dist, size)
                 cpu = time.process_time() - c0  # all threads of this process
                 r = {**res.row(), "cpu_s": cpu}
-                if rep == repeats - 1:
+                if label not in first:
+                    first[label] = r
+                elif rep == repeats - 1:
                     per_row[label].append(r)
     for label, match, loc, build in built:
-        per = per_row[label]
+        per = per_row[label] or [first[label]]
         mi = [r["match_info"] for r in per]
+        tails = _tails([r["time_s"] for r in per])
+        mtails = _tails([r["time_match_s"] for r in per])
         out["rows"][label] = {
             "match_conf": match,
-            "build_s": build,
+            "search": mi[0].get("search"),
+            "build_s": build,  # Localizer.prepare(): the map's graph opened, retrieval built
+            "first_ms": 1e3 * first[label]["time_s"],
+            **{f"{k}_ms": v for k, v in tails.items()},
+            "match_median_ms": mtails["median"], "match_p99_ms": mtails["p99"],
             "time_ms": 1e3 * _mean([r["time_s"] for r in per]),
             "cpu_ms": 1e3 * _mean([r["cpu_s"] for r in per]),
             "match_ms": 1e3 * _mean([r["time_match_s"] for r in per]),
@@ -246,7 +302,9 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
         _, peak_q = tracemalloc.get_traced_memory()
         tracemalloc.stop()
         ms = {key: 1e3 * float(np.mean(v)) for key, v in times.items()}
+        total = [a + b + c for a, b, c in zip(times["match"], times["prune"], times["ransac"])]
         res["rows"][label] = {
+            **{f"{k}_ms": v for k, v in _tails(total).items() if k != "mean"},
             "build_s": build, "time_ms": ms["match"] + ms["prune"] + ms["ransac"], "cpu_ms": 1e3 * float(np.mean(cpu)), **{f"{k_}_ms": v for k_, v in ms.items()},
             "inlier_pct": 100 * float(np.mean(inl)), "correct_match_pct": 100 * float(np.mean(found)),
             "fallbacks": fallbacks, "peak_build_mb": peak_build / 2**20, "peak_query_mb": peak_q / 2**20,
@@ -262,6 +320,30 @@ def bench_synthetic(n_points: int, per_image: int, n_queries: int, brute_max: in
 # ----------------------------------------------------------------------------- output
 
 
+def _ms(v: float | None, spec: str = ".1f") -> str:
+    return "—" if v is None or v != v else format(v, spec)
+
+
+def pruning_table(d: dict[str, Any]) -> list[str]:
+    """Pruning against ``none`` on the same map and queries, per full-map search: does it pay?"""
+    rows = d["rows"]
+    searches = [lb.split(" / ", 2)[2] for lb in rows if lb.startswith("none / full / ")]
+    out = ["| search | pruning | query median ms | p99 ms | Δ median vs none | match median ms | RANSAC ms "
+           "| iter. | inl. % | localized |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for search in searches:
+        base = rows.get(f"none / full / {search}")
+        for prune in ("none", "after", "before"):
+            r = rows.get(f"{prune} / full / {search}")
+            if r is None or "median_ms" not in r:
+                continue
+            delta = r["median_ms"] - base["median_ms"] if base and "median_ms" in base else None
+            out.append(f"| {search} | {prune} | {_ms(r['median_ms'])} | {_ms(r['p99_ms'])} | "
+                       f"{'—' if delta is None or prune == 'none' else format(delta, '+.1f')} | "
+                       f"{_ms(r.get('match_median_ms'))} | {_ms(r['ransac_ms'])} | {r['iterations']:.0f} | "
+                       f"{r['inlier_pct']:.2f} | {r['localized_pct']:.0f} % |")
+    return out
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The tables of a bench_query.json (also rendered into the docs by scripts/docs_tables.py)."""
     lines = [f"machine: {doc['machine']}", ""]
@@ -269,25 +351,46 @@ def markdown(doc: dict[str, Any]) -> str:
         d = doc["demo"]
         lines += [f"Demo map {d['map']}: {d['points']} points, {d['queries']} queries, "
                   f"{d['features_per_query']:.0f} features/query; "
-                  f"load {d['load_before']} -> {d['load_after']}", "",
-                  "| pruning / candidates / backend | query ms | CPU ms | match | (retrieval) | prune | RANSAC "
-                  "| points searched | fallbacks | inl. % | Δ inl. vs full | iter. | localized | t err |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f"load {d['load_before']} -> {d['load_after']}", ""]
+        c = d.get("cold")
+        if c:
+            idx = c.get("index") or {}
+            lines += ["Cold start, default configuration (`presist localize` with no options): a fresh map load, "
+                      "then the queries in order.", "",
+                      "| map read | index open | load total | first query | rest: median | p90 | p99 | max "
+                      "| first match / rest median | before: graph built in the first query |",
+                      "|---|---|---|---|---|---|---|---|---|---|",
+                      f"| {c['read_s']:.2f} s | {_ms(1e3 * idx['time_s'] if idx.get('time_s') is not None else None)} ms "
+                      f"({idx.get('source', '—')}{', mmap' if idx.get('mmap') else ''}) | {c['load_s']:.2f} s | "
+                      f"{c['first_ms']:.1f} ms | {_ms(c['rest']['median'])} ms | {_ms(c['rest']['p90'])} ms | "
+                      f"{_ms(c['rest']['p99'])} ms | {_ms(c['rest']['max'])} ms | {c['first_match_ms']:.1f} / "
+                      f"{_ms(c['rest_match']['median'])} ms | {c['lazy_build_s']:.1f} s |", ""]
+        if any("median_ms" in r for r in d["rows"].values()):
+            lines += ["Pruning against no pruning, same map and queries (full-map search):", "", *pruning_table(d), ""]
+        lines += ["| pruning / candidates / backend | first ms | median | p90 | p99 | max | mean | CPU ms | match "
+                  "med. / p99 | (retrieval) | prune | RANSAC | points searched | fallbacks | inl. % | Δ inl. vs full "
+                  "| iter. | localized | t err |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
             ref = rows.get(label.split(" / ")[0] + f" / full / {EXACT}", r)
-            lines.append(f"| {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | {r['retrieval_ms']:.1f} | "
+            lines.append(f"| {label} | {_ms(r.get('first_ms'))} | {_ms(r.get('median_ms'))} | {_ms(r.get('p90_ms'))} | "
+                         f"{_ms(r.get('p99_ms'))} | {_ms(r.get('max_ms'))} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | "
+                         f"{_ms(r.get('match_median_ms', r['match_ms']))} / {_ms(r.get('match_p99_ms'))} | "
+                         f"{r['retrieval_ms']:.1f} | "
                          f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
                          f"{r['localized_pct']:.0f} % | {r['t_err_m']:.3f} m |")
         lines.append("")
     if doc.get("synthetic"):
-        lines += ["| map points | images | method | query ms | CPU ms | match | (retrieval) | prune | RANSAC "
-                  "| correct matches % | inl. % | build s | peak MB (build / queries) | load |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| map points | images | method | query median ms | p99 | max | mean | CPU ms | match | (retrieval) "
+                  "| prune | RANSAC | correct matches % | inl. % | build s | peak MB (build / queries) | load |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for s in doc["synthetic"]:
             for label, r in s["rows"].items():
-                lines.append(f"| {s['points']:,} | {s['images']} | {label} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | {r['match_ms']:.1f} | "
+                lines.append(f"| {s['points']:,} | {s['images']} | {label} | {_ms(r.get('median_ms'))} | "
+                             f"{_ms(r.get('p99_ms'))} | {_ms(r.get('max_ms'))} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | "
+                             f"{r['match_ms']:.1f} | "
                              f"{r['retrieval_ms']:.1f} | {r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | "
                              f"{r['correct_match_pct']:.1f} | {r['inlier_pct']:.1f} | {r['build_s']:.1f} | "
                              f"{r['peak_build_mb']:.0f} / {r['peak_query_mb']:.0f} | {s['load']} |")
@@ -316,7 +419,7 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     series: dict[str, list[tuple[int, float]]] = {}
     for s in doc["synthetic"]:
         for label, r in s["rows"].items():
-            series.setdefault(label, []).append((s["points"], r["time_ms"]))
+            series.setdefault(label, []).append((s["points"], r.get("median_ms", r["time_ms"])))
     for label, pts in series.items():
         x, y = zip(*sorted(pts))
         ax.plot(x, y, "o-", label=f"synthetic: {label}")
@@ -328,7 +431,8 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
                   for p, m in (("none", "D"), ("before", "v"))]
         for label, marker in marks:
             if label in d["rows"]:
-                ax.plot([d["points"]], [d["rows"][label]["time_ms"]], marker, ms=10, label=f"demo map: {label}")
+                r = d["rows"][label]
+                ax.plot([d["points"]], [r.get("median_ms", r["time_ms"])], marker, ms=10, label=f"demo map: {label}")
     ax.axhline(150, color="grey", ls=":", lw=1)
     ax.text(0.01, 150, "goal 1e6 points: 150 ms", fontsize=7, va="bottom", color="grey",
             transform=ax.get_yaxis_transform())
@@ -337,7 +441,7 @@ def plot(path: Path, doc: dict[str, Any]) -> None:
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("map points")
-    ax.set_ylabel("matching + pruning + RANSAC per query (ms)")
+    ax.set_ylabel("matching + pruning + RANSAC per query, median (ms)")
     ax.set_title(f"query cost vs map size ({doc['machine']}; load {doc['load_start']})", fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
@@ -359,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
     p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
     p.add_argument("--per-image", type=int, default=1500, help="synthetic: points each map image observes")
-    p.add_argument("--synthetic-queries", type=int, default=5)
+    p.add_argument("--synthetic-queries", type=int, default=10)
     p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
     p.add_argument("--backends", nargs="+", default=["numpy", "torch"], choices=["numpy", "torch"])
     p.add_argument("--hnsw-ef", type=int, nargs="+", default=[12, 16],

@@ -128,7 +128,7 @@ def test_everything_pruned_is_reported_as_a_failure(scene):
 ROW_FIELDS = ["image", "session", "time", "method", "n_features", "n_matches", "n_kept", "n_inliers", "inlier_ratio",
               "iterations", "success", "t_err", "r_err_deg", "time_s", "time_match_s", "time_prune_s", "time_ransac_s",
               "time_features_s", "days_since_map", "st_time_s", "estimator", "refine", "threshold",
-              "prune_before_matching", "match_info", "cam_from_map"]
+              "prune_before_matching", "match_info", "cam_from_map", "run_query", "map_load"]
 
 
 def test_the_result_is_typed_and_the_localizer_keeps_nothing_of_a_query(scene):

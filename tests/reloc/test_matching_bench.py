@@ -30,3 +30,31 @@ def test_bench_query_on_a_small_synthetic_map(tmp_path):
         assert r["correct_match_pct"] > 95 and r["inlier_pct"] > 95
     assert (out / "cost_vs_map_size.png").stat().st_size > 0
     assert "retrieval / numpy" in (out / "bench_query.md").read_text()
+
+
+def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_path_factory):
+    """The demo part on the tiny map laid out as a `presist demo` folder: the cold start (fresh load,
+    saved graph opened), per-row first query and tails, and pruning against none per search."""
+    import shutil
+
+    from tests.tiny_map import tiny_map
+
+    ds_dir, _, map_dir = tiny_map(tmp_path_factory)
+    demo = tmp_path_factory.mktemp("bq_demo")
+    (demo / "dataset").symlink_to(ds_dir)
+    shutil.copytree(map_dir, demo / "map_oracle")
+    bench = _bench()
+    out = demo / "out"
+    assert bench.main(["--demo-dir", str(demo), "--queries", "3", "--only", "hnsw ef=12", "--hnsw-ef", "12",
+                       "--k", "2", "--sizes", "--out", str(out)]) == 0
+    d = json.loads((out / "bench_query.json").read_text())["demo"]
+    cold = d["cold"]
+    assert cold["index"]["source"] == "file" and cold["index"]["mmap"] and cold["search"] == "hnsw"
+    assert cold["first_ms"] > 0 and cold["rest"]["median"] > 0 and cold["lazy_build_s"] > 0
+    assert set(d["rows"]) == {f"{p} / full / {s}" for p in ("none", "after", "before")
+                              for s in ("exact numpy", "hnsw ef=12")}
+    for label, r in d["rows"].items():
+        assert r["search"] == ("hnsw" if "hnsw" in label else "exact numpy")
+        assert r["first_ms"] > 0 and r["median_ms"] <= r["p90_ms"] <= r["p99_ms"] <= r["max_ms"]
+    md = (out / "bench_query.md").read_text()
+    assert "Cold start" in md and "Pruning against no pruning" in md and "| hnsw ef=12 | before |" in md

@@ -13,7 +13,7 @@ from presist.reloc.localize_cli import main
 from presist.reloc.results import localize_to_file
 from presist.reloc.retrieval import map_visibility
 
-TIMING = ("time_s", "time_match_s", "time_prune_s", "time_ransac_s", "time_features_s")
+TIMING = ("time_s", "time_match_s", "time_prune_s", "time_ransac_s", "time_features_s", "map_load")
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,8 @@ def _strip(rows):
     out = []
     for r in rows:
         r = {k: v for k, v in r.items() if k not in TIMING}
-        r["match_info"] = {k: v for k, v in r["match_info"].items() if not k.startswith("time_")}
+        # which search ran (exact numpy / torch) is not a result: the rows must agree across them
+        r["match_info"] = {k: v for k, v in r["match_info"].items() if not k.startswith("time_") and k != "search"}
         out.append(r)
     return out
 
