@@ -121,8 +121,13 @@ class PersistentMap:
                 and cached[2] == conf):
             return cached[3]
         root = Path(self.root) if self.root is not None and (Path(self.root) / "map.json").is_file() else None
+        # Only the folder this map was loaded from (or saved to) is its own: a graph is written back
+        # there, never into another map that happens to sit at ``root`` (e.g. one a build replaces).
+        own = root is not None and getattr(self, "_on_disk", None) == root
         idx = di.open_index(root, self.point_ids, self.descriptors, self.unit_descriptors, conf,
-                            write_back=write_back, log=log if log is not None else _stderr)
+                            write_back=write_back and own, log=(log if log is not None else _stderr) if own else None)
+        if not own and idx.source == "rebuilt":
+            idx.source, idx.note = "built", None
         object.__setattr__(self, "_index_cache", (self.descriptors, self.point_ids, conf, idx))
         return idx
 
@@ -262,6 +267,7 @@ class PersistentMap:
             raise
         self.root = root
         self.meta = json.loads((root / "map.json").read_text())
+        object.__setattr__(self, "_on_disk", root)
         return root
 
     @classmethod
@@ -302,7 +308,7 @@ class PersistentMap:
         rec = pycolmap.Reconstruction()
         rec.read(root / "sparse")
         sim3 = Sim3.from_json(meta["sim3"]) if meta.get("sim3") else None
-        return cls(
+        pmap = cls(
             root=root,
             reconstruction=rec,
             point_ids=data["point_ids"].astype(np.int64),
@@ -319,6 +325,8 @@ class PersistentMap:
             meta=meta,
             load_s=time.perf_counter() - t_load,
         )
+        object.__setattr__(pmap, "_on_disk", root)
+        return pmap
 
 
 def as_map(pmap: PersistentMap | str | os.PathLike) -> PersistentMap:

@@ -9,8 +9,9 @@ points an approximate FLANN kd-tree forest is used instead. FLANN is not exact: 
 the true second neighbour, which lets more ambiguous matches through the ratio test, and its
 kd-trees are randomized, so results are not bit-reproducible. ``method: hnsw`` (the default) is
 an approximate search that keeps the exact search's accuracy at a fraction of its cost: a faiss
-HNSW graph (Malkov & Yashunin 2018) over the map's rows, built once per map on one thread (the
-same graph every build, so results are reproducible), searched for the two nearest rows with
+HNSW graph (Malkov & Yashunin 2018) over the map's rows, built on one thread (the same graph every
+build, so results are reproducible) when the map is written and opened with it
+(``mapping.descriptor_index``; the localizer hands it over), searched for the two nearest rows with
 ``hnsw_ef_search`` candidates; the ratio test on them is the exact matcher's. Masks (pruned rows)
 are a faiss ID bitmap: masked rows are walked through but never returned, so the two neighbours
 are the nearest unmasked rows the walk finds, with no gather and no rebuild per kept set.
@@ -25,6 +26,9 @@ is rebuilt per query; the mask is exact, so results equal a fresh search over th
 (a FLANN index skips the masked rows among its ``FLANN_MASK_KNN`` nearest: approximate, like FLANN).
 With HNSW the whole-map graph is searched under the kept mask (no sub-index); candidate sets
 from retrieval (a few thousand rows, new every query) are searched exactly.
+
+``backend: auto`` (the default) runs every search exactly on torch CUDA when torch sees a GPU
+(:func:`resolve_search`), and numpy with ``method`` elsewhere.
 """
 from __future__ import annotations
 
@@ -143,8 +147,9 @@ def resolve_search(conf: MatchConfig) -> tuple[str, str, str]:
     there (method hnsw / brute / auto then exact on it; flann stays flann), else numpy."""
     method, backend, device = conf.method, conf.backend, conf.device
     if backend == "auto":
-        if device != "cpu" and method != "flann" and cuda_available():
-            return "brute", "torch", "cuda"
+        if device == "cuda" or (device == "auto" and method != "flann" and cuda_available()):
+            torch_device("cuda")  # device 'cuda' without a GPU: the error that says so
+            return ("flann" if method == "flann" else "brute"), "torch", "cuda"
         backend = "numpy"
     if backend == "torch":
         device = torch_device(device)

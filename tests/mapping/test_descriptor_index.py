@@ -157,3 +157,16 @@ def test_copied_map_folder_opens_its_own_graph(tmp_path):
     shutil.copytree(tmp_path / "m", tmp_path / "copy")
     shutil.rmtree(tmp_path / "m")
     assert PersistentMap.load(tmp_path / "copy").descriptor_index(log=pytest.fail).source == "file"
+
+
+def test_an_in_memory_map_never_writes_into_the_folder_it_will_replace(tmp_path):
+    """A map made in memory whose root holds another (older) map: its graph is built for it, the
+    old map's files are left alone, and saving then writes the new graph."""
+    _map(tmp_path / "m", seed=0).save()
+    before = (tmp_path / "m" / di.INDEX_FILE).read_bytes()
+    new = _map(tmp_path / "m", seed=5)  # other descriptors, same root, not saved yet
+    idx = new.descriptor_index(log=pytest.fail)
+    assert idx.source == "built"
+    assert (tmp_path / "m" / di.INDEX_FILE).read_bytes() == before
+    new.save()
+    assert PersistentMap.load(tmp_path / "m").descriptor_index(log=pytest.fail).fingerprint == idx.fingerprint

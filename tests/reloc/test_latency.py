@@ -127,4 +127,9 @@ def test_the_default_search_is_the_cpu_graph_without_a_gpu():
         assert resolve_search(conf) == ("hnsw", "numpy", "cpu")
     assert resolve_search(MatchConfig(device="cpu")) == ("hnsw", "numpy", "cpu")
     assert resolve_search(MatchConfig(method="brute", backend="torch", device="cpu")) == ("brute", "torch", "cpu")
-    assert resolve_search(MatchConfig(method="flann")) == ("flann", "numpy", "cpu")
+    if not cuda_available():
+        assert resolve_search(MatchConfig(method="flann")) == ("flann", "numpy", "cpu")
+        from presist.reloc.matching import MatchConfigError
+
+        with pytest.raises(MatchConfigError, match="no CUDA device"):
+            resolve_search(MatchConfig(device="cuda"))
