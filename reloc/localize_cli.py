@@ -162,8 +162,26 @@ def run(args: argparse.Namespace) -> int:
         dep = (f", on departed objects (ground truth) {np.mean(kept) * 100:.1f} % of the correspondences"
                + (f" and {np.mean(inl) * 100:.1f} % of the inliers" if inl else ""))
     print(f"localize [{conf.method}]: {ok}/{n} localized, inlier ratio {ratio}, iterations {its}, "
-          f"median t err {err}{dep} -> {args.out}")
+          f"median t err {err}{dep}{_latency_text(rows)} -> {args.out}")
     return 0
+
+
+def _latency_text(rows: list[dict[str, Any]]) -> str:
+    """``, query median / p99 (first): ... ms, map load ... s`` from the run's lines (reloc.summary)."""
+    from .summary import latency_stats
+
+    if not rows or not any(r.get("run_query") is not None for r in rows):
+        return ""
+    lat = latency_stats(rows)
+    q = lat["query_s"] or {}
+    parts = []
+    if q:
+        parts.append(f"query median {1e3 * q['median']:.1f} ms / p99 {1e3 * q['p99']:.1f} ms")
+    if lat["first_query_s"] is not None:
+        parts.append(f"first query {1e3 * lat['first_query_s']:.1f} ms")
+    if lat["map_load_s"] is not None:
+        parts.append(f"map load {lat['map_load_s']:.2f} s")
+    return (", " + ", ".join(parts)) if parts else ""
 
 
 def run_correspondences(args: argparse.Namespace,

@@ -133,3 +133,12 @@ def test_the_default_search_is_the_cpu_graph_without_a_gpu():
 
         with pytest.raises(MatchConfigError, match="no CUDA device"):
             resolve_search(MatchConfig(device="cuda"))
+
+
+def test_localize_prints_the_latency_of_its_run(tiny, capsys):
+    from presist.reloc import cli
+
+    root, ds, _ = tiny
+    assert cli.main(["localize", str(root / "map"), str(ds.root), "--out", str(root / "cli.jsonl")]) == 0
+    out = capsys.readouterr().out
+    assert "query median" in out and "/ p99" in out and "first query" in out and "map load" in out
