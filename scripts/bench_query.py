@@ -344,9 +344,39 @@ def pruning_table(d: dict[str, Any]) -> list[str]:
     return out
 
 
+GOALS = {"demo_median_ms": 30.0, "demo_p99_ms": 60.0, "retrieval_1e6_median_ms": 150.0}
+DEFAULT_ROW = "after / full / hnsw ef=12"  # what `presist localize` runs with no options (CPU)
+
+
+def goal_lines(doc: dict[str, Any]) -> list[str]:
+    """The issue's goals against this run: met or missed, with the machine's load beside them."""
+    out = []
+    load = (doc.get("run") or {}).get("load_start") or doc.get("load_start")
+    rows = (doc.get("demo") or {}).get("rows", {})
+    r = rows.get(DEFAULT_ROW)
+    if r is not None and "median_ms" in r:
+        ok = r["median_ms"] <= GOALS["demo_median_ms"] and r["p99_ms"] <= GOALS["demo_p99_ms"]
+        out.append(f"* pruned query on the demo map (`{DEFAULT_ROW}`, the default): median {r['median_ms']:.1f} ms, "
+                   f"p99 {r['p99_ms']:.1f} ms against ≤ {GOALS['demo_median_ms']:g} / ≤ {GOALS['demo_p99_ms']:g} ms: "
+                   f"**{'met' if ok else 'missed'}**")
+    big = [s_ for s_ in doc.get("synthetic") or [] if s_["points"] >= 1_000_000]
+    for s_ in big:
+        for label, rr in s_["rows"].items():
+            if label.startswith("retrieval") and "median_ms" in rr:
+                ok = rr["median_ms"] <= GOALS["retrieval_1e6_median_ms"]
+                out.append(f"* {s_['points']:,}-point map, `{label}`: median {rr['median_ms']:.1f} ms against "
+                           f"≤ {GOALS['retrieval_1e6_median_ms']:g} ms: **{'met' if ok else 'missed'}**")
+    if out:
+        if isinstance(load, (list, tuple)):
+            load = " ".join(f"{x:g}" for x in load)
+        out = ["Goals (" + (f"load average at the run's start {load}" if load else "load not recorded")
+               + "; timings on a machine shared with other jobs are upper bounds):", "", *out, ""]
+    return out
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The tables of a bench_query.json (also rendered into the docs by scripts/docs_tables.py)."""
-    lines = [f"machine: {doc['machine']}", ""]
+    lines = [f"machine: {doc['machine']}", "", *goal_lines(doc)]
     if doc.get("demo"):
         d = doc["demo"]
         lines += [f"Demo map {d['map']}: {d['points']} points, {d['queries']} queries, "
