@@ -5,17 +5,18 @@ stage that writes a map through it), saved beside the descriptors, and opened wi
 that no query pays for a build (a lazily built graph cost the first query of a run 3.6-5 s on the
 demo map, 2 cores)::
 
-    MAPDIR/descriptor_index.faiss   faiss.write_index of an IndexHNSWFlat (L2), faiss's own format
+    MAPDIR/descriptor_index.faiss   faiss.write_index of an IndexHNSWSQ (fp16 vectors; or an
+                                    IndexHNSWFlat, float32), L2, faiss's own format
     MAPDIR/descriptor_index.json    {format, version, fingerprint, points, dim, m, ef_construction,
-                                     faiss, build_s}
+                                     storage, faiss, build_s}
 
 Staleness: ``fingerprint`` is a SHA-1 of the point ids and the stored (uint8) descriptors, rows in
 map order. A map whose index file is missing, unreadable, stale (the point set or a descriptor
 changed) or built with other graph settings is rebuilt once, with a message, and written back into
 MAPDIR (atomically; a read-only MAPDIR keeps the rebuilt graph in memory and says so).
 
-Opening: ``faiss.read_index(path, faiss.IO_FLAG_MMAP_IFC)``. faiss 1.16 maps the flat vector
-storage of an ``IndexFlatCodes`` (the HNSW graph's ``storage``, 4 x 128 bytes per point, most of the
+Opening: ``faiss.read_index(path, faiss.IO_FLAG_MMAP_IFC)``. faiss 1.16 maps the vector storage
+of an ``IndexFlatCodes`` (the HNSW graph's ``storage``: 2 x 128 bytes per point in fp16, most of the
 file) in place from the file, zero-copy, and reads the graph's links into memory (``IO_FLAG_MMAP``
 maps the file too but copies every array out of the mapping, so it saves nothing). The mapped
 pages are shared by every process that opens the same file (``--workers`` forks, several
@@ -49,6 +50,7 @@ INDEX_FILE = "descriptor_index.faiss"
 META_FILE = "descriptor_index.json"
 FORMAT = "presist-descriptor-index"
 VERSION = 1
+STORAGES = ("fp16", "flat")
 
 
 class DescriptorIndexError(ValueError):
@@ -64,11 +66,17 @@ class IndexConfig(DictConfig):
 
     m: int = 16  # graph degree (faiss M): more -> better recall, slower build and search
     ef_construction: int = 80  # candidates kept while inserting a point (build quality)
+    # How the graph stores the vectors it compares: fp16 (IndexHNSWSQ, QT_fp16: half the bytes of
+    # float32, so half the memory traffic of a walk, which is what a search costs; unit SIFT rows
+    # lose nothing a ratio test sees, see docs/speed.md) | flat (IndexHNSWFlat, float32)
+    storage: str = "fp16"
 
     def __post_init__(self) -> None:
         for name in ("m", "ef_construction"):
             if int(getattr(self, name)) < 2:
                 raise DescriptorIndexError(f"{name}: must be >= 2, got {getattr(self, name)}")
+        if self.storage not in STORAGES:
+            raise DescriptorIndexError(f"storage: expected one of {STORAGES}, got {self.storage!r}")
 
 
 def faiss_module() -> Any:
@@ -82,19 +90,24 @@ def faiss_module() -> Any:
 
 
 def build_hnsw(unit: np.ndarray, conf: IndexConfig | dict[str, Any] | None = None) -> Any:
-    """A faiss ``IndexHNSWFlat`` (L2) over the rows of ``unit`` (float32), inserted on one thread
-    (the same graph every build)."""
+    """A faiss HNSW graph (L2; ``IndexHNSWSQ`` fp16 or ``IndexHNSWFlat``, ``conf.storage``) over the
+    rows of ``unit`` (float32), inserted on one thread (the same graph every build)."""
     faiss = faiss_module()
     conf = IndexConfig.from_dict(conf)
     x = np.ascontiguousarray(unit, dtype=np.float32)
     if x.ndim != 2:
         raise DescriptorIndexError(f"descriptors: expected a 2-D (N, D) array, got shape {x.shape}")
-    index = faiss.IndexHNSWFlat(int(x.shape[1]), int(conf.m))
+    d = int(x.shape[1])
+    if conf.storage == "flat":
+        index = faiss.IndexHNSWFlat(d, int(conf.m))
+    else:
+        index = faiss.IndexHNSWSQ(d, faiss.ScalarQuantizer.QT_fp16, int(conf.m))
     index.hnsw.efConstruction = int(conf.ef_construction)
     threads = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(1)
     try:
         if len(x):
+            index.train(x)  # fp16 learns nothing from the data (a fixed conversion); flat: no-op
             index.add(x)
     finally:
         faiss.omp_set_num_threads(threads)
@@ -132,14 +145,14 @@ class DescriptorIndex:
         """What a results line / map.json says about it (no arrays)."""
         return {"source": self.source, "time_s": self.time_s, "build_s": self.build_s, "mmap": self.mmap,
                 "points": len(self), "m": self.conf.m, "ef_construction": self.conf.ef_construction,
-                "note": self.note}
+                "storage": self.conf.storage, "note": self.note}
 
 
 def _meta(idx: DescriptorIndex) -> dict[str, Any]:
     faiss = faiss_module()
     return {"format": FORMAT, "version": VERSION, "fingerprint": idx.fingerprint, "points": len(idx),
             "dim": int(idx.index.d), "m": idx.conf.m, "ef_construction": idx.conf.ef_construction,
-            "faiss": getattr(faiss, "__version__", None), "build_s": idx.build_s}
+            "storage": idx.conf.storage, "faiss": getattr(faiss, "__version__", None), "build_s": idx.build_s}
 
 
 def write(root: str | os.PathLike, idx: DescriptorIndex) -> None:
@@ -181,9 +194,10 @@ def read(root: str | os.PathLike, fp: str, conf: IndexConfig, dim: int, n: int,
         return None, f"{META_FILE} is not a version-{VERSION} {FORMAT} file"
     if meta.get("fingerprint") != fp:
         return None, "stale (the map's points or descriptors changed since it was built)"
-    if (meta.get("m"), meta.get("ef_construction")) != (conf.m, conf.ef_construction):
-        return None, (f"built with m={meta.get('m')}, ef_construction={meta.get('ef_construction')}; "
-                      f"m={conf.m}, ef_construction={conf.ef_construction} asked for")
+    saved = (meta.get("m"), meta.get("ef_construction"), meta.get("storage", "flat"))
+    if saved != (conf.m, conf.ef_construction, conf.storage):
+        return None, (f"built with m={saved[0]}, ef_construction={saved[1]}, storage={saved[2]}; "
+                      f"m={conf.m}, ef_construction={conf.ef_construction}, storage={conf.storage} asked for")
     try:
         index = faiss.read_index(str(ip), faiss.IO_FLAG_MMAP_IFC if mmap else 0)
     except RuntimeError as e:  # faiss raises RuntimeError on a truncated / foreign file
@@ -229,8 +243,9 @@ def open_index(
     idx = DescriptorIndex(index, conf, fp, "built" if root is None else "rebuilt", 0.0, build_s)
     if root is not None:
         idx.note = why
-        # A graph with other settings than the saved one is this run's own: the map's stays.
-        own = why.startswith("built with")
+        # A graph with other settings than the saved one is this run's own and the map's stays, unless
+        # it is the default one (what a save writes now), which replaces a graph of other settings.
+        own = why.startswith("built with") and conf != IndexConfig()
         saved = " (kept in memory; the map's own graph is left as it is)" if own else ""
         if write_back and not own:
             try:

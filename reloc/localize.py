@@ -333,7 +333,8 @@ class Localizer:
 
     def _descriptor_index(self) -> Any:
         mc = self.conf.match
-        return self.pmap.descriptor_index({"m": mc.hnsw_m, "ef_construction": mc.hnsw_ef_construction})
+        return self.pmap.descriptor_index({"m": mc.hnsw_m, "ef_construction": mc.hnsw_ef_construction,
+                                           "storage": mc.hnsw_storage})
 
     def prepare(self) -> dict[str, Any]:
         """Open or build everything a query needs (the map's search index, the retrieval index), so

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from presist.mapping.descriptor_index import IndexConfig, build_hnsw, faiss_module
+from presist.mapping.descriptor_index import STORAGES, IndexConfig, build_hnsw, faiss_module
 from presist.persistence.config import DictConfig
 
 from .retrieval import RetrievalConfig
@@ -74,6 +74,7 @@ class MatchConfig(DictConfig):
     # (mapping.descriptor_index.IndexConfig); other values build this run's own graph at load time
     hnsw_m: int = IndexConfig.m
     hnsw_ef_construction: int = IndexConfig.ef_construction
+    hnsw_storage: str = IndexConfig.storage  # fp16 | flat (float32): how the graph stores the map's rows
     hnsw_ef_search: int = 12  # candidates kept while searching (recall vs time); at least 2 are used
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
@@ -98,6 +99,8 @@ class MatchConfig(DictConfig):
         for name in ("hnsw_m", "hnsw_ef_construction", "hnsw_ef_search"):
             if getattr(self, name) < 2:
                 raise MatchConfigError(f"{name}: must be >= 2, got {getattr(self, name)}")
+        if self.hnsw_storage not in STORAGES:
+            raise MatchConfigError(f"hnsw_storage: expected one of {STORAGES}, got {self.hnsw_storage!r}")
         if self.block_entries < 1:
             raise MatchConfigError(f"block_entries: must be >= 1, got {self.block_entries}")
         if not 0.0 <= self.recache_fraction <= 1.0:
@@ -309,7 +312,7 @@ def _faiss() -> Any:
 
 
 class HnswIndex:
-    """Approximate 2-NN over fixed rows: a faiss HNSW graph (``IndexHNSWFlat``, L2) built once.
+    """Approximate 2-NN over fixed rows: a faiss HNSW graph (``IndexHNSWSQ`` fp16 by default, L2) built once.
 
     faiss inserts points in parallel (OpenMP, per-node locks), which makes the graph depend on
     thread timing; the build runs on one thread so that every build, and so every search, gives
@@ -318,13 +321,14 @@ class HnswIndex:
     """
 
     def __init__(self, ref: np.ndarray | None, m: int = IndexConfig.m, ef_construction: int = IndexConfig.ef_construction,
-                 ef_search: int = 12, index: Any = None):
+                 ef_search: int = 12, index: Any = None, storage: str = IndexConfig.storage):
         """``index``: an already built graph over ``ref``'s rows (``mapping.descriptor_index``: the
         map's saved one); else one is built here (the same build)."""
         if index is None:
             if ref is None:
                 raise ValueError("HnswIndex: give the rows (ref) or a built faiss index")
-            index = build_hnsw(_as_f32(ref, "map descriptors"), IndexConfig(m=int(m), ef_construction=int(ef_construction)))
+            index = build_hnsw(_as_f32(ref, "map descriptors"),
+                               IndexConfig(m=int(m), ef_construction=int(ef_construction), storage=storage))
         self.index = index
         self.n, self.dim = int(index.ntotal), int(index.d)
         self.ef_search = max(int(ef_search), 2)
@@ -402,7 +406,8 @@ class DescriptorMatcher:
             if hnsw_index is not None and (hnsw_index.ntotal, hnsw_index.d) != self.ref.shape:
                 raise ValueError(f"hnsw_index: {hnsw_index.ntotal} x {hnsw_index.d} rows, the descriptors "
                                  f"{self.ref.shape[0]} x {self.ref.shape[1]}")
-            self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search, index=hnsw_index)
+            self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search, index=hnsw_index,
+                                   storage=c.hnsw_storage)
         elif method == "flann" and len(self.ref) >= 2:
             import cv2
 

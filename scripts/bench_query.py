@@ -118,6 +118,9 @@ def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any
             out.append((f"{name} / full / hnsw ef={ef}", {"prune": pr, "method": "hnsw", "ef": ef}))
         for k in ks:
             out.append((f"{name} / retrieval k={k} / {EXACT}", {"prune": pr, "k": k, "method": "brute"}))
+    # The graph's vector storage: float32 beside the default fp16, same walk settings.
+    out.append((f"after / full / hnsw ef={efs[0]} flat", {"prune": prunes["after"], "method": "hnsw", "ef": efs[0],
+                                                          "storage": "flat"}))
     out.append(("before / full / exact torch", {"prune": prunes["before"], "backend": "torch", "method": "brute"}))
     out.append((f"before / retrieval k={ks[0]} / exact torch",
                 {"prune": prunes["before"], "k": ks[0], "backend": "torch", "method": "brute"}))
@@ -156,6 +159,8 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
         match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
         if "ef" in spec:
             match["hnsw_ef_search"] = spec["ef"]
+        if "storage" in spec:
+            match["hnsw_storage"] = spec["storage"]
         if spec.get("k"):
             match["retrieval"] = {"method": "bow", "k": spec["k"]}
         conf = LocalizeConfig(prune=spec["prune"], match=match)

@@ -116,10 +116,18 @@ def test_a_stale_or_broken_index_is_rebuilt_once_with_a_message(tmp_path):
     assert "unreadable" in msgs[0]
     assert (root / di.INDEX_FILE).read_bytes() == data  # the same graph again
     # Other graph settings asked for: built for this run, the map's own graph left as it is.
+    for other in ({"m": 8}, {"storage": "flat"}):
+        msgs.clear()
+        own = PersistentMap.load(root).descriptor_index(other, log=msgs.append)
+        assert own.source == "rebuilt" and own.conf == di.IndexConfig(**other) and "left as it is" in msgs[0]
+        assert (root / di.INDEX_FILE).read_bytes() == data
+    assert "IndexHNSWSQ" in type(PersistentMap.load(root).descriptor_index().index).__name__  # fp16: the default
+    # A map saved with other settings than the default: the default graph replaces it (once).
+    PersistentMap.load(root).save(index={"storage": "flat"})
     msgs.clear()
-    own = PersistentMap.load(root).descriptor_index({"m": 8}, log=msgs.append)
-    assert own.source == "rebuilt" and own.conf.m == 8 and "left as it is" in msgs[0]
-    assert (root / di.INDEX_FILE).read_bytes() == data
+    assert PersistentMap.load(root).descriptor_index(log=msgs.append).source == "rebuilt"
+    assert "storage=flat" in msgs[0] and "saved to" in msgs[0]
+    assert PersistentMap.load(root).descriptor_index(log=pytest.fail).source == "file"
 
 
 def test_a_map_that_cannot_take_the_file_keeps_the_rebuilt_graph_in_memory(tmp_path):
@@ -149,6 +157,8 @@ def test_maps_without_descriptors_have_no_index(tmp_path):
         PersistentMap.load(tmp_path / "m").descriptor_index()
     with pytest.raises(di.DescriptorIndexError, match="m: must be >= 2"):
         di.IndexConfig(m=1)
+    with pytest.raises(di.DescriptorIndexError, match="storage"):
+        di.IndexConfig(storage="pq")
 
 
 def test_copied_map_folder_opens_its_own_graph(tmp_path):

@@ -61,8 +61,13 @@ def test_masked_search_returns_only_kept_rows_and_finds_the_planted_ones():
     # accuracy on real SIFT is checked below.
     kept_planted = keep[pick]
     assert np.mean(idx[: len(pick)][kept_planted, 0] == pick[kept_planted]) > 0.97
-    # Squared distances are the true ones of the rows returned.
-    np.testing.assert_allclose(d2, ((q[:, None, :] - ref[idx]) ** 2).sum(-1), rtol=1e-4, atol=1e-5)
+    # Squared distances are the true ones of the rows returned, up to the fp16 storage of the rows
+    # (half a unit in the 11th bit of each component); float32 storage: exact.
+    true = ((q[:, None, :] - ref[idx]) ** 2).sum(-1)
+    np.testing.assert_allclose(d2, true, rtol=2e-3, atol=2e-4)
+    flat = HnswIndex(ref, ef_search=32, storage="flat")
+    fi, fd = flat.search(q, keep)
+    np.testing.assert_allclose(fd, ((q[:, None, :] - ref[fi]) ** 2).sum(-1), rtol=1e-4, atol=1e-5)
     # Everything masked: no neighbour, no match; the next unmasked search sees every row again.
     none_idx, none_d2 = index.search(q, np.zeros(len(ref), bool))
     assert np.isinf(none_d2).all() and (none_idx == 0).all()
@@ -141,4 +146,6 @@ def test_hnsw_options_are_checked():
         MatchConfig(hnsw_ef_search=1)
     with pytest.raises(MatchConfigError, match="hnsw_m"):
         MatchConfig(hnsw_m=0)
+    with pytest.raises(MatchConfigError, match="hnsw_storage"):
+        MatchConfig(hnsw_storage="int4")
     assert MatchConfig().method == "hnsw"
