@@ -286,7 +286,8 @@ def query_seed(seed: int, image: str) -> int:
 
 
 class Localizer:
-    """Holds one map's matcher (index built once) and localizes queries one by one."""
+    """Holds one map's matcher (the map's saved search index, opened once: :meth:`prepare`) and
+    localizes queries one by one."""
 
     def __init__(
         self,
