@@ -566,7 +566,7 @@ def offline_training_data(seeds: Iterable[int], work: str | Path, label: str = "
 def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None = None,
                   val_seeds: Iterable[int] | None = None, label: str | None = None, init: str | Path | None = None,
                   from_scratch: bool = False, train_seed: int | None = None, balance_label: str | None = "",
-                  log: Callable[[str], None] = print):
+                  stages: int | None = None, log: Callable[[str], None] = print):
     """The shipped offline model's recipe (``persistence.vis.default``) on stores of ``seeds``
     (default TRAIN_SEEDS), validated on ``val_seeds`` (VAL_SEEDS), made in ``work``:
 
@@ -576,7 +576,9 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
 
     Stage 2's masks are balanced by the bins of ``balance_label`` priors (default
     OFFLINE_BALANCE_LABEL; None: by their own labels). ``from_scratch``: one stage, OFFLINE_TRAIN
-    on ``label`` from random weights. Returns the TrainResult of the last stage."""
+    on ``label`` from random weights. ``stages`` (default SHIPPED_STAGES, what the shipped
+    checkpoint went through): 1 trains stage 1 into ``out`` and stops. Returns the TrainResult of
+    the last stage."""
     from presist.persistence.vis.default import (
         OFFLINE_BALANCE_LABEL,
         OFFLINE_FINETUNE,
@@ -585,10 +587,21 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
         OFFLINE_TRAIN,
         OFFLINE_VAL_IMAGES,
         PRETRAIN_LABEL,
+        SHIPPED_STAGES,
         TRAIN_SEEDS,
         VAL_SEEDS,
     )
 
+    stages = SHIPPED_STAGES if stages is None else stages
+    if stages not in (1, 2):
+        raise ValueError(f"stages: 1 or 2, not {stages}")
+    if stages == 1 and init is not None:
+        raise ValueError("init names stage 1's checkpoint: it needs stages=2")
+    if stages == 1 and not from_scratch:
+        d1, p1 = offline_training_data(TRAIN_SEEDS if seeds is None else seeds, work, PRETRAIN_LABEL, log=log)
+        tcfg1 = dict(OFFLINE_TRAIN, **({} if train_seed is None else {"seed": train_seed}))
+        log(f"vis: stage 1 only ({PRETRAIN_LABEL} labels, random validation frames: the shipped model's recipe) -> {out}")
+        return train_on_datasets(d1, p1, out, OFFLINE_MODEL, tcfg1, log=log)
     if balance_label == "":
         balance_label = OFFLINE_BALANCE_LABEL
     seeds = list(TRAIN_SEEDS if seeds is None else seeds)
@@ -611,6 +624,35 @@ def train_offline(work: str | Path, out: str | Path, seeds: Iterable[int] | None
     return train_on_datasets(datasets, priors, out, OFFLINE_MODEL, tcfg, log=log, val_datasets=val_d, val_priors=val_p,
                              val_max_images=OFFLINE_VAL_IMAGES, init=None if from_scratch else init,
                              balance_priors=bal, val_balance_priors=val_bal)
+
+
+def write_offline_card(ckpt: str | Path, work: str | Path, seeds: Iterable[int] | None = None,
+                       log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Write the model card of a stage-1 offline checkpoint (the 0.1.0 model, made before cards)
+    into ``ckpt``: PRETRAIN_LABEL labels on the stores of ``seeds`` (TRAIN_SEEDS; made in
+    ``work`` if missing, their hashes recorded), validated on random frames of them. The weights
+    and everything else in the file stay as they are. Returns the card."""
+    import io
+
+    import torch
+
+    from presist.persistence.atomic import atomic_write_bytes
+    from presist.persistence.vis.card import model_card
+    from presist.persistence.vis.checkpoint import load_checkpoint
+    from presist.persistence.vis.default import PRETRAIN_LABEL, TRAIN_SEEDS
+
+    doc = load_checkpoint(ckpt)
+    datasets, _ = offline_training_data(TRAIN_SEEDS if seeds is None else seeds, work, PRETRAIN_LABEL, log=log)
+    card = model_card([PRETRAIN_LABEL], [store_entry(load(d), "train") for d in datasets],
+                      validation="random frames of the training stores (0.1.0)")
+    for st in card["stores"]:
+        st["path"] = None  # where it was made here, not where it was trained
+    doc["card"] = card
+    buf = io.BytesIO()
+    torch.save(doc, buf)
+    atomic_write_bytes(ckpt, buf.getvalue())
+    log(f"vis: card written into {ckpt}: {card['summary']}")
+    return card
 
 
 def demo_checkpoint(seed: int, work: str | Path, log: Callable[[str], None] = print) -> Path:

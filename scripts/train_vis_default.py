@@ -1,7 +1,9 @@
 """Train the offline default PreSIST-Vis model shipped as persistence/data/vis_default.pt.
 
-The exact recipe (``persistence.vis.default``), two stages on synthetic stores (default preset) of
-the seeds in ``TRAIN_SEEDS`` (never the demo's seed 0):
+The exact recipe (``persistence.vis.default``), in two stages on synthetic stores (default preset)
+of the seeds in ``TRAIN_SEEDS`` (never the demo's seed 0); the shipped checkpoint went through
+``SHIPPED_STAGES`` of them (1: the 0.1.0 model; ``--stages 2`` adds the remaining-life fine-tune,
+measured against it in docs/vis.md):
 
 1. the 0.1.0 model: the small random-init ViT of ``OFFLINE_MODEL`` trained with ``OFFLINE_TRAIN``
    on ``PRETRAIN_LABEL`` (``oracle-context``) priors of all images, validated on random frames
@@ -19,7 +21,8 @@ control, a second seed). Resumable (stores, priors and each training). Prints th
 CPU time (on a machine shared with other jobs, the CPU time is the cost).
 
     python scripts/train_vis_default.py [--work /tmp/vis_work] [--out persistence/data/vis_default.pt] [--threads 1]
-        [--init STAGE1.pt | --from-scratch] [--label oracle|oracle-context|table] [--train-seed N]
+        [--stages 1|2] [--init STAGE1.pt | --from-scratch] [--label oracle|oracle-context|table] [--train-seed N]
+    python scripts/train_vis_default.py --write-card persistence/data/vis_default.pt [--work W]
 """
 from __future__ import annotations
 
@@ -34,8 +37,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from presist.mapping.priors_vis import train_offline
-    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_LABEL, TRAIN_SEEDS, VAL_SEEDS
+    from presist.mapping.priors_vis import train_offline, write_offline_card
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, OFFLINE_LABEL, SHIPPED_STAGES, TRAIN_SEEDS, VAL_SEEDS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="/tmp/vis_work", help="stores, priors and stage 1 go here (reused by a rerun)")
@@ -49,15 +52,25 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--from-scratch", action="store_true", help="one stage: --label from random weights, OFFLINE_TRAIN")
     ap.add_argument("--balance-by-label", action="store_true",
                     help="balance stage 2's masks by their own labels' bins, not OFFLINE_BALANCE_LABEL's (the ablation)")
+    ap.add_argument("--stages", type=int, choices=(1, 2),
+                    help=f"1: stage 1 only, the shipped checkpoint's recipe; 2: both (default: {SHIPPED_STAGES}, "
+                         "2 with --init or --from-scratch)")
+    ap.add_argument("--write-card", metavar="CKPT",
+                    help="write the stage-1 model card (labels, the --seeds stores made in --work) into CKPT, "
+                         "made before cards (the shipped 0.1.0 file), and stop; its weights stay")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a busy 2-core machine)")
     args = ap.parse_args(argv)
+    if args.write_card:
+        write_offline_card(args.write_card, args.work, args.seeds)
+        return 0
+    stages = args.stages or (2 if args.init or args.from_scratch else SHIPPED_STAGES)
     import torch
 
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     c0, load0 = time.process_time(), os.getloadavg()[0]
     res = train_offline(args.work, args.out, args.seeds, args.val_seeds, args.label, args.init, args.from_scratch,
-                        args.train_seed, balance_label=None if args.balance_by_label else "")
+                        args.train_seed, balance_label=None if args.balance_by_label else "", stages=stages)
     cpu = time.process_time() - c0
     kept = res.history[res.best_epoch]
     print(f"train_vis_default: {args.out}: kept epoch {res.best_epoch}/{res.epochs_run} (val loss {kept['val_loss']:.4f}, "

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_BALANCE_LABEL", "OFFLINE_FINETUNE", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES",
-           "PRETRAIN_LABEL", "TRAIN_SEEDS", "VAL_SEEDS"]
+           "PRETRAIN_LABEL", "SHIPPED_STAGES", "TRAIN_SEEDS", "VAL_SEEDS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
 
@@ -90,6 +90,14 @@ OFFLINE_LABEL = "oracle"
 # itself, the shelf items that happen to have little life left are upweighted and shelf stock as a
 # whole is predicted about half its remaining life on the held-out store (docs/vis.md).
 OFFLINE_BALANCE_LABEL = "oracle-context"
+
+# How many stages of the recipe the shipped checkpoint went through: 1, the 0.1.0 model on
+# `oracle-context` labels. Stage 2 (the remaining-life fine-tune) is measured against it on a
+# held-out store (docs/vis.md) and not shipped: it lowers the balanced loss but raises the median
+# |ln q25 error| of the validation store's masks, and its context-balanced variant has not been
+# trained and measured yet (CHANGELOG.md). `presist demo` trains this many stages when it must
+# train its own model, so that it stands in for the shipped one.
+SHIPPED_STAGES = 1
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
 TRAIN_SEEDS = (1, 2, 3)

@@ -314,3 +314,34 @@ def test_seen_stores_match_by_hash_synthetic_seed_or_folder(tiny) -> None:
     assert seen_stores(doc({**other, "seed": 0}), load(ds))  # the same synthetic store, regenerated
     assert seen_stores(doc({**other, "path": me["path"]}), load(ds))  # the same folder
     assert seen_stores(doc({**other, "sha1": me["sha1"], "role": "adapt"}), load(ds)) == []  # adapted to it: its use
+
+
+def test_shipped_checkpoint_card_names_its_truth_labels_and_refuses_its_training_stores(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from presist.mapping.priors_vis import seen_stores
+    from presist.persistence.vis.card import card_of
+    from presist.persistence.vis.checkpoint import load_checkpoint
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, PRETRAIN_LABEL, SHIPPED_STAGES, TRAIN_SEEDS
+
+    doc = load_checkpoint(DEFAULT_CHECKPOINT)
+    card = card_of(doc)
+    assert doc.get("card") and card["supervision"] == "generator truth" and card["zero_shot"] is False
+    assert SHIPPED_STAGES == 1 and list(card["labels"]) == [PRETRAIN_LABEL]
+    assert sorted((s["preset"], s["seed"], s["role"]) for s in card["stores"]) == [("default", s, "train") for s in TRAIN_SEEDS]
+    assert "not zero-shot" in card["summary"]
+
+    def store(seed):
+        return SimpleNamespace(meta={"generator": "presist synth", "preset": "default", "seed": seed}, name="s",
+                               root=tmp_path)
+    assert seen_stores(doc, store(TRAIN_SEEDS[0]))  # a training store, regenerated anywhere: refused
+    assert seen_stores(doc, store(0)) == []  # the demo's
+
+
+def test_train_offline_stage_one_takes_no_init(tmp_path) -> None:
+    from presist.mapping.priors_vis import train_offline
+
+    with pytest.raises(ValueError, match="stages=2"):
+        train_offline(tmp_path, tmp_path / "x.pt", init=tmp_path / "stage1.pt", stages=1, log=lambda s: None)
+    with pytest.raises(ValueError, match="1 or 2"):
+        train_offline(tmp_path, tmp_path / "x.pt", stages=3, log=lambda s: None)
