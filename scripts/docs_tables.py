@@ -392,6 +392,16 @@ def vis_labels(ctx: Ctx, args: list[str]) -> str:
     return _script("eval_vis_adapt").contexts_markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
 
 
+@block("vis-bounds", "FILE (default results/vis/bounds.json): scripts/check_vis_bounds.py --out")
+def vis_bounds(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/vis/bounds.json")
+    if not path.exists():
+        return missing(ctx, path, "python scripts/check_vis_bounds.py MAPDIR DATASET --evidence LOG "
+                                  f"--out {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("check_vis_bounds").markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
+
+
 @block("vis-training", "FILE (default results/vis/training.json): scripts/vis_training.py --out")
 def vis_training(ctx: Ctx, args: list[str]) -> str:
     path = DOCS / (args[0] if args else "results/vis/training.json")
