@@ -51,8 +51,12 @@ def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_p
     cold = d["cold"]
     assert cold["index"]["source"] == "file" and cold["index"]["mmap"] and cold["search"] == "hnsw"
     assert cold["first_ms"] > 0 and cold["rest"]["median"] > 0 and cold["lazy_build_s"] > 0
+    # each prune order x search, plus the float32-storage graph beside the default fp16 one
     assert set(d["rows"]) == {f"{p} / full / {s}" for p in ("none", "after", "before")
-                              for s in ("exact numpy", "hnsw ef=12")}
+                              for s in ("exact numpy", "hnsw ef=12")} | {"after / full / hnsw ef=12 flat"}
+    # storage changes the graph's vector precision, not which points are searched
+    flat, fp16 = d["rows"]["after / full / hnsw ef=12 flat"], d["rows"]["after / full / hnsw ef=12"]
+    assert flat["searched"] == fp16["searched"]
     for label, r in d["rows"].items():
         assert r["search"] == ("hnsw" if "hnsw" in label else "exact numpy")
         assert r["first_ms"] > 0 and r["median_ms"] <= r["p90_ms"] <= r["p99_ms"] <= r["max_ms"]
