@@ -582,6 +582,36 @@ class FilterBank:
         np.divide(absent, present, out=r)
         np.log(present, out=lp)
 
+    # ------------------------------------------------------------------ state snapshots
+    def state(self, index: IndexLike = None) -> dict[str, NDArray[Any]]:
+        """Copies of the selected filters' observation state (``log_lik, log_ratio, last_time,
+        n_obs``), to put back later with :meth:`set_state`."""
+        sel = self._select(index)
+        return {name: np.array(sel.take(getattr(self, "_" + name)), copy=True) for name in _STATE_FIELDS}
+
+    def set_state(self, index: IndexLike, state: Mapping[str, ArrayLike]) -> None:
+        """Put back a :meth:`state` of the same filters: their observations since are undone.
+
+        An observation that must be *replaced* rather than added (the evidence loop folds a
+        session's correlated looks at a point into one effective observation, re-derived after
+        each look) is undone this way and applied again. ``index`` must name distinct filters."""
+        sel = self._select(index)
+        if sel.idx is not None and sel.m > 1 and self._has_duplicates(sel.idx):
+            raise ValueError("FilterBank.set_state: index names a filter more than once")
+        vals = {}
+        for name in _STATE_FIELDS:
+            a = np.asarray(state[name])
+            if a.shape != (sel.m,):
+                raise ValueError(f"FilterBank.set_state: {name} has shape {a.shape}, the index selects {sel.m} filters")
+            vals[name] = a
+        t0 = sel.take(self._t0)
+        if not (np.isfinite(vals["last_time"]).all() and (vals["last_time"] >= t0).all()):
+            raise ValueError("FilterBank.set_state: last_time must be finite and >= t0 (a state of other filters?)")
+        g = slice(sel.start, sel.start + sel.m) if sel.idx is None else sel.idx
+        for name, a in vals.items():
+            getattr(self, "_" + name)[g] = a
+        # _last_max stays an upper bound of every last_time: still valid for its shortcut.
+
     # ------------------------------------------------------------------ persistence
     def to_arrays(self) -> dict[str, NDArray[Any]]:
         """The arrays that define the bank (copies, e.g. to embed in another .npz); see from_arrays."""

@@ -47,7 +47,7 @@ def evaluate_map(pmap: PersistentMap, ds: Dataset, log: str | Path | None = None
                  vis_conf: VisibilityConfig | dict[str, Any] | None = None) -> dict[str, Any]:
     from presist.mapping.visibility import map_views, visibility
 
-    from .evidence import EvidenceError, apply_record, check_header, point_truth, read_log, refuse_baked
+    from .evidence import EvidenceError, check_header, folder_for, point_truth, read_log, refuse_baked
     from .localize import map_time, query_intrinsics, select_queries
 
     if pmap.sim3 is None:
@@ -64,6 +64,7 @@ def evaluate_map(pmap: PersistentMap, ds: Dataset, log: str | Path | None = None
         refuse_baked(Path(log), pmap)
         records = contents.records
         bank = pmap.bank.copy()
+        folder = folder_for(bank, pmap, contents.header)
     t_map = map_time(pmap)
     groups: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
     j = 0
@@ -76,7 +77,7 @@ def evaluate_map(pmap: PersistentMap, ds: Dataset, log: str | Path | None = None
             rec = records[j]
             if float(rec["time"]) < last:
                 raise EvidenceError(f"{log}:{rec['_line']}: record before the previous one; the log must be in time order")
-            apply_record(bank, pmap, rec, f"{log}:{rec['_line']}")
+            folder.apply(rec, f"{log}:{rec['_line']}")
             last = float(rec["time"])
             j += 1
         K, dist, size = query_intrinsics(pmap, ds, im)

@@ -167,10 +167,31 @@ class ResultsWriter:
             self.flush()
 
     def flush(self) -> None:
+        from . import killpoint
+
         text = "".join(line + "\n" for line in self.other) + "".join(json.dumps(r) + "\n" for r in self.mine)
         self._write(self.path, text)
         self._pending = 0
         self._last = time.monotonic()
+        killpoint.point("results:after_flush")
+
+    def restore(self, logged_rows: list[dict[str, Any]], logged: set[str]) -> tuple[int, int]:
+        """Make this run's rows those of an evidence log (the durable unit per query): the log's
+        rows replace this file's, a query the log holds without a row (a log written before
+        rows were stored) keeps this file's row, and a row of a query the log does not hold is
+        dropped (its evidence is not in the filters: it is localized again). Returns (rows
+        restored from the log that the file lacked, rows dropped)."""
+        have = {r["image"]: r for r in self.mine}
+        restored = sum(1 for r in logged_rows if r["image"] not in have)
+        by_image = {n: r for n, r in have.items() if n in logged}
+        for r in logged_rows:
+            by_image[r["image"]] = {**r, "config_id": self.cid}
+        dropped = len(have) - sum(1 for n in have if n in logged)
+        self.mine = sorted(by_image.values(), key=lambda r: (float(r.get("time", 0.0)), str(r["image"])))
+        self.done = set(by_image)
+        if restored or dropped:
+            self.flush()
+        return restored, dropped
 
 
 def localize_to_file(
@@ -196,13 +217,36 @@ def localize_to_file(
     pmap = as_map(map_dir)
     ds = as_dataset(dataset)
     cid = config_id(pmap, ds, conf)
-    writer = ResultsWriter(Path(out), cid, conf.method)
+    # The hook first: an evidence log takes its lock and is replayed before results.jsonl is read.
+    hook = evidence(pmap) if evidence is not None else None
+    writer: ResultsWriter | None = None
     try:
-        localize_rows(pmap, ds, conf, images, skip=writer.done, on_row=writer.add, progress=progress,
-                      feature_cache=feature_cache, verbose=verbose,
-                      hook=evidence(pmap) if evidence is not None else None, workers=workers)
+        writer = ResultsWriter(Path(out), cid, conf.method)
+        skip, on_row = writer.done, writer.add
+        bind = getattr(hook, "bind_results", None)
+        if bind is not None:
+            # One durable unit per query: the evidence record carries its row (EvidenceUpdater).
+            logged = set(hook.done)  # type: ignore[union-attr]
+            restored, dropped = writer.restore(bind(cid), logged)
+            skip = logged
+            if logged:
+                print(f"{out}: resuming from the evidence log: {len(logged)} queries already in it"
+                      + (f", {restored} of their rows restored from it" if restored else "")
+                      + (f"; {dropped} rows of queries it does not hold are redone" if dropped else ""),
+                      file=sys.stderr)
+
+            def on_row(row: dict[str, Any], w: ResultsWriter = writer) -> None:
+                hook.commit(row)  # type: ignore[union-attr]  # durable: record + row, fsynced
+                w.add(row)
+
+        localize_rows(pmap, ds, conf, images, skip=skip, on_row=on_row, progress=progress,
+                      feature_cache=feature_cache, verbose=verbose, hook=hook, workers=workers)
     finally:
-        writer.flush()
+        if writer is not None:
+            writer.flush()
+        close = getattr(hook, "close", None)
+        if close is not None:
+            close()
     wanted = [im.name for im in select_queries(ds, images)]
     by_name = {r["image"]: r for r in writer.mine}
     return [by_name[n] for n in wanted if n in by_name]

@@ -61,6 +61,7 @@ from .model import (
     resolve_model,
 )
 from .detect import QueryEvidence, inlier_offsets, query_evidence, search_rows, window_match
+from .fold import DEFAULT_FOLD, FOLDS, RecordFolder
 from .log import (
     LOG_FORMAT,
     LOG_VERSION,
@@ -69,18 +70,27 @@ from .log import (
     LogContents,
     apply_record,
     check_header,
+    folder_for,
+    header_fold,
     log_id,
     make_record,
     map_signature,
     read_log,
     refuse_baked,
     replay,
+    replay_folder,
 )
 from .truth import ExistenceBank, PointTruth, existence_map, point_truth
 from .updater import EvidenceUpdater, add_localize_arguments, updater_from_args
 from .calibration import calibrate, write_model_to_map
 
 __all__ = [
+    "DEFAULT_FOLD",
+    "FOLDS",
+    "RecordFolder",
+    "folder_for",
+    "header_fold",
+    "replay_folder",
     "DEFAULT_MODEL_PATH",
     "DETECTORS",
     "DetectionModel",

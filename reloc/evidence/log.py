@@ -14,6 +14,7 @@ import numpy as np
 from presist.mapping.visibility import VisibilityConfig
 
 from .detect import QueryEvidence
+from .fold import DEFAULT_FOLD, FOLDS, RecordFolder
 from .model import DetectionModel, EvidenceError
 
 if TYPE_CHECKING:
@@ -24,8 +25,15 @@ if TYPE_CHECKING:
 LOG_FORMAT = "presist.evidence"
 # 2: a record may carry one P_F per observation (p_false_detected / p_false_missed), which a
 # version-1 reader would ignore; version-1 logs (one p_false per record) are still read.
-LOG_VERSION = 2
-READ_VERSIONS = (1, 2)
+# 3: the header names how records are folded (``fold``: one effective observation per point per
+# session, :mod:`.fold`); a record may carry its query's results row (``row``: the one durable
+# unit per query that a resumed run restores from), each observation's outcome and (angle,
+# scale) bin (``outcome_*``, ``bin_*``: what ``presist calibrate --self`` fits) and the count of
+# misses the support test dropped (``unsupported``). Versions 1 and 2 are still read (folded
+# independently, as they were written).
+LOG_VERSION = 3
+READ_VERSIONS = (1, 2, 3)
+PAIRED = (("p_false_detected", "p_false_missed"), ("outcome_detected", "outcome_missed"), ("bin_detected", "bin_missed"))
 
 
 def map_signature(pmap: PersistentMap) -> dict[str, Any]:
@@ -78,11 +86,12 @@ def read_log(path: str | os.PathLike) -> LogContents:
                 raise EvidenceError(f"{p}:{i + 1}: query record without field {key!r}")
         if len(doc["p_miss_detected"]) != len(doc["detected"]) or len(doc["p_miss_missed"]) != len(doc["missed"]):
             raise EvidenceError(f"{p}:{i + 1}: p_miss_detected/p_miss_missed must match detected/missed in length")
-        if ("p_false_detected" in doc) != ("p_false_missed" in doc) or (
-                "p_false_detected" in doc and (len(doc["p_false_detected"]) != len(doc["detected"])
-                                               or len(doc["p_false_missed"]) != len(doc["missed"]))):
-            raise EvidenceError(f"{p}:{i + 1}: p_false_detected/p_false_missed must both be there and match "
-                                "detected/missed in length")
+        for a, b in PAIRED:
+            if (a in doc) != (b in doc) or (a in doc and (len(doc[a]) != len(doc["detected"])
+                                                          or len(doc[b]) != len(doc["missed"]))):
+                raise EvidenceError(f"{p}:{i + 1}: {a}/{b} must both be there and match detected/missed in length")
+        if "row" in doc and not (isinstance(doc["row"], dict) and doc["row"].get("image") == doc["image"]):
+            raise EvidenceError(f"{p}:{i + 1}: the record's results row is not a row of its image {doc['image']!r}")
         doc["_line"] = i + 1
         records.append(doc)
     return LogContents(header, records, torn_at)
@@ -119,41 +128,42 @@ def refuse_baked(path: Path, pmap: PersistentMap) -> None:
 
 
 def apply_record(bank: FilterBank, pmap: PersistentMap, rec: dict[str, Any], where: str = "") -> None:
-    """Fold one query record into ``bank`` (rows of ``pmap``); errors name the record."""
-    from presist.mapping.persistent_map import MapError
+    """Fold one query record into ``bank`` (rows of ``pmap``), every observation independent;
+    errors name the record. A log is replayed with its header's fold (:func:`folder_for`)."""
+    RecordFolder(bank, pmap, "independent").apply(rec, where)
 
-    ids = np.asarray(list(rec["detected"]) + list(rec["missed"]), dtype=np.int64)
-    if ids.size == 0:
-        return
-    try:
-        rows = pmap.rows_of(ids)
-    except MapError as e:
-        raise EvidenceError(f"{where}: {e}") from None
-    det = np.zeros(ids.size, dtype=bool)
-    det[: len(rec["detected"])] = True
-    pm = np.asarray(list(rec["p_miss_detected"]) + list(rec["p_miss_missed"]), dtype=np.float64)
-    pf = rec["p_false"]
-    if "p_false_detected" in rec:
-        pf = np.asarray(list(rec["p_false_detected"]) + list(rec["p_false_missed"]), dtype=np.float64)
-    try:
-        bank.update(rows, det, float(rec["time"]), pm, pf)
-    except ValueError as e:
-        raise EvidenceError(
-            f"{where}: record of {rec.get('image')!r} at t={rec['time']} cannot be applied: {e}. "
-            "Evidence must come in time order per point (a query older than the map or than an earlier "
-            "record); this record is not applied and the filters are unchanged"
-        ) from None
+
+def header_fold(header: dict[str, Any] | None) -> str:
+    """How a log's records are folded: its header's ``fold``; logs before version 3: independent."""
+    if header is None:
+        return DEFAULT_FOLD
+    if int(header.get("version", 1)) < 3:
+        return "independent"  # written before the fold: replayed as it was written
+    fold = header.get("fold", "independent")
+    if fold not in FOLDS:
+        raise EvidenceError(f"evidence log header: fold must be one of {FOLDS}, got {fold!r}")
+    return fold
+
+
+def folder_for(bank: FilterBank, pmap: PersistentMap, header: dict[str, Any] | None) -> RecordFolder:
+    return RecordFolder(bank, pmap, header_fold(header))
 
 
 def replay(pmap: PersistentMap, log: str | os.PathLike, bank: FilterBank | None = None,
-           until: float | None = None) -> FilterBank:
+           until: float | None = None, contents: LogContents | None = None) -> FilterBank:
     """The map's bank (a copy unless ``bank`` is given) with every record of ``log`` folded in,
-    in file order (optionally only records with time < ``until``)."""
+    in file order (optionally only records with time < ``until``), with the log's fold."""
+    return replay_folder(pmap, log, bank, until, contents).bank
+
+
+def replay_folder(pmap: PersistentMap, log: str | os.PathLike, bank: FilterBank | None = None,
+                  until: float | None = None, contents: LogContents | None = None) -> RecordFolder:
+    """:func:`replay`, returning the folder (its bank, and the session state a run goes on from)."""
     p = Path(log)
-    contents = read_log(p)
+    contents = read_log(p) if contents is None else contents
     check_header(p, contents.header, pmap)
     refuse_baked(p, pmap)
-    bank = pmap.bank.copy() if bank is None else bank
+    folder = folder_for(pmap.bank.copy() if bank is None else bank, pmap, contents.header)
     last = -np.inf
     for rec in contents.records:
         t = float(rec["time"])
@@ -162,18 +172,32 @@ def replay(pmap: PersistentMap, log: str | os.PathLike, bank: FilterBank | None 
         if t < last:
             raise EvidenceError(f"{p}:{rec['_line']}: record at t={t} is before the previous one (t={last}); "
                                 "an evidence log must be in time order")
-        apply_record(bank, pmap, rec, f"{p}:{rec['_line']}")
+        folder.apply(rec, f"{p}:{rec['_line']}")
         last = t
-    return bank
+    return folder
 
 
 class EvidenceLog:
-    """Append side of the log: header on creation, torn tail dropped, one fsynced write per record."""
+    """Append side of the log: one writer at a time (an OS lock on ``LOG.lock``, held until
+    :meth:`close` or the process ends), header on creation, torn tail dropped, one fsynced write
+    per record.
+
+    ``fold``: how a new log's records are folded (:mod:`.fold`); an existing log keeps its
+    header's, and asking for another is an error naming both."""
 
     def __init__(self, path: str | os.PathLike, pmap: PersistentMap, model: DetectionModel,
-                 vis_conf: VisibilityConfig | None = None):
+                 vis_conf: VisibilityConfig | None = None, fold: str | None = None):
+        from presist.persistence.locking import LockHeld, hold_lock
+
+        from presist.reloc import killpoint
+
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.lock = hold_lock(self.path, "this evidence log")
+        except LockHeld as e:
+            raise EvidenceError(str(e)) from None
+        killpoint.point("evidence:locked")
         if self.path.exists() and self.path.stat().st_size:
             contents = read_log(self.path)
             if contents.torn_at is not None:
@@ -187,13 +211,25 @@ class EvidenceLog:
             if contents.header is None:
                 raise EvidenceError(f"{self.path}: not a presist evidence log (no header)")
             check_header(self.path, contents.header, pmap)
+            have = header_fold(contents.header)
+            if fold is not None and fold != have:
+                raise EvidenceError(f"{self.path}: this log folds its records {have!r} (its header); asked for "
+                                    f"{fold!r}. Use a new --evidence file for another fold")
             self.header, self.records = contents.header, contents.records
         else:
             self.header = {"format": LOG_FORMAT, "version": LOG_VERSION, "map": map_signature(pmap),
                            "map_dir": str(getattr(pmap, "root", None) or ""), "detection_model": model.to_dict(),
-                           "visibility": (vis_conf or VisibilityConfig()).to_dict()}
+                           "visibility": (vis_conf or VisibilityConfig()).to_dict(), "fold": fold or DEFAULT_FOLD}
             self.records = []
             self._write(self.header)
+
+    def close(self) -> None:
+        """Free the lock (a later writer may open the log)."""
+        self.lock.release()
+
+    @property
+    def fold(self) -> str:
+        return header_fold(self.header)
 
     @property
     def done(self) -> set[str]:
@@ -204,9 +240,15 @@ class EvidenceLog:
         return float(self.records[-1]["time"]) if self.records else -np.inf
 
     def _write(self, doc: dict[str, Any]) -> None:
+        from presist.reloc import killpoint
+
         line = (json.dumps(doc, separators=(",", ":")) + "\n").encode()
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
+            if doc.get("kind") == "query" and killpoint.should_kill("evidence:mid_record"):
+                os.write(fd, line[: len(line) // 2])  # the test's torn record: half a line on disk
+                os.fsync(fd)
+                killpoint.kill()
             os.write(fd, line)  # one write: a kill leaves the record whole or torn, never interleaved
             os.fsync(fd)
         finally:
@@ -241,6 +283,12 @@ def make_record(pmap: PersistentMap, im: ImageRecord, ev: QueryEvidence | None) 
     if pf.ndim:  # one P_F per observation (detector "graded"); p_false above is then only their mean
         pf = np.round(pf, 5)
         rec.update(p_false_detected=pf[ev.detected].tolist(), p_false_missed=pf[~ev.detected].tolist())
+    if ev.outcome is not None:  # what presist calibrate --self fits: the outcome and bin of each observation
+        oc = np.asarray(ev.outcome, dtype=np.int64)
+        rec.update(outcome_detected=oc[ev.detected].tolist(), outcome_missed=oc[~ev.detected].tolist())
+    if ev.bin is not None:
+        b = np.asarray(ev.bin, dtype=np.int64)
+        rec.update(bin_detected=b[ev.detected].tolist(), bin_missed=b[~ev.detected].tolist())
+    if ev.n_unsupported:
+        rec["unsupported"] = int(ev.n_unsupported)
     return rec
-
-

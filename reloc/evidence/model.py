@@ -43,6 +43,8 @@ def _shipped(key: str) -> Any:
     doc = _shipped_doc()
     if key == "offset_edges" and key not in doc:
         return []  # a built-in model from before the offset bins
+    if key == "support" and key not in doc:
+        return None  # a built-in model from before the support test
     return copy.deepcopy(doc[key])  # a fresh copy: a model's tables are its own
 
 
@@ -52,6 +54,22 @@ def _shipped(key: str) -> Any:
 # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
 INLIER_P_MISS = [[0.6243, 0.7882, 0.7342], [0.8689, 0.9454, 0.9757], [0.928, 0.9876, 0.9959]]
 INLIER_P_FALSE = 0.0743
+
+
+SUPPORT_KEYS = ("radius_px", "exclude_rel", "min_points", "min_share")
+
+
+def check_support(sup: Any) -> dict[str, Any]:
+    """A valid support-test config (see DetectionModel.support) or an EvidenceError naming the field."""
+    if not isinstance(sup, dict) or set(sup) != set(SUPPORT_KEYS):
+        raise EvidenceError(f"detection model: support must be null or {{{', '.join(map(repr, SUPPORT_KEYS))}}}, "
+                            f"got {sup!r}")
+    out = {"radius_px": float(sup["radius_px"]), "exclude_rel": float(sup["exclude_rel"]),
+           "min_points": int(sup["min_points"]), "min_share": float(sup["min_share"])}
+    if not (out["radius_px"] > 0 and out["exclude_rel"] >= 0 and out["min_points"] >= 0 and 0 <= out["min_share"] <= 1):
+        raise EvidenceError(f"detection model: support needs radius_px > 0, exclude_rel >= 0, min_points >= 0 and "
+                            f"min_share in [0, 1], got {sup!r}")
+    return out
 
 
 @dataclass
@@ -105,6 +123,12 @@ class DetectionModel(DictConfig):
     # offset, read from map.json / log headers / files without this field).
     offset_edges: list[float] = field(default_factory=lambda: _shipped("offset_edges"))
     p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
+    # The support test of a miss (``detect.supported_misses``): {"radius_px", "exclude_rel",
+    # "min_points", "min_share"}; a miss is recorded only when, of the other searched points
+    # within radius_px of its projection and farther than exclude_rel x its depth from it in 3D, at least
+    # min_points were searched and at least min_share of them re-found. None: every miss counts
+    # (models calibrated before the test). The rates are calibrated with the test in place.
+    support: dict[str, Any] | None = field(default_factory=lambda: _shipped("support"))
 
     @classmethod
     def from_dict(cls, d: Any) -> DetectionModel:
@@ -115,16 +139,21 @@ class DetectionModel(DictConfig):
         # A stored model from before the offset bins: its outcome tables have none.
         if isinstance(d, dict) and "offset_edges" not in d:
             d = {**d, "offset_edges": []}
+        # ... from before the support test: calibrated over every miss.
+        if isinstance(d, dict) and "support" not in d:
+            d = {**d, "support": None}
         return super().from_dict(d)
 
     @classmethod
     def inlier_default(cls) -> DetectionModel:
         """The built-in calibration of the old detector (detection = inlier only)."""
         return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
-                   offset_edges=[],
+                   offset_edges=[], support=None,
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
+        if self.support is not None:
+            self.support = check_support(self.support)
         if self.detector not in DETECTORS:
             raise EvidenceError(f"detection model: detector must be one of {DETECTORS}, got {self.detector!r}")
         if not self.radius_px > 0:

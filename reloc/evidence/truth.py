@@ -105,3 +105,30 @@ def existence_map(pmap: PersistentMap, ds: Dataset) -> PersistentMap:
     return m
 
 
+
+
+def front_tracks(ds: Dataset, image: str, uv: np.ndarray, window: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """What the synthetic renderer put in front at each pixel ``uv`` (OpenCV pixels) of ``image``:
+    (tracks, inside) with ``tracks`` (n, (2w+1)^2) the track ids of the mask in the window around
+    each pixel ("" = floor, walls, ceiling, or outside the image) and ``inside`` whether the pixel
+    is in the image. Ground truth for measuring only (the query's mask is never a method input)."""
+    mask = ds.load_mask(image)
+    if mask is None:
+        raise EvidenceError(f"{ds.root}: image {image} has no mask; the occlusion truth needs the synthetic store's masks")
+    inst = ds.instances(image)
+    lut = np.array([""] * (max(inst, default=0) + 1), dtype=object)
+    for iid, it in inst.items():
+        lut[iid] = it.track or ""
+    h, w = mask.shape
+    uv = np.asarray(uv, dtype=np.float64)
+    ok = np.isfinite(uv).all(axis=1)
+    px = np.where(ok, np.floor(np.nan_to_num(uv[:, 0])), -1).astype(np.int64)
+    py = np.where(ok, np.floor(np.nan_to_num(uv[:, 1])), -1).astype(np.int64)
+    inside = ok & (px >= 0) & (px < w) & (py >= 0) & (py < h)
+    offs = [(dx, dy) for dy in range(-window, window + 1) for dx in range(-window, window + 1)]
+    out = np.full((len(uv), len(offs)), "", dtype=object)
+    for j, (dx, dy) in enumerate(offs):
+        x, y = np.clip(px + dx, 0, w - 1), np.clip(py + dy, 0, h - 1)
+        ids = mask[y, x].astype(np.int64)
+        out[:, j] = np.where(inside, lut[np.clip(ids, 0, len(lut) - 1)], "")
+    return out, inside

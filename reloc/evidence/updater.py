@@ -12,8 +12,11 @@ import numpy as np
 
 from presist.mapping.visibility import MapViews, VisibilityConfig, map_views
 
+from presist.reloc import killpoint
+
 from .detect import query_evidence
-from .log import EvidenceLog, apply_record, make_record, replay
+from .fold import FOLDS
+from .log import EvidenceLog, LogContents, make_record, replay_folder
 from .model import DetectionModel, EvidenceError, resolve_model
 
 if TYPE_CHECKING:
@@ -23,34 +26,76 @@ if TYPE_CHECKING:
 
 
 class EvidenceUpdater:
-    """The localize loop's hook (a ``reloc.localize.QueryHook``): replays LOG into ``pmap.bank`` at
-    start (the resume state), then after each query appends its record and folds it into the bank
-    before the next query.
+    """The localize loop's hook (a ``reloc.localize.QueryHook``): takes the log's lock and replays
+    LOG into ``pmap.bank`` at start (the resume state), then after each query folds its record
+    into the bank before the next query and appends it to the log.
 
     ``map_desc``: the map's unit-L2 descriptors the search after the pose compares with (default:
-    ``pmap.unit_descriptors()``, the rows the localizer matched against)."""
+    ``pmap.unit_descriptors()``, the rows the localizer matched against). ``fold``: how records
+    are folded into the filters (:mod:`.fold`; a new log's header records it, an existing log keeps
+    its own).
+
+    **One durable unit per query.** Used by the results file (``reloc.results.localize_to_file``
+    calls :meth:`bind_results`), a query's record is written only once its results row is known,
+    and carries it (``row``): :meth:`after_query` folds the evidence into the bank, :meth:`commit`
+    writes record + row with one fsynced write, and only then the row goes to results.jsonl. After
+    a kill at any point, the log holds exactly the queries whose evidence is in any bank, each with
+    its row; a rerun restores those rows (:meth:`logged_rows`), skips those queries and localizes
+    the rest against the bank replayed from the records before them -- the same bank an
+    uninterrupted run had. Without :meth:`bind_results` the record is written at once, without row."""
 
     def __init__(self, pmap: PersistentMap, log: str | os.PathLike, model: DetectionModel | None = None,
                  vis_conf: VisibilityConfig | dict[str, Any] | None = None, views: MapViews | None = None,
-                 map_desc: np.ndarray | None = None):
+                 map_desc: np.ndarray | None = None, fold: str | None = None):
         self.pmap = pmap
         self.model = model if model is not None else DetectionModel.of_map(pmap)
         self.vis_conf = VisibilityConfig.from_dict(vis_conf)
-        self.log = EvidenceLog(log, pmap, self.model, self.vis_conf)
+        self.log = EvidenceLog(log, pmap, self.model, self.vis_conf, fold=fold)
         self.views = views if views is not None else map_views(pmap.reconstruction, pmap.point_ids)
         self.map_desc = map_desc
         # In place: the localizer prunes with pmap.bank, so it sees every earlier query's evidence.
-        replay(pmap, self.log.path, bank=pmap.bank)
+        self.folder = replay_folder(pmap, self.log.path, bank=pmap.bank,
+                                    contents=LogContents(self.log.header, self.log.records, None))
         self.n_new = 0
+        self.config_id: str | None = None
+        self._pending: dict[str, Any] | None = None
+
+    @property
+    def done(self) -> set[str]:
+        """Queries the log holds (their evidence is in the bank)."""
+        return self.log.done
+
+    def bind_results(self, config_id: str) -> list[dict[str, Any]]:
+        """Switch to one durable unit per query (record + results row, :meth:`commit`) for a run of
+        the localize configuration ``config_id``; returns the rows the log holds, to restore.
+
+        A log whose records carry rows of another configuration is refused: its evidence came from
+        queries pruned with other settings, and the two runs' filters would mix."""
+        other = {r["row"].get("config_id") for r in self.log.records if "row" in r} - {config_id}
+        if other:
+            raise EvidenceError(
+                f"{self.log.path}: recorded by a localize run with other options (config id {sorted(other)[0]}, this "
+                f"run {config_id}); its evidence came from queries pruned with those settings. Rerun with the same "
+                "options and map to resume it, or use a new --evidence file")
+        self.config_id = config_id
+        return [r["row"] for r in self.log.records if "row" in r]
+
+    def close(self) -> None:
+        """Free the log's lock."""
+        self.log.close()
 
     def after_query(self, result: QueryResult, dataset: Dataset) -> dict[str, Any] | None:
-        """Fold ``result``'s detections and misses into the bank and the log; returns the row's
-        ``time_evidence_s`` (None for a query the log already holds)."""
+        """Fold ``result``'s detections and misses into the bank (and, unless bound to a results
+        file, write its record); returns the row's ``time_evidence_s`` (None for a query the log
+        already holds)."""
         from presist.reloc.localize import query_intrinsics
 
         im = result.image
         if im.name in self.log.done:
             return None  # its record is in the log (a resumed run): counted once, already in the bank
+        if self._pending is not None:
+            raise EvidenceError(f"{self.log.path}: the record of {self._pending['image']!r} was never committed "
+                                "(EvidenceUpdater.commit after each query's row)")
         t_start = time.perf_counter()
         ev = None
         if result.success and result.cam_from_map is not None:
@@ -68,12 +113,32 @@ class EvidenceUpdater:
         self.log.check_order(rec)
         # Bank first (it validates everything before changing anything), then the log: a record
         # that cannot be applied never reaches the log, and a kill in between loses only memory.
-        apply_record(self.pmap.bank, self.pmap, rec, f"{self.log.path} (query {im.name})")
-        self.log.append(rec)
+        self.folder.apply(rec, f"{self.log.path} (query {im.name})")
         self.n_new += 1
+        extra = {"time_evidence_s": time.perf_counter() - t_start}
+        if self.config_id is None:
+            killpoint.point("evidence:before_record")
+            self.log.append(rec)
+        else:
+            self._pending = rec
         # The evidence step's own cost (visibility, re-detection, filter update, fsynced log line);
         # not part of the row's time_s (it runs after the pose).
-        return {"time_evidence_s": time.perf_counter() - t_start}
+        return extra
+
+    def commit(self, row: dict[str, Any]) -> None:
+        """Write the pending record of ``row``'s query with the row in it (one fsynced write):
+        from here on a rerun restores the row instead of localizing the query again."""
+        rec = self._pending
+        if rec is None:
+            if row.get("image") in self.log.done:
+                return  # a query the log already held (nothing new to write)
+            raise EvidenceError(f"{self.log.path}: commit of {row.get('image')!r} without its evidence step")
+        if row.get("image") != rec["image"]:
+            raise EvidenceError(f"{self.log.path}: row of {row.get('image')!r} for the record of {rec['image']!r}")
+        killpoint.point("evidence:before_record")
+        self.log.append({**rec, "row": {**row, "config_id": self.config_id}})
+        self._pending = None
+        killpoint.point("evidence:after_record")
 
 
 # ----------------------------------------------------------------------------- presist localize --update
@@ -88,6 +153,9 @@ def add_localize_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--detection-model", metavar="JSON", help="P_M/P_F model (default: the map's, from presist calibrate)")
     g.add_argument("--evidence-p-miss", type=float, metavar="P", help="constant P_M for every observation")
     g.add_argument("--evidence-p-false", type=float, metavar="P", help="constant P_F")
+    g.add_argument("--evidence-fold", choices=FOLDS, default=None,
+                   help="session (a new log's default): a session's looks at a point count as one effective "
+                        "observation; independent: every look multiplies in (an existing log keeps its own)")
 
 
 def updater_from_args(args: argparse.Namespace,
@@ -105,6 +173,6 @@ def updater_from_args(args: argparse.Namespace,
 
     def factory(pmap: PersistentMap) -> EvidenceUpdater:
         model = resolve_model(pmap, args.detection_model, args.evidence_p_miss, args.evidence_p_false)
-        return EvidenceUpdater(pmap, args.evidence, model)
+        return EvidenceUpdater(pmap, args.evidence, model, fold=getattr(args, "evidence_fold", None))
 
     return factory

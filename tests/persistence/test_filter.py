@@ -437,3 +437,25 @@ def test_predict_clamped_accepts_slices_and_boolean_masks() -> None:
     np.testing.assert_array_equal(bank.predict_clamped(100.0, np.array([True, False, True])), full[[0, 2]])
     # row 2 was seen at 5000 s, so asking at 100 s gives its posterior at 5000 s, not an error
     assert full[2] == bank.predict(5000.0, np.array([2]))[0]
+
+
+def test_state_snapshot_undoes_later_observations():
+    """set_state(state()) puts filters back to before their later observations, exactly: what the
+    evidence loop's session fold uses to replace a session's effective observation."""
+    from presist.persistence.filter import FilterBank
+
+    bank = FilterBank([1.2, 0.8, 2.0], [5.0, 9.0, 3.0], 0.0)
+    bank.update(None, [True, False, True], 1.0, 0.3, 0.1)
+    ref = bank.copy()
+    rows = np.array([2, 0])
+    snap = bank.state(rows)
+    bank.update(rows, [False, False], 2.0, 0.4, 0.2)
+    bank.update(rows, [True, False], 2.5, 0.4, 0.2)
+    bank.set_state(rows, snap)
+    for k, v in ref.to_arrays().items():
+        np.testing.assert_array_equal(bank.to_arrays()[k], v, err_msg=k)
+    bank.update(rows, [False, False], 2.0, 0.4, 0.2)  # and observations go on from there
+    with pytest.raises(ValueError, match="more than once"):
+        bank.set_state(np.array([1, 1]), bank.state(np.array([1, 1])))
+    with pytest.raises(ValueError, match="shape"):
+        bank.set_state(rows, bank.state(np.array([1])))

@@ -108,20 +108,24 @@ def _recorded(rec: dict, pid: int) -> tuple:
     return "miss", rec["p_miss_missed"][j], rec["p_false_missed"][j]
 
 
-def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path):
+@pytest.mark.parametrize("fold", ["independent", "session"])
+def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path, fold):
     pmap, views = world
     model = DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)
-    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views)
+    up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views, fold=fold)
     target = 30  # a wall point in the middle, seen head-on
     others = [i for i in range(len(pmap.xyz)) if i != target]
-    times = [1.0 * DAY, 1.5 * DAY, 2.0 * DAY, 3.0 * DAY]
+    times = [1.0 * DAY, 1.5 * DAY, 2.0 * DAY, 3.0 * DAY]  # sessions s1, s1, s2, s3
     for j, t in enumerate(times):
         up.after_query(_result(_query(f"q{j}", t), others), DS)
     rec = read_log(tmp_path / "ev.jsonl").records
     assert all(int(pmap.point_ids[target]) in r["missed"] for r in rec)
     got = float(pmap.survival_of([pmap.point_ids[target]], 4 * DAY)[0])
-    want = _closed_form(float(pmap.k[target]), float(pmap.lam[target]), times, 4 * DAY, P_M, P_F)
+    # One effective observation per session: the two misses of s1 are one miss, at s1's last look.
+    eff = times if fold == "independent" else times[1:]
+    want = _closed_form(float(pmap.k[target]), float(pmap.lam[target]), eff, 4 * DAY, P_M, P_F)
     assert got == pytest.approx(want, rel=1e-9)
+    assert int(pmap.bank.n_obs[target]) == len(eff)
     prior = float(pmap.bank.prior_survival(4 * DAY, target))
     assert got < prior
     # The detected points went up instead.
@@ -407,7 +411,7 @@ def test_graded_outcomes_carry_their_own_likelihoods_through_the_log(guided, tmp
     assert rates(empty) == ("miss", pytest.approx(0.1), pytest.approx(0.6))  # no keypoint in the window
     hidden = len(pmap.xyz) - 1
     assert pmap.point_ids.tolist()[hidden] not in rec["detected"] + rec["missed"]  # occluded: nothing
-    assert json.loads((tmp_path / "ev.jsonl").read_text().splitlines()[0])["version"] == 2
+    assert json.loads((tmp_path / "ev.jsonl").read_text().splitlines()[0])["version"] == 3
     again = replay(replace(pmap, bank=original), tmp_path / "ev.jsonl")
     for k_, v in pmap.bank.to_arrays().items():
         np.testing.assert_array_equal(again.to_arrays()[k_], v, err_msg=k_)
@@ -424,10 +428,10 @@ def test_version_1_logs_still_replay(world, tmp_path):
     (tmp_path / "v1.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
     again = replay(replace(pmap, bank=original), tmp_path / "v1.jsonl")
     np.testing.assert_array_equal(again.to_arrays()["n_obs"], pmap.bank.to_arrays()["n_obs"])
-    head["version"] = 3
-    (tmp_path / "v3.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
-    with pytest.raises(EvidenceError, match="version 3"):
-        replay(replace(pmap, bank=original), tmp_path / "v3.jsonl")
+    head["version"] = 4
+    (tmp_path / "v4.jsonl").write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    with pytest.raises(EvidenceError, match="version 4"):
+        replay(replace(pmap, bank=original), tmp_path / "v4.jsonl")
 
 
 def test_graded_model_needs_its_outcome_tables():
@@ -526,3 +530,42 @@ def test_models_stored_before_the_offset_bins_still_load():
     assert old.offset_edges == [] and old.n_outcomes == 5 and not old.uses_offset
     got = old.outcomes(np.array([True, False, False]), np.array([0.0, 0.1, np.inf]))  # no offsets needed
     assert got.tolist() == [0, 1, 4]
+
+
+def test_session_fold_is_one_observation_with_the_geometric_mean_likelihoods(world):
+    """Looks at a point within one session count as one effective observation (the tempered
+    likelihood, weight one per session); a later session's look adds up as independent."""
+    from presist.reloc.evidence import RecordFolder
+
+    pmap, views = world
+    pid = int(pmap.point_ids[3])
+
+    def rec(name, session, t, det, pm, pf):
+        d = {"detected": [pid], "missed": []} if det else {"detected": [], "missed": [pid]}
+        return {"kind": "query", "image": name, "session": session, "time": t, "localized": True, **d,
+                "p_miss_detected": [pm] if det else [], "p_miss_missed": [] if det else [pm], "p_false": pf,
+                "p_false_detected": [pf] if det else [], "p_false_missed": [] if det else [pf]}
+
+    looks = [rec("a", "s1", 1.0 * DAY, True, 0.3, 0.1), rec("b", "s1", 1.1 * DAY, False, 0.6, 0.2),
+             rec("c", "s1", 1.2 * DAY, False, 0.5, 0.3), rec("d", "s2", 2.0 * DAY, False, 0.4, 0.1)]
+    folder = RecordFolder(pmap.bank.copy(), pmap, "session")
+    for r in looks:
+        folder.apply(r)
+    # By hand: L1 = (0.7 * 0.6 * 0.5)^(1/3), L0 = (0.1 * 0.8 * 0.7)^(1/3) at the session's last look, then s2's miss.
+    want = pmap.bank.copy()
+    l1, l0 = (0.7 * 0.6 * 0.5) ** (1 / 3), (0.1 * 0.8 * 0.7) ** (1 / 3)
+    want.update(3, True, 1.2 * DAY, 1 - l1, l0)
+    want.update(3, False, 2.0 * DAY, 0.4, 0.1)
+    assert float(folder.bank.predict(3 * DAY, 3)) == pytest.approx(float(want.predict(3 * DAY, 3)), rel=1e-9)
+    assert int(folder.bank.n_obs[3]) == 2 and folder.n_folded == 2
+    indep = RecordFolder(pmap.bank.copy(), pmap, "independent")
+    for r in looks:
+        indep.apply(r)
+    assert int(indep.bank.n_obs[3]) == 4
+    # The same miss three times in a session is one miss, not three.
+    three = RecordFolder(pmap.bank.copy(), pmap, "session")
+    for j in range(3):
+        three.apply(rec(f"m{j}", "s1", (1.0 + j / 10) * DAY, False, 0.6, 0.2))
+    one = pmap.bank.copy()
+    one.update(3, False, 1.2 * DAY, 0.6, 0.2)
+    assert float(three.bank.predict(3 * DAY, 3)) == pytest.approx(float(one.predict(3 * DAY, 3)), rel=1e-9)
