@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import log_ndtr
 
-__all__ = ["FAMILIES", "SurvivalMixture", "fit_mixture"]
+__all__ = ["FAMILIES", "SurvivalMixture", "fit_mixture", "posterior_after_looks"]
 
 FAMILIES = ("exponential", "lognormal")
 _LOG_TINY = -745.0  # log of the smallest positive double: where a likelihood underflows
@@ -191,3 +191,39 @@ def fit_mixture(lo: ArrayLike, hi: ArrayLike, family: str = "exponential", k: in
     model.log_lik = float((top[:, 0] + np.log(np.exp(lw - top).sum(axis=1))).sum())
     model.n_iter, model.n_obs = it, len(lo)
     return model
+
+
+def posterior_after_looks(s_looks: ArrayLike, s_h: ArrayLike, seen: ArrayLike, valid: ArrayLike,
+                          p_miss: float, p_false: float) -> NDArray[np.float64]:
+    """P(present at each horizon | sighted at 0, then the looks) for any survival law: the
+    persistence filter's posterior (Rosen et al.) with the law's S in place of a Weibull.
+
+    Per query (rows): ``s_looks`` (n, m) = S at each look after the sighting (time order),
+    ``seen`` (n, m) whether the look saw the object, ``valid`` (n, m) which looks exist (a
+    query with fewer looks pads the rest; they count for nothing), ``s_h`` (n, H) = S at the
+    horizons (after the last look). With k = the number of looks the object survived, the
+    evidence is sum_k P(k) prod_{j<=k} p(y_j | present) prod_{j>k} p(y_j | absent), P(k) =
+    S(tau_k) - S(tau_{k+1}) (S(tau_0) = 1 at the sighting, S(tau_{m+1}) = 0), and the
+    posterior at tau_h is S(tau_h) prod_j p(y_j | present) / evidence. A Weibull law gives what
+    ``FilterBank`` does with the same observations."""
+    s = np.asarray(s_looks, np.float64)
+    sh = np.asarray(s_h, np.float64)
+    seen = np.asarray(seen, bool)
+    valid = np.asarray(valid, bool)
+    n, m = s.shape
+    # padded looks: S unchanged and likelihood 1 (log 0), so they add no interval and no factor
+    s = np.where(valid, s, np.nan)
+    s = np.fmin.accumulate(np.where(np.isnan(s), np.inf, s), axis=1)
+    s = np.where(np.isinf(s), 1.0, s)
+    with np.errstate(divide="ignore"):
+        la = np.where(valid, np.where(seen, np.log1p(-p_miss), np.log(p_miss)), 0.0)
+        lb = np.where(valid, np.where(seen, np.log(p_false), np.log1p(-p_false)), 0.0)
+        s_ext = np.concatenate([np.ones((n, 1)), s, np.zeros((n, 1))], axis=1)  # tau_0 .. tau_{m+1}
+        lp = np.log(np.maximum(s_ext[:, :-1] - s_ext[:, 1:], 0.0))  # (n, m + 1): k = 0..m
+        pre = np.concatenate([np.zeros((n, 1)), np.cumsum(la, axis=1)], axis=1)  # sum_{j<=k} la
+        suf = np.concatenate([np.cumsum(lb[:, ::-1], axis=1)[:, ::-1], np.zeros((n, 1))], axis=1)  # sum_{j>k} lb
+        lw = lp + pre + suf
+        top = lw.max(axis=1, keepdims=True)
+        log_ev = top[:, 0] + np.log(np.exp(lw - top).sum(axis=1))
+        out = np.exp(np.log(np.maximum(sh, 0.0)) + pre[:, -1:] - log_ev[:, None])
+    return np.clip(out, 0.0, 1.0)

@@ -10,8 +10,12 @@ log's records *before* t_query folded in (a query's own record is never used to 
 
 Metrics per group: ``mae`` = mean |S - truth|; ``bacc`` = balanced accuracy of ``S >= threshold``
 (default 0.25, the pruning threshold) against truth, (TPR + TNR) / 2, null when a group has only
-present or only departed points; ``n`` = point-query pairs. ``per_day`` groups queries by
-round(days since the map time).
+present or only departed points; ``brier`` = mean (S - truth)^2 (a proper score: lowest for the
+true probabilities, unlike MAE); ``reliability`` = per decile of predicted S the pairs, mean S
+and the share still present (a calibrated belief lies on the diagonal) and ``ece`` = the
+pair-weighted mean gap |mean S - share present| over the deciles; ``n`` = point-query pairs.
+``per_day`` groups queries by round(days since the map time). ``--out DIR`` also draws the
+reliability diagram of the prior and the evidence beliefs, ``eval_map_reliability.png``.
 """
 from __future__ import annotations
 
@@ -32,15 +36,34 @@ if TYPE_CHECKING:
 DAY = 86400.0
 
 
+N_BINS = 10  # reliability: deciles of the predicted S
+
+
+def reliability(s: np.ndarray, y: np.ndarray, n_bins: int = N_BINS) -> list[dict[str, Any]]:
+    """Per bin of predicted S ([0, 0.1), ..., [0.9, 1]): pairs, mean S, observed share present."""
+    b = np.clip((np.asarray(s) * n_bins).astype(np.int64), 0, n_bins - 1)
+    out = []
+    for i in range(n_bins):
+        m = b == i
+        out.append({"lo": i / n_bins, "hi": (i + 1) / n_bins, "n": int(m.sum()),
+                    "mean_s": float(s[m].mean()) if m.any() else None,
+                    "present": float(y[m].mean()) if m.any() else None})
+    return out
+
+
 def _metrics(s: np.ndarray, y: np.ndarray, thr: float) -> dict[str, Any]:
     if s.size == 0:
-        return {"mae": None, "bacc": None, "n": 0, "n_departed": 0}
+        return {"mae": None, "bacc": None, "brier": None, "ece": None, "n": 0, "n_departed": 0}
     pos, neg = y, ~y
     pred = s >= thr
     bacc = None
     if pos.any() and neg.any():
         bacc = float(0.5 * (pred[pos].mean() + (~pred[neg]).mean()))
-    return {"mae": float(np.abs(s - y).mean()), "bacc": bacc, "n": int(s.size), "n_departed": int(neg.sum())}
+    rel = reliability(s, y)
+    # expected calibration error: the pair-weighted gap between mean S and the share present per bin
+    ece = sum(r["n"] * abs(r["mean_s"] - r["present"]) for r in rel if r["n"]) / s.size
+    return {"mae": float(np.abs(s - y).mean()), "bacc": bacc, "brier": float(((s - y) ** 2).mean()),
+            "ece": float(ece), "n": int(s.size), "n_departed": int(neg.sum()), "reliability": rel}
 
 
 def evaluate_map(pmap: PersistentMap, ds: Dataset, log: str | Path | None = None, threshold: float = 0.25,
@@ -137,6 +160,63 @@ def markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def reliability_markdown(doc: dict[str, Any]) -> str:
+    """The reliability table: per decile of predicted S, pairs and the share still present."""
+    groups = [g for g in ("prior", "evidence") if g in doc and doc[g].get("reliability")]
+    head = "| predicted S | " + " | ".join(f"{g}: pairs | {g}: mean S | {g}: present" for g in groups) + " |"
+    lines = [head, "|---|" + "---|---|---|" * len(groups)]
+    for i in range(N_BINS):
+        cells = []
+        for g in groups:
+            r = doc[g]["reliability"][i]
+            cells += [str(r["n"]), _f(r["mean_s"], ".3f"), _f(r["present"], ".3f")]
+        lo, hi = doc[groups[0]]["reliability"][i]["lo"], doc[groups[0]]["reliability"][i]["hi"]
+        lines.append(f"| {lo:.1f}–{hi:.1f} | " + " | ".join(cells) + " |")
+    lines.append("| Brier / ECE | " + " | ".join(f"{_f(doc[g]['brier'], '.4f')} / {_f(doc[g]['ece'], '.4f')} | | "
+                                                 for g in groups).rstrip(" |") + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_reliability(doc: dict[str, Any], path: Path, title: str = "") -> None:
+    """Reliability diagram (PNG): share still present vs mean predicted S per decile, prior and
+    evidence, with the pairs per decile below."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from presist.persistence.atomic import atomic_write_bytes
+
+    fig, (ax, axn) = plt.subplots(2, 1, figsize=(5.0, 6.0), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    width = 0.4 / N_BINS
+    for j, (g, c) in enumerate((("prior", "tab:blue"), ("evidence", "tab:orange"))):
+        if g not in doc or not doc[g].get("reliability"):
+            continue
+        rel = [r for r in doc[g]["reliability"] if r["n"]]
+        ax.plot([r["mean_s"] for r in rel], [r["present"] for r in rel], marker="o", color=c,
+                label=f"{g} (Brier {doc[g]['brier']:.3f}, ECE {doc[g]['ece']:.3f})")
+        centres = np.array([(r["lo"] + r["hi"]) / 2 for r in doc[g]["reliability"]])
+        axn.bar(centres + (j - 0.5) * width, [r["n"] for r in doc[g]["reliability"]], width=width, color=c)
+    ax.set_ylabel("share still present (ground truth)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    axn.set_xlabel("predicted S(t_query)")
+    axn.set_ylabel("pairs")
+    axn.set_yscale("log")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map", metavar="MAPDIR")
     parser.add_argument("dataset", metavar="DATASET", help="dataset with ground truth (tracks.jsonl, query poses)")
@@ -160,12 +240,14 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     atomic_write_text(out / "eval_map.json", json.dumps(doc, indent=2) + "\n")
     md = markdown(doc)
-    atomic_write_text(out / "eval_map.md", md)
+    atomic_write_text(out / "eval_map.md", md + "\nReliability (per decile of predicted S):\n\n" + reliability_markdown(doc))
+    plot_reliability(doc, out / "eval_map_reliability.png", Path(args.map).name)
     print(md, end="")
     p, e = doc["prior"], doc.get("evidence")
-    line = f"eval-map: {p['n']} point-query pairs, MAE prior {_f(p['mae'], '.3f')}, bacc prior {_f(p['bacc'], '.3f')}"
+    line = (f"eval-map: {p['n']} point-query pairs, MAE prior {_f(p['mae'], '.3f')}, bacc prior {_f(p['bacc'], '.3f')}, "
+            f"Brier prior {_f(p['brier'], '.4f')}")
     if e:
-        line += f"; with evidence MAE {_f(e['mae'], '.3f')}, bacc {_f(e['bacc'], '.3f')}"
+        line += f"; with evidence MAE {_f(e['mae'], '.3f')}, bacc {_f(e['bacc'], '.3f')}, Brier {_f(e['brier'], '.4f')}"
     print(line + f" -> {out / 'eval_map.json'}")
     return 0
 

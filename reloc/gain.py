@@ -36,7 +36,7 @@ def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
     from presist.mapping import PersistentMap
     from presist.mapping.dataset import load
 
-    from .eval_map import evaluate_map, markdown
+    from .eval_map import evaluate_map, markdown, plot_reliability
     from .evidence import EvidenceUpdater, existence_map
     from .localize import LocalizeConfig
     from .pruning import PruneConfig
@@ -74,6 +74,7 @@ def run_evidence_rows(out: Path, ds_dir: Path, maps: dict[str, Path], seed: int,
             doc = evaluate_map(PersistentMap.load(maps[src]), load(ds_dir), logs[src])
             atomic_write_text(d / "eval_map.json", json.dumps(doc, indent=2) + "\n")
             atomic_write_text(d / "eval_map.md", markdown(doc))
+            plot_reliability(doc, d / "eval_map_reliability.png", f"demo, {src} prior")
             p, e = doc["prior"], doc["evidence"]
             log(f"  eval-map [{src}]: MAE {p['mae']:.3f} -> {e['mae']:.3f}, bacc "
                 f"{p['bacc'] or float('nan'):.3f} -> {e['bacc'] or float('nan'):.3f} (prior -> with evidence)")

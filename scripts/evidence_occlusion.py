@@ -11,10 +11,13 @@ in the 3x3 pixels around the point's projection under the query's ground-truth p
 show the point's object (for a point on no tracked object: every pixel shows one), split into
 occluders that are **unmapped** (no map point lies on them: a shopper, a cart, new stock) and
 mapped ones (the coarse depth buffer missed them); or it is **present and in view** (a detector
-miss). For the support test (``detect.neighbour_support``) the script writes the shares with
-every miss recorded (``all``, today's loop) and with only the supported ones, for the model's
-test and a grid of others; and how often one point is missed again within a session (the
-correlation the session fold removes). Writes FILE.json (and prints a table).
+miss). The shares are written for every miss the search records without a support test
+(``all``: the loop before this test), with the model's support test (``detect.supported``: no
+map point within R px nearer by more than TOL) and a grid of other R / TOL, and -- the
+alternative that was measured and not taken -- with misses kept only where at least a share of
+the point's image neighbours on other objects were re-found (``share`` rules). Also: how often
+one point is missed again within a session (the correlation the session fold removes). Writes
+FILE.json (and prints a table).
 """
 from __future__ import annotations
 
@@ -34,12 +37,33 @@ if str(ROOT) not in sys.path:
 from presist.persistence.atomic import atomic_write_text  # noqa: E402
 
 CATS = ("gone", "occluded_unmapped", "occluded_mapped", "in_view")
-GRID = [{"radius_px": r, "exclude_rel": e, "min_points": p, "min_share": s}
-        for r in (24.0, 40.0, 64.0) for e in (0.0, 0.05) for p in (3, 6) for s in (0.05, 0.1, 0.2, 0.3)]
+DEPTH_GRID = [{"radius_px": r, "depth_tol": t} for r in (6.0, 12.0, 24.0, 40.0) for t in (0.1, 0.25, 0.5)]
+SHARE_GRID = [{"radius_px": r, "exclude_rel": e, "min_points": p, "min_share": s}
+              for r in (24.0, 64.0) for e in (0.0, 0.05) for p in (3,) for s in (0.05, 0.2)]
+
+
+def neighbour_support(uv: np.ndarray, xyz: np.ndarray, depth: np.ndarray, detected: np.ndarray, radius_px: float,
+                      exclude_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """(neighbours, re-found neighbours) per searched row: the other searched rows within
+    radius_px in the image and farther than exclude_rel x depth in 3D (the ``share`` rules)."""
+    from scipy.spatial import cKDTree
+
+    n = len(uv)
+    cnt, hit = np.zeros(n), np.zeros(n)
+    if n < 2:
+        return cnt, hit
+    pairs = cKDTree(uv).query_pairs(float(radius_px), output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        far = np.linalg.norm(xyz[i] - xyz[j], axis=1) > exclude_rel * np.minimum(depth[i], depth[j])
+        i, j = i[far], j[far]
+        cnt += np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
+        hit += np.bincount(i, weights=detected[j], minlength=n) + np.bincount(j, weights=detected[i], minlength=n)
+    return cnt, hit
 
 
 def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: str | None,
-            limit: int | None = None) -> dict[str, Any]:
+            rules: list[dict[str, Any]], limit: int | None = None) -> dict[str, Any]:
     """Per recorded observation of every localized query (detections and misses, before the
     support test): the arrays the shares are computed from."""
     from tqdm import tqdm
@@ -48,7 +72,7 @@ def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: s
     from presist.mapping.dataset import load
     from presist.mapping.visibility import map_views, project, visibility
     from presist.reloc.evidence import DetectionModel, point_truth
-    from presist.reloc.evidence.detect import graded_outcomes, neighbour_support, search_rows
+    from presist.reloc.evidence.detect import graded_outcomes, nearer_nearby, search_rows
     from presist.reloc.evidence.truth import front_tracks
     from presist.reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
 
@@ -62,8 +86,10 @@ def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: s
     views = map_views(pmap.reconstruction, pmap.point_ids)
     loc = Localizer(pmap, LocalizeConfig(), feature_cache)
     map_from_gt = pmap.sim3.inverse()
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("query", "row", "det", "cat", "support_uv", "session")}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("query", "row", "det", "cat", "support_uv", "session", "outcome",
+                                                            "depth_gt")}
     uv_all, xyz_all, z_all = [], [], []
+    depth_ok: list[list[np.ndarray]] = [[] for _ in rules]
     sessions: list[str] = []
     queries = select_queries(ds)[:limit] if limit else select_queries(ds)
     n_loc = 0
@@ -76,11 +102,11 @@ def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: s
         vis = visibility(pmap.xyz, views, np.asarray(res.cam_from_map), K, dist, size)
         det0 = np.zeros(len(pmap.xyz), bool)
         det0[res.inlier_rows] = True
-        rows = np.concatenate([np.flatnonzero(det0), np.flatnonzero(vis.expected & ~det0)])
+        rows = np.concatenate([np.flatnonzero(det0), np.flatnonzero(vis.expected & ~det0)])  # no support test
         is_inl = det0[rows]
         d, off = search_rows(vis.uv, rows, is_inl, loc.desc, res.keypoints, res.descriptors, model.radius_px,
                              res.inlier_rows, res.inlier_keypoints, with_offset=model.uses_offset)
-        _, _, l1, l0 = graded_outcomes(model, vis, rows, is_inl, d, off if model.uses_offset else None)
+        oc, _, l1, l0 = graded_outcomes(model, vis, rows, is_inl, d, off if model.uses_offset else None)
         det = l1 >= l0
         # Ground truth: what is in front at the point's projection under the true pose.
         cam_gt = map_from_gt.transform_pose(im.cam_from_world)
@@ -100,6 +126,13 @@ def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: s
         cols["row"].append(rows)
         cols["det"].append(det)
         cols["cat"].append(cat)
+        for k, rule in enumerate(rules):
+            flags = np.ones(rows.size, bool)
+            flags[~is_inl] = ~nearer_nearby(vis.uv, vis.depth, vis.in_image, rows[~is_inl], rule["radius_px"],
+                                            rule["depth_tol"])
+            depth_ok[k].append(flags)
+        cols["outcome"].append(oc)
+        cols["depth_gt"].append(z_gt)
         cols["session"].append(np.full(rows.size, len(sessions)))
         sessions.append(str(im.session))
         uv_all.append(vis.uv[rows])
@@ -110,8 +143,8 @@ def collect(map_dir: str, dataset: str, feature_cache: str | None, model_path: s
     out["det_list"] = [d for d in cols["det"]]
     out["meta"] = {"map": str(map_dir), "dataset": str(dataset), "model": model.source, "queries": len(queries),
                    "localized": n_loc, "session_names": sessions}
+    out["depth_ok"] = [np.concatenate(v) for v in depth_ok]
     out["model_support"] = model.support
-    out["_neighbour_support"] = neighbour_support
     return out
 
 
@@ -120,30 +153,29 @@ def shares(cat: np.ndarray) -> dict[str, Any]:
     return {"n": n, **{c: (float((cat == i).mean()) if n else None) for i, c in enumerate(CATS)}}
 
 
-def evaluate(data: dict[str, Any], rules: list[dict[str, Any]]) -> dict[str, Any]:
-    ns = data["_neighbour_support"]
+def _rule_row(rule: dict[str, Any], kept: np.ndarray, miss: np.ndarray, cat: np.ndarray) -> dict[str, Any]:
+    n = {c: int((miss & (cat == i)).sum()) for i, c in enumerate(CATS)}
+    return {"rule": rule, "misses_kept": shares(cat[kept]), "kept_share": float(kept.sum() / max(miss.sum(), 1)),
+            "recall": {c: float((kept & (cat == i)).sum() / max(n[c], 1)) for i, c in enumerate(CATS)},
+            "gone_recall": float((kept & (cat == 0)).sum() / max(n["gone"], 1))}
+
+
+def evaluate(data: dict[str, Any], depth_rules: list[dict[str, Any]], share_rules: list[dict[str, Any]]) -> dict[str, Any]:
     det, cat = data["det"].astype(bool), data["cat"]
     miss = ~det
-    doc: dict[str, Any] = {"misses_all": shares(cat[miss]), "detections": shares(cat[det]), "rules": []}
-    n_gone = int((miss & (cat == 0)).sum())
-    # support per observation, once per distinct (radius, exclude)
-    cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
-    for rule in rules:
-        key = (rule["radius_px"], rule["exclude_rel"])
-        if key not in cache:
-            n, h = [], []
-            for uv, xyz, z, d in zip(data["uv"], data["xyz"], data["depth"], data["det_list"]):
-                s = ns(uv, xyz, z, d, *key)
-                n.append(s.n)
-                h.append(s.n_detected)
-            cache[key] = (np.concatenate(n), np.concatenate(h))
-        n, h = cache[key]
+    doc: dict[str, Any] = {"misses_all": shares(cat[miss]), "detections": shares(cat[det]),
+                           "depth_rules": [], "share_rules": []}
+    for rule, ok in zip(depth_rules, data["depth_ok"]):
+        doc["depth_rules"].append(_rule_row(rule, miss & ok, miss, cat))
+    for rule in share_rules:
+        n, h = [], []
+        for uv, xyz, z, d in zip(data["uv"], data["xyz"], data["depth"], data["det_list"]):
+            c, k = neighbour_support(uv, xyz, z, d.astype(np.float64), rule["radius_px"], rule["exclude_rel"])
+            n.append(c)
+            h.append(k)
+        n, h = np.concatenate(n), np.concatenate(h)
         ok = (n >= rule["min_points"]) & (h >= rule["min_share"] * n)
-        kept = miss & ok
-        r = {"rule": rule, "misses_kept": shares(cat[kept]), "kept_share": float(kept.sum() / max(miss.sum(), 1)),
-             "gone_recall": float((kept & (cat == 0)).sum() / max(n_gone, 1)),
-             "occluded_unmapped_dropped": float(1 - (kept & (cat == 1)).sum() / max((miss & (cat == 1)).sum(), 1))}
-        doc["rules"].append(r)
+        doc["share_rules"].append(_rule_row(rule, miss & ok, miss, cat))
     return doc
 
 
@@ -193,19 +225,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", metavar="JSON", help="detection model (default: the map's)")
     ap.add_argument("--limit", type=int, help="only the first N queries (time order)")
     ap.add_argument("--no-grid", action="store_true", help="only the model's own support test")
+    ap.add_argument("--dump", metavar="FILE.npz", help="also write the per-observation arrays (for analysis)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "scripts"))
     import provenance
 
     run = provenance.run_info(None if argv is None else [sys.argv[0], *argv])
     t0 = time.perf_counter()
-    data = collect(args.map, args.dataset, args.feature_cache, args.model, args.limit)
-    rules = [] if args.no_grid else list(GRID)
-    if data["model_support"]:
-        rules = [data["model_support"], *rules]
-    doc = evaluate(data, rules)
-    if data["model_support"]:
-        doc["model_rule"] = doc["rules"][0]
+    from presist.reloc.evidence import DetectionModel
+    from presist.mapping import PersistentMap
+
+    model = DetectionModel.load(args.model) if args.model else DetectionModel.of_map(PersistentMap.load(args.map))
+    depth_rules = ([model.support] if model.support else []) + ([] if args.no_grid else DEPTH_GRID)
+    data = collect(args.map, args.dataset, args.feature_cache, args.model, depth_rules, args.limit)
+    if args.dump:
+        np.savez_compressed(args.dump, **{k: data[k] for k in ("query", "row", "det", "cat", "session", "outcome")},
+                            uv=np.concatenate(data["uv"]), xyz=np.concatenate(data["xyz"]),
+                            depth=np.concatenate(data["depth"]))
+    doc = evaluate(data, depth_rules, [] if args.no_grid else SHARE_GRID)
+    if model.support:
+        doc["model_rule"] = doc["depth_rules"][0]
     doc["repeats"] = repeats(data)
     doc["meta"] = {**data["meta"], "seconds": time.perf_counter() - t0}
     doc.pop("session_names", None)
@@ -213,10 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     doc["run"] = provenance.finish(run)
     atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
     print(markdown(doc), end="")
-    best = sorted(doc["rules"], key=lambda r: -r["occluded_unmapped_dropped"] * r["gone_recall"])[:5]
-    for r in best:
-        print(r["rule"], "kept", round(r["kept_share"], 3), "gone recall", round(r["gone_recall"], 3),
-              "occl-unmapped dropped", round(r["occluded_unmapped_dropped"], 3), "shares", r["misses_kept"])
+    for r in doc["depth_rules"] + doc["share_rules"]:
+        print(r["rule"], "kept", round(r["kept_share"], 3), "recall", {k: round(v, 3) for k, v in r["recall"].items()},
+              "gone share", round(r["misses_kept"]["gone"] or 0, 3))
     print(f"evidence_occlusion: {data['meta']['localized']} localized queries -> {args.out}")
     return 0
 

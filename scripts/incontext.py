@@ -12,13 +12,24 @@ with fewer than ``--min-obs`` objects.
 
 Evaluation: objects first seen from day ``--eval-from`` on (after every training window), one
 query each at its first sighting (``--sampling first``; ``track`` spreads queries over all
-sightings, balanced across objects, as ``presist eval``), ``--n-queries`` of them. The in-context
-models also get the looks up to ``--obs-window`` (30 min) after the sighting (gone by then:
-predicted 0; still there at d: S(tau) / S(d)); horizons start ``--gap`` after that window.
-Zero-shot priors (constant 1 h / 1 day, class table, oracle-context, oracle) get only the
-sighting, through a fresh persistence filter, as in ``presist eval``; they are the horizontal
-lines. Labels from the look times (present up to the last look present, absent from the first
-look gone; between, and after the last look, excluded). Writes incontext.json, incontext.md,
+sightings, balanced across objects, as ``presist eval``), ``--n-queries`` of them. **Every method
+gets the same information**, as the paper ran it: the sighting and the looks of the next
+``--obs-window`` (30 min; every 5 min on the virtual schedule: seen while the object is there,
+not seen once it has gone), folded through the same persistence filter (``--p-miss`` /
+``--p-false``, those of ``presist eval``) into each method's survival law
+(``persistence.incontext.posterior_after_looks``): the in-context laws fitted on the first N days
+(mixtures included, not only Weibulls) and the zero-shot priors alike -- constant (1 h / 1 day),
+class table, PreSIST-Vis, oracle-context and oracle; the zero-shot rows are the horizontal lines.
+Horizons start ``--gap`` after the window. ``oracle`` is the true remaining-life law at the
+sighting, as ``presist priors oracle`` computes it (``mapping.priors.track_lives``): the
+context's Weibull at the object's age, conditioned on a forced lifetime's bound (``min_life_s``)
+and cut short by its parent (a display's items, ``parent_life: "min"``). ``vis``: the tracks-only
+history has no images, so PreSIST-Vis's predictions come from a rendered store it was not trained
+on (``--vis-priors`` of ``--vis-dataset``, e.g. the demo's store, seed 0), each query drawing the
+prediction of a random mask of that store with the same label and context (same context only when
+the pair is not there): what the model says about such an object in such a place, with its spread.
+Labels from the look times (present up to the last look present, absent from the first look
+gone; between, and after the last look, excluded). Writes incontext.json, incontext.md,
 incontext_mae.png, incontext_brier.png.
 """
 from __future__ import annotations
@@ -41,8 +52,8 @@ from presist.mapping.synth.tracks_only import read_tracks_only  # noqa: E402
 from presist.persistence.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402
 from presist.persistence.evaluation import (  # noqa: E402
     balanced_sample, bootstrap_sd, filter_predictions, log_horizons, presence_labels, score)
-from presist.persistence.incontext import fit_mixture  # noqa: E402
-from presist.persistence.prior_sources import load_class_table, residual_quantile  # noqa: E402
+from presist.persistence.incontext import fit_mixture, posterior_after_looks  # noqa: E402
+from presist.persistence.prior_sources import load_class_table, residual_quantile, residual_quantiles  # noqa: E402
 from presist.persistence.weibull import survival, weibull_from_quantiles  # noqa: E402
 
 DAY, HOUR, MINUTE = 86400.0, 3600.0, 60.0
@@ -110,6 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon-max", type=float, default=5 * DAY, help="seconds (default 5 days)")
     ap.add_argument("--constant", type=float, nargs=2, default=[3600.0, 86400.0], metavar=("Q25", "Q75"),
                     help="the constant prior in seconds (default: 1 h / 1 day, as in docs/evaluation.md's presist eval table)")
+    ap.add_argument("--p-miss", type=float, default=0.2, help="the looks' miss rate in the filter (presist eval's 0.2)")
+    ap.add_argument("--p-false", type=float, default=0.05, help="the looks' false-alarm rate (presist eval's 0.05)")
+    ap.add_argument("--vis-priors", metavar="PRIORS_JSONL",
+                    help="PreSIST-Vis's priors.jsonl on a rendered store (presist priors vis DATASET --role all)")
+    ap.add_argument("--vis-dataset", metavar="DATASET", help="that store (labels and contexts of its masks)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT / "scripts"))
     import provenance
@@ -139,48 +155,54 @@ def main(argv: list[str] | None = None) -> int:
     qi, t = q_row[pick], q_t[pick]
     h = log_horizons(args.obs_window + args.gap, args.horizon_max, args.horizons)
     y = presence_labels(t, a["last"][qi], a["gone"][qi], h, t_end)
-    # what the in-context filters see: the looks up to obs_window after the sighting
-    in_win = [(looks > ti) & (looks <= ti + args.obs_window) for ti in t]
-    seen_gone = np.array([bool(np.any(looks[w] > a["last"][i])) for w, i in zip(in_win, qi)])
-    d = np.array([max(0.0, float(looks[w & (looks <= a["last"][i])].max(initial=ti)) - ti) for w, i, ti in zip(in_win, qi, t)])
+    # the looks every method gets: those of the window after the sighting, seen while the object is there
+    in_win = [looks[(looks > ti) & (looks <= ti + args.obs_window)] - ti for ti in t]
+    m_looks = max((len(w) for w in in_win), default=0)
+    tau = np.full((len(qi), m_looks), np.nan)
+    for j, w in enumerate(in_win):
+        tau[j, : len(w)] = w
+    valid = np.isfinite(tau)
+    seen = valid & (np.nan_to_num(tau) + t[:, None] <= a["last"][qi][:, None])
+    seen_gone = (valid & ~seen).any(axis=1)
+    looks_arg = {"tau": tau, "valid": valid, "seen": seen, "pm": args.p_miss, "pf": args.p_false}
 
-    # --- zero-shot priors: one sighting, a fresh filter
+    # --- zero-shot priors: the remaining life from the sighting, as a priors file gives it
     table = load_class_table()
     const = tuple(args.constant)
-    age = t - a["placed"][qi]
-    res = residual_quantile(np.array([0.25, 0.75])[None, :], age[:, None], a["k"][qi][:, None], a["lam"][qi][:, None])
-    static = ~np.isfinite(a["k"][qi])
-    res[static] = np.stack([a["q25"][qi], a["q75"][qi]], axis=1)[static]
+    res = oracle_quantiles(a, rows, qi, t)
     zero = {
         "constant": (np.full(len(qi), const[0]), np.full(len(qi), const[1])),
         "table": tuple(np.array(v) for v in zip(*[table.lookup(lab)[:2] for lab in a["label"][qi]])),
-        "oracle-context": (a["q25"][qi], a["q75"][qi]),
-        "oracle": (res[:, 0], res[:, 1]),
     }
+    if args.vis_priors:
+        if not args.vis_dataset:
+            ap.error("--vis-priors needs --vis-dataset (the store those priors were predicted on)")
+        zero["vis"] = vis_quantiles(args.vis_priors, args.vis_dataset, a["label"][qi], a["context"][qi], args.seed)
+    zero["oracle-context"] = (a["q25"][qi], a["q75"][qi])
+    zero["oracle"] = (res[:, 0], res[:, 1])
     doc: dict[str, Any] = {
         "tracks": str(args.tracks), "meta": {k: v for k, v in meta.items() if k != "look_times_s"},
         "config": {k: v for k, v in vars(args).items()}, "horizons_s": h.tolist(),
         "queries": {"n": len(qi), "sampling": args.sampling, "seen_gone_in_window": int(seen_gone.sum()),
+                    "looks_per_query": float(valid.sum(1).mean()),
                     "by_context": {c: int(n) for c, n in zip(*np.unique(a["context"][qi], return_counts=True))},
                     "known_pairs": int((y >= 0).sum())},
-        "zero_shot": {}, "incontext": {},
+        "zero_shot": {}, "incontext": {}, "same_looks": True,
     }
+    if "vis" in zero:
+        doc["vis_source"] = {"priors": str(args.vis_priors), "dataset": str(args.vis_dataset),
+                             "matched": float(zero["vis"][2])}
+        zero["vis"] = zero["vis"][:2]
     for name, (q25, q75) in zero.items():
-        p = filter_predictions(q25, q75, t, h)
+        kk, ll = weibull_from_quantiles(np.asarray(q25, np.float64), np.asarray(q75, np.float64))
+        p = with_looks(lambda x, kk=kk, ll=ll: survival(x, kk[:, None], ll[:, None]), h, looks_arg)
         s = score(p, y)
         sd = bootstrap_sd(p, y, 200, args.seed)
         doc["zero_shot"][name] = {"mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0], "bacc_sd": sd[1]}
-    # the oracle given the same looks as the in-context models: how much of their edge is the window
-    kk, ll = weibull_from_quantiles(res[:, 0], res[:, 1])
-    p = survival(h[None, :], kk[:, None], ll[:, None]) / survival(d, kk, ll)[:, None]
-    p[seen_gone] = 0.0
-    s = score(p, y)
-    sd = bootstrap_sd(p, y, 200, args.seed)
-    doc["oracle_with_looks"] = {"mae": s.mae, "bacc": s.bacc, "brier": s.brier, "mae_sd": sd[0], "bacc_sd": sd[1]}
 
     # --- in-context: fit on the first N days, predict the queries
     for group in args.group:
-        doc["incontext"][group] = incontext_rows(a, looks, args, group, qi, h, d, seen_gone, y)
+        doc["incontext"][group] = incontext_rows(a, looks, args, group, qi, h, looks_arg, y)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -196,8 +218,78 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def incontext_rows(a, looks, args, group, qi, h, d, seen_gone, y) -> dict[str, list[dict[str, Any]]]:
-    """Per model, one row per training window N: fit per ``group``, predict the queries, score."""
+def with_looks(surv, h: np.ndarray, lk: dict[str, Any]) -> np.ndarray:
+    """(n, H) P(present at each horizon) of a survival law ``surv(tau (n, m)) -> S`` given the
+    sighting and the window's looks, through the persistence filter (every method alike)."""
+    tau = np.nan_to_num(lk["tau"], nan=0.0)
+    n = tau.shape[0]
+    s_looks = surv(tau) if tau.shape[1] else np.zeros((n, 0))
+    s_h = surv(np.broadcast_to(h[None, :], (n, len(h))))
+    return posterior_after_looks(s_looks, s_h, lk["seen"], lk["valid"], lk["pm"], lk["pf"])
+
+
+def oracle_quantiles(a: dict[str, np.ndarray], rows: list[dict[str, Any]], qi: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(n, 2) true remaining-life (q25, q75) at each query's sighting, as ``presist priors oracle``:
+    the Weibull at the object's age, and the general case (a forced lifetime's bound, a parent
+    that ends it: ``mapping.priors.track_lives``) by bisection; never-leaving objects keep their
+    true_q25 / true_q75."""
+    from types import SimpleNamespace
+
+    from presist.mapping.dataset import Track
+    from presist.mapping.priors import track_lives
+
+    base = ("track", "label", "context", "first_seen", "last_seen_present", "first_seen_absent", "true_q25", "true_q75")
+    tracks = {r["track"]: Track(**{k: r.get(k) for k in base}, extra={k: v for k, v in r.items() if k not in base})
+              for r in rows}
+    lives = track_lives(SimpleNamespace(tracks=tracks))
+    age = t - a["placed"][qi]
+    res = residual_quantile(np.array([0.25, 0.75])[None, :], age[:, None], a["k"][qi][:, None], a["lam"][qi][:, None])
+    static = ~np.isfinite(a["k"][qi])
+    res[static] = np.stack([a["q25"][qi], a["q75"][qi]], axis=1)[static]
+    for j, i in enumerate(qi):
+        life = lives.get(str(a["track"][i]))
+        if life is not None and life.k is not None and (life.min_life is not None or life.parent is not None):
+            res[j] = residual_quantiles(np.array([0.25, 0.75]), float(t[j]), life)
+    return res
+
+
+def vis_quantiles(priors: str, dataset: str, labels: np.ndarray, contexts: np.ndarray,
+                  seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """PreSIST-Vis's (q25, q75) per query: a random mask's prediction on the rendered store with
+    the query's label and context (else its context); returns (q25, q75, share matched on both)."""
+    from presist.mapping.dataset import load
+    from presist.persistence.priors_file import read_priors
+
+    ds = load(dataset)
+    pool: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    by_ctx: dict[str, list[tuple[float, float]]] = {}
+    for r in read_priors(priors):
+        inst = ds.instances(r.image).get(int(r.mask_id))
+        tr = ds.tracks.get(inst.track) if inst is not None and inst.track else None
+        if tr is None:
+            continue
+        ctx = tr.context or "(none)"
+        pool.setdefault((tr.label, ctx), []).append((r.q25, r.q75))
+        by_ctx.setdefault(ctx, []).append((r.q25, r.q75))
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(labels), 2))
+    matched = 0
+    for j, (lab, ctx) in enumerate(zip(labels, contexts)):
+        cand = pool.get((str(lab), str(ctx)))
+        if cand:
+            matched += 1
+        else:
+            cand = by_ctx.get(str(ctx))
+        if not cand:
+            raise SystemExit(f"incontext: no PreSIST-Vis prediction for context {ctx!r} in {priors}; "
+                             "use a store with that context (presist priors vis DATASET --role all)")
+        out[j] = cand[int(rng.integers(len(cand)))]
+    return out[:, 0], out[:, 1], matched / max(len(labels), 1)
+
+
+def incontext_rows(a, looks, args, group, qi, h, lk, y) -> dict[str, list[dict[str, Any]]]:
+    """Per model, one row per training window N: fit per ``group``, predict the queries through
+    the same looks as the zero-shot rows, score."""
     groups_all = a[group]
     res: dict[str, list[dict[str, Any]]] = {}
     for label, family, k in MODELS:
@@ -214,8 +306,8 @@ def incontext_rows(a, looks, args, group, qi, h, d, seen_gone, y) -> dict[str, l
             for key in set(g.tolist()):
                 m = g == key
                 model = models.get(key, models[None])
-                p[m] = model.conditional(h[None, :], d[m][:, None])
-            p[seen_gone] = 0.0
+                sub = {kk: (v[m] if isinstance(v, np.ndarray) else v) for kk, v in lk.items()}
+                p[m] = with_looks(model.survival, h, sub)
             pred_s = (time.perf_counter() - t0) / len(qi)
             s = score(p, y)
             sd = bootstrap_sd(p, y, 200, args.seed)
@@ -235,19 +327,33 @@ def markdown(doc: dict[str, Any]) -> str:
     lines = [f"{q['n']} queries (objects first seen from day {doc['config']['eval_from']:g}, {q['sampling']} sighting; "
              f"{q['seen_gone_in_window']} gone within the in-context window), "
              f"{len(doc['horizons_s'])} horizons {doc['horizons_s'][0] / 3600:.1f} h .. {doc['horizons_s'][-1] / DAY:.1f} days, "
-             f"{q['known_pairs']} known pairs. Zero-shot rows get the sighting only; `oracle + looks` gets the "
-             "in-context window too.", ""]
+             f"{q['known_pairs']} known pairs. "
+             + (f"Every row gets the sighting and the same looks of the window ({q['looks_per_query']:.1f} per query) "
+                f"through the persistence filter (P_M {doc['config']['p_miss']:g}, P_F {doc['config']['p_false']:g})."
+                if doc.get("same_looks") else "Zero-shot rows get the sighting only; `oracle + looks` gets the "
+                "in-context window too.")
+             + (f" `vis`: PreSIST-Vis's predictions on {doc['vis_source']['dataset']} (not in its training), drawn "
+                f"per query from masks of the same label and context ({100 * doc['vis_source']['matched']:.0f} % "
+                "matched on both, the rest on the context)." if doc.get("vis_source") else ""), ""]
     for key, name in (("mae", "MAE ↓"), ("bacc", "B-Acc ↑"), ("brier", "Brier ↓")):
         lines += [f"{name} by training days N:", "", "| model | " + " | ".join(f"{d:g}" for d in days) + " |",
                   "|---|" + "---|" * len(days)]
         for group, models in doc["incontext"].items():
             for model, per in models.items():
                 lines.append(f"| {model}, per {group} | " + " | ".join(f"{r[key]:.3f}" for r in per) + " |")
-        for model, r in list(doc["zero_shot"].items()) + [("oracle + looks", doc["oracle_with_looks"])]:
+        for model, r in _lines(doc):
             suffix = "" if model == "oracle + looks" else " (zero-shot)"
             lines.append(f"| {model}{suffix} | " + " | ".join([f"{r[key]:.3f}"] * len(days)) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _lines(doc: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """The horizontal lines: the zero-shot rows (and, in runs before every row got the looks, the oracle with them)."""
+    out = list(doc["zero_shot"].items())
+    if "oracle_with_looks" in doc:
+        out.append(("oracle + looks", doc["oracle_with_looks"]))
+    return out
 
 
 def plot(doc: dict[str, Any], key: str, ylabel: str, path: Path) -> None:
@@ -258,9 +364,9 @@ def plot(doc: dict[str, Any], key: str, ylabel: str, path: Path) -> None:
 
     groups = list(doc["incontext"])
     fig, axes = plt.subplots(1, len(groups), figsize=(5.2 * len(groups), 4.0), sharey=True, squeeze=False)
-    lines = list(doc["zero_shot"].items()) + [("oracle + looks", doc["oracle_with_looks"])]
-    styles = ["--", ":", "-.", (0, (5, 1)), (0, (1, 1))]
-    colors = ["k", "k", "0.45", "k", "tab:red"]
+    lines = _lines(doc)
+    styles = ["--", ":", (0, (3, 1, 1, 1)), "-.", (0, (5, 1)), (0, (1, 1))]
+    colors = ["k", "k", "tab:purple", "0.45", "k", "tab:red"]
     for ax, group in zip(axes[0], groups):
         for model, per in doc["incontext"][group].items():
             ax.errorbar([r["days"] for r in per], [r[key] for r in per],

@@ -13,7 +13,7 @@ import numpy as np
 
 from presist.mapping.visibility import VisibilityConfig, map_views, visibility
 
-from .detect import search_rows
+from .detect import search_rows, supported
 from .model import DETECTORS, RATE_HI, RATE_LO, DetectionModel, EvidenceError
 from .truth import point_truth
 
@@ -68,6 +68,9 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
         vis = visibility(pmap.xyz, views, np.asarray(res.cam_from_map), K, dist, size, vis_conf)
         e = np.flatnonzero(vis.expected)
         inl = np.isin(e, res.inlier_rows)
+        if detector != "inlier":  # the points the evidence step searches: inliers and the supported rest
+            keep = inl | supported(base, vis, e)
+            e, inl = e[keep], inl[keep]
         if detector in ("guided", "graded"):
             d, off = search_rows(vis.uv, e, inl, loc.desc, res.keypoints, res.descriptors,
                                  base.radius_px, res.inlier_rows, res.inlier_keypoints, with_offset=use_off)
@@ -121,7 +124,7 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
     p_false = (gone_det + 1) / (gone_vis + 2)
     if detector in ("guided", "graded"):
         counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
-    extra = {"detector": detector, "radius_px": base.radius_px,
+    extra = {"detector": detector, "radius_px": base.radius_px, "support": base.support if detector != "inlier" else None,
              "max_distance": float(max_distance if max_distance is not None else base.max_distance),
              "distance_edges": list(base.distance_edges),
              "offset_edges": list(base.offset_edges) if detector == "graded" else [], "p_outcome": p_outcome}
@@ -152,7 +155,13 @@ def write_model_to_map(map_dir: str | os.PathLike, model: DetectionModel) -> Non
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("map", metavar="MAPDIR")
-    parser.add_argument("dataset", metavar="DATASET", help="a dataset with ground truth (tracks.jsonl, query poses)")
+    parser.add_argument("dataset", metavar="DATASET", nargs="?",
+                        help="a dataset with ground truth (tracks.jsonl, query poses); not with --self")
+    parser.add_argument("--self", dest="self_cal", action="store_true",
+                        help="no ground truth: fit the graded outcome tables by EM over --evidence LOG jointly with the "
+                             "points' states (presist.reloc.evidence.selfcal)")
+    parser.add_argument("--evidence", metavar="LOG", help="--self: an evidence log of this map (presist localize --update)")
+    parser.add_argument("--max-iter", type=int, default=200, help="--self: EM iterations at most (200)")
     parser.add_argument("--out", metavar="MODEL_JSON", help="write the detection model here")
     parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
@@ -164,6 +173,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
     parser.add_argument("--radius-px", type=float, metavar="PX",
                         help="guided/graded: search window radius around the projection (default: the built-in model's, 3)")
+    parser.add_argument("--support", metavar="PX,TOL",
+                        help="graded/guided: search only points with no map point within PX pixels nearer by more than "
+                             "TOL (relative depth); 'off' = every expected-visible point (default: the built-in model's)")
     parser.add_argument("--offset-edges", metavar="PX,PX,...",
                         help="graded: split every outcome with a keypoint by its offset from the projection at these "
                              "pixel edges ('' = no offset bins; default: the built-in model's)")
@@ -171,9 +183,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _calibration_base(args: argparse.Namespace) -> DetectionModel | None:
     """The bins the CLI's options ask for (only the edges of the base model are used)."""
-    if args.radius_px is None and args.offset_edges is None:
+    if args.radius_px is None and args.offset_edges is None and getattr(args, "support", None) is None:
         return None
     d: dict[str, Any] = {}
+    if getattr(args, "support", None) is not None:
+        if args.support.strip().lower() == "off":
+            d["support"] = None
+        else:
+            try:
+                r, tol = (float(x) for x in args.support.split(","))
+            except ValueError:
+                raise EvidenceError(f"--support: PX,TOL (e.g. 24,0.25) or off, got {args.support!r}") from None
+            d["support"] = {"radius_px": r, "depth_tol": tol}
     if args.radius_px is not None:
         d["radius_px"] = args.radius_px
     if args.offset_edges is not None:
@@ -192,9 +213,22 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         pmap = PersistentMap.load(args.map)
-        model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
-                          detector=args.detector, max_distance=args.max_distance,
-                          base=_calibration_base(args))
+        if args.self_cal:
+            if args.dataset is not None or not args.evidence:
+                raise EvidenceError("--self calibrates from the map's own evidence: presist calibrate --self MAPDIR "
+                                    "--evidence LOG (no DATASET)")
+            from .selfcal import self_calibrate
+
+            model = self_calibrate(pmap, args.evidence, min_count=args.min_count, max_iter=args.max_iter)
+        else:
+            if args.dataset is None:
+                raise EvidenceError("DATASET (with ground truth) is needed; without ground truth use "
+                                    "presist calibrate --self MAPDIR --evidence LOG")
+            if args.evidence:
+                raise EvidenceError("--evidence is for --self (the ground-truth calibration localizes DATASET itself)")
+            model = calibrate(pmap, load(args.dataset), feature_cache=args.feature_cache, min_count=args.min_count,
+                              detector=args.detector, max_distance=args.max_distance,
+                              base=_calibration_base(args))
     except (DatasetError, EvidenceError, ValueError) as e:
         print(f"presist calibrate: {e}", file=sys.stderr)
         return 2
@@ -206,6 +240,12 @@ def run(args: argparse.Namespace) -> int:
     if args.write_map:
         write_model_to_map(args.map, model)
     c = model.counts or {}
+    if "em" in c:
+        em = c["em"]
+        print(f"calibrate --self: EM over {em['looks']} looks at {em['points']} points, {em['iterations']} iterations, "
+              f"{em['points_departed']:.0f} points departed by their last look (posterior)"
+              + (f" -> {args.out}" if args.out else "") + (f", stored in {args.map}/map.json" if args.write_map else ""))
+        return 0
     print(f"calibrate [{model.detector}" + (f", max_distance {model.max_distance:g}" if model.detector == "guided" else "")
           + f"]: P_M overall {c.get('p_miss_overall', float('nan')):.3f} (table {model.p_miss}), "
           f"P_F {model.p_false:.4f} ({c.get('inlier_departed')}/{c.get('visible_departed')} departed points detected) "

@@ -22,63 +22,40 @@ class QueryEvidence:
     p_false: float | np.ndarray  # one rate, or one per row (detector "graded")
     outcome: np.ndarray | None = None  # detector "graded": the outcome index per row (DetectionModel.outcomes)
     bin: np.ndarray | None = None  # (angle, scale) bin per row: angle_bin * n_scale_bins + scale_bin
-    n_unsupported: int = 0  # misses the support test dropped (the view does not show the point's surroundings)
+    n_unsupported: int = 0  # expected-visible points the support test left unsearched (a nearer map surface nearby)
 
 
-@dataclass
-class Support:
-    """Per observed row: its neighbours in the image (other observed rows within ``radius_px`` of
-    its projection and farther than ``exclude_rel`` times its depth from it in 3D: other objects,
-    other depths; relative, so that it does not depend on the map's scale) and how many of them
-    were detected in this query."""
-
-    n: np.ndarray
-    n_detected: np.ndarray
-
-    @property
-    def share(self) -> np.ndarray:
-        return np.where(self.n > 0, self.n_detected / np.maximum(self.n, 1), np.nan)
-
-
-def neighbour_support(uv: np.ndarray, xyz: np.ndarray, depth: np.ndarray, detected: np.ndarray, radius_px: float,
-                      exclude_rel: float) -> Support:
-    """:class:`Support` of every row (``uv``: their projections, ``xyz``: their map positions,
-    ``depth``: their depths in the query camera, ``detected``: this query's detections), one
-    cKDTree pair query."""
-    n = len(uv)
-    cnt, hit = np.zeros(n, np.int64), np.zeros(n, np.int64)
-    ok = np.isfinite(uv).all(axis=1)
-    if n < 2 or ok.sum() < 2:
-        return Support(cnt, hit)
+def nearer_nearby(uv: np.ndarray, depth: np.ndarray, valid: np.ndarray, rows: np.ndarray, radius_px: float,
+                  depth_tol: float) -> np.ndarray:
+    """True for each of ``rows`` that has a map point (any ``valid`` one: in the image, in front)
+    projecting within ``radius_px`` of it and nearer than (1 - depth_tol) x its depth: a point
+    next to a nearer surface of the map (a shelf edge, a cart, a few points of something in
+    front). One cKDTree ball query."""
+    rows = np.asarray(rows, dtype=np.int64)
+    out = np.zeros(rows.size, bool)
+    cand = np.flatnonzero(valid)
+    if rows.size == 0 or cand.size == 0:
+        return out
     from scipy.spatial import cKDTree
 
-    idx = np.flatnonzero(ok)
-    pairs = cKDTree(uv[idx]).query_pairs(float(radius_px), output_type="ndarray")
-    if len(pairs):
-        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        far = np.linalg.norm(xyz[i] - xyz[j], axis=1) > exclude_rel * np.minimum(depth[i], depth[j])
-        i, j = i[far], j[far]
-        cnt += np.bincount(i, minlength=n) + np.bincount(j, minlength=n)
-        det = np.asarray(detected, bool)
-        hit += np.bincount(i, weights=det[j], minlength=n).astype(np.int64)
-        hit += np.bincount(j, weights=det[i], minlength=n).astype(np.int64)
-    return Support(cnt, hit)
+    tree = cKDTree(uv[cand])
+    for k, nb in enumerate(tree.query_ball_point(uv[rows], float(radius_px))):
+        if nb:
+            out[k] = depth[cand[nb]].min() < (1.0 - depth_tol) * depth[rows[k]]
+    return out
 
 
-def supported_misses(model: DetectionModel, uv: np.ndarray, xyz: np.ndarray, depth: np.ndarray,
-                     detected: np.ndarray) -> np.ndarray:
-    """True where an observation may be recorded: every detection, and a miss whose view is
-    supported (``model.support``): among its image neighbours on other objects at least
-    ``min_points`` were searched and at least ``min_share`` of them re-found. A miss whose
-    surroundings are not re-found either says more about the view (something the map does not
-    know stands in front: a shopper, a cart, new stock) than about the point. No ``support``: all."""
-    detected = np.asarray(detected, bool)
+def supported(model: DetectionModel, vis: Visibility, rows: np.ndarray) -> np.ndarray:
+    """Which searched ``rows`` the view supports (``model.support``): no map point within
+    ``radius_px`` of the projection is nearer by more than ``depth_tol``. A point next to a
+    nearer surface is likely hidden by it or by what stands there that the map knows only
+    sparsely or not at all (on the synthetic store: 20 % of the misses are on present points
+    occluded in the image, and they cluster at such edges; docs/evidence.md), so the search
+    after the pose neither counts it as seen nor as missed there. No ``support``: all."""
     sup = model.support
-    if not sup:
-        return np.ones(detected.size, bool)
-    s = neighbour_support(uv, xyz, depth, detected, sup["radius_px"], sup["exclude_rel"])
-    ok = (s.n >= sup["min_points"]) & (s.n_detected >= sup["min_share"] * s.n)
-    return detected | ok
+    if not sup or np.asarray(rows).size == 0:
+        return np.ones(np.asarray(rows).size, bool)
+    return ~nearer_nearby(vis.uv, vis.depth, vis.in_image, rows, sup["radius_px"], sup["depth_tol"])
 
 
 def window_match(uv: np.ndarray, map_desc: np.ndarray, kp: np.ndarray, qdesc: np.ndarray,
@@ -141,27 +118,37 @@ def query_evidence(pmap: PersistentMap, views: MapViews, cam_from_map: np.ndarra
             raise EvidenceError(f"the {model.detector} detector needs the query's keypoints and descriptors and the "
                                 "map's descriptors (kp, qdesc, map_desc); use detector 'inlier' without them")
         cand = np.flatnonzero(vis.expected & ~det)
+        ok = supported(model, vis, cand)
+        n_unsup = int((~ok).sum())
+        cand = cand[ok]
         if model.detector == "graded":
             rows = np.concatenate([np.flatnonzero(det), cand])
             is_inl = det[rows]
             d, off = search_rows(vis.uv, rows, is_inl, map_desc, kp, qdesc, model.radius_px,
                                  inlier_rows, inlier_kp, with_offset=model.uses_offset)
-            return _graded(model, vis, pmap.xyz, rows, is_inl, d, off if model.uses_offset else None)
+            ev = _graded(model, vis, rows, is_inl, d, off if model.uses_offset else None)
+            ev.n_unsupported = n_unsup
+            return ev
         dwin, _ = window_match(vis.uv[cand], map_desc[cand], kp, qdesc, model.radius_px)
         det[cand[dwin <= model.max_distance]] = True
         testable = None
+    else:
+        n_unsup = 0
     d_rows = np.flatnonzero(det)
     miss = vis.expected & ~det
     if testable is not None:
         miss &= testable
     m_rows = np.flatnonzero(miss)
+    if model.detector == "inlier":
+        ok = supported(model, vis, m_rows)
+        n_unsup, m_rows = int((~ok).sum()), m_rows[ok]
+    else:
+        m_rows = m_rows[np.isin(m_rows, cand)]  # the unsupported were not searched
     rows = np.concatenate([d_rows, m_rows])
     flags = np.concatenate([np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)])
-    keep = supported_misses(model, vis.uv[rows], np.asarray(pmap.xyz)[rows], vis.depth[rows], flags)
-    rows, flags = rows[keep], flags[keep]
     pm = np.clip(model.p_miss_at(vis.angle_deg[rows], vis.scale[rows]), RATE_LO, RATE_HI)
     return QueryEvidence(rows, flags, pm, float(np.clip(model.p_false, RATE_LO, RATE_HI)),
-                         bin=_bin_index(model, vis, rows), n_unsupported=int((~keep).sum()))
+                         bin=_bin_index(model, vis, rows), n_unsupported=n_unsup)
 
 
 def _bin_index(model: DetectionModel, vis: Visibility, rows: np.ndarray) -> np.ndarray:
@@ -215,19 +202,18 @@ def graded_outcomes(model: DetectionModel, vis: Visibility, rows: np.ndarray, is
     return out, ai * (len(model.scale_edges) - 1) + si, l1, l0
 
 
-def _graded(model: DetectionModel, vis: Visibility, xyz: np.ndarray, rows: np.ndarray, is_inlier: np.ndarray,
+def _graded(model: DetectionModel, vis: Visibility, rows: np.ndarray, is_inlier: np.ndarray,
             distance: np.ndarray, offset: np.ndarray | None) -> QueryEvidence:
     """Every inlier and every searched point with its outcome's likelihoods L1 = P(outcome | present),
     L0 = P(outcome | departed), written exactly as the filter reads an observation: a detection
     with P_M = 1 - L1, P_F = L0 where L1 >= L0 (the outcome speaks for the point), else a miss
-    with P_M = L1, P_F = 1 - L0; misses without support are dropped (:func:`supported_misses`)."""
+    with P_M = L1, P_F = 1 - L0."""
     out, b, l1, l0 = graded_outcomes(model, vis, rows, is_inlier, distance, offset)
     det = l1 >= l0
-    keep = supported_misses(model, vis.uv[rows], np.asarray(xyz)[rows], vis.depth[rows], det)
-    order = np.r_[np.flatnonzero(det & keep), np.flatnonzero(~det & keep)]  # detected first, as the record lists them
+    order = np.r_[np.flatnonzero(det), np.flatnonzero(~det)]  # detected first, as the record lists them
     rows, det, l1, l0, out, b = rows[order], det[order], l1[order], l0[order], out[order], b[order]
     pm = np.clip(np.where(det, 1.0 - l1, l1), RATE_LO, RATE_HI)
     pf = np.clip(np.where(det, l0, 1.0 - l0), RATE_LO, RATE_HI)
-    return QueryEvidence(rows, det, pm, pf, outcome=out, bin=b, n_unsupported=int((~keep).sum()))
+    return QueryEvidence(rows, det, pm, pf, outcome=out, bin=b)
 
 

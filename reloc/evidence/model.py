@@ -56,7 +56,7 @@ INLIER_P_MISS = [[0.6243, 0.7882, 0.7342], [0.8689, 0.9454, 0.9757], [0.928, 0.9
 INLIER_P_FALSE = 0.0743
 
 
-SUPPORT_KEYS = ("radius_px", "exclude_rel", "min_points", "min_share")
+SUPPORT_KEYS = ("radius_px", "depth_tol")
 
 
 def check_support(sup: Any) -> dict[str, Any]:
@@ -64,11 +64,9 @@ def check_support(sup: Any) -> dict[str, Any]:
     if not isinstance(sup, dict) or set(sup) != set(SUPPORT_KEYS):
         raise EvidenceError(f"detection model: support must be null or {{{', '.join(map(repr, SUPPORT_KEYS))}}}, "
                             f"got {sup!r}")
-    out = {"radius_px": float(sup["radius_px"]), "exclude_rel": float(sup["exclude_rel"]),
-           "min_points": int(sup["min_points"]), "min_share": float(sup["min_share"])}
-    if not (out["radius_px"] > 0 and out["exclude_rel"] >= 0 and out["min_points"] >= 0 and 0 <= out["min_share"] <= 1):
-        raise EvidenceError(f"detection model: support needs radius_px > 0, exclude_rel >= 0, min_points >= 0 and "
-                            f"min_share in [0, 1], got {sup!r}")
+    out = {"radius_px": float(sup["radius_px"]), "depth_tol": float(sup["depth_tol"])}
+    if not (out["radius_px"] > 0 and 0 <= out["depth_tol"] < 1):
+        raise EvidenceError(f"detection model: support needs radius_px > 0 and depth_tol in [0, 1), got {sup!r}")
     return out
 
 
@@ -123,11 +121,11 @@ class DetectionModel(DictConfig):
     # offset, read from map.json / log headers / files without this field).
     offset_edges: list[float] = field(default_factory=lambda: _shipped("offset_edges"))
     p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
-    # The support test of a miss (``detect.supported_misses``): {"radius_px", "exclude_rel",
-    # "min_points", "min_share"}; a miss is recorded only when, of the other searched points
-    # within radius_px of its projection and farther than exclude_rel x its depth from it in 3D, at least
-    # min_points were searched and at least min_share of them re-found. None: every miss counts
-    # (models calibrated before the test). The rates are calibrated with the test in place.
+    # The support test of the search after the pose (``detect.supported``): {"radius_px",
+    # "depth_tol"}; an expected-visible point (not an inlier) is searched for -- and can be
+    # missed -- only when no map point projecting within radius_px of it is nearer than
+    # (1 - depth_tol) x its depth. None: every expected-visible point (models calibrated before
+    # the test). The rates are calibrated with the test in place.
     support: dict[str, Any] | None = field(default_factory=lambda: _shipped("support"))
 
     @classmethod

@@ -49,3 +49,31 @@ def test_bad_intervals_are_refused():
         fit_mixture(np.array([5.0]), np.array([5.0]))
     with pytest.raises(ValueError, match="family"):
         fit_mixture(np.array([0.0]), np.array([1.0]), "weibull")
+
+
+def test_posterior_after_looks_is_the_filter_for_a_weibull_law():
+    """The survival-law-agnostic posterior (every in-context and zero-shot row of the comparison
+    sees the same looks through it) agrees with FilterBank on Weibull priors, padded looks count
+    for nothing, and a look that saw the object gone pulls the belief down."""
+    from presist.persistence.filter import FilterBank
+    from presist.persistence.incontext import posterior_after_looks
+    from presist.persistence.weibull import weibull_from_quantiles
+
+    k, lam = weibull_from_quantiles(np.array([600.0, 3600.0]), np.array([4000.0, 86400.0]))
+    looks = np.array([300.0, 600.0, 900.0, 1200.0])
+    seen = np.array([[True, True, False, False], [True, True, True, True]])
+    valid = np.array([[True, True, True, False], [True, True, True, True]])
+    h = np.array([3600.0, 7200.0, 86400.0])
+    S = lambda t, i: np.exp(-((t / lam[i]) ** k[i]))  # noqa: E731
+    s_looks = np.stack([S(looks, 0), S(looks, 1)])
+    s_h = np.stack([S(h, 0), S(h, 1)])
+    got = posterior_after_looks(s_looks, s_h, seen, valid, 0.2, 0.05)
+    for i in range(2):
+        bank = FilterBank(k[i], lam[i], 0.0)
+        bank.update(0, True, 0.0, 0.2, 0.05)  # the sighting
+        for t, y, v in zip(looks, seen[i], valid[i]):
+            if v:
+                bank.update(0, bool(y), float(t), 0.2, 0.05)
+        want = [float(bank.predict(float(x), 0)) for x in h]
+        np.testing.assert_allclose(got[i], want, rtol=1e-9)
+    assert got[0, 0] < got[1, 0]
