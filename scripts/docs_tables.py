@@ -383,6 +383,125 @@ def incontext(ctx: Ctx, args: list[str]) -> str:
     return md.rstrip() + "\n" + figure + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+# ----------------------------------------------------------------------------- evidence over weeks
+
+EVIDENCE_STORES = (("cal", "default preset, seed 1 (the shipped model's calibration store)"),
+                   ("s2", "default preset, seed 2"), ("busy", "busy preset, seed 0"))
+
+
+def _evidence_dir(args: list[str]) -> Path:
+    return _run_dir(args, "results/evidence")
+
+
+@block("evidence-occlusion", "DIR/occlusion_{cal,s2,busy}.json (default results/evidence): why misses are recorded")
+def evidence_occlusion(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    cats = ("gone", "occluded_unmapped", "occluded_mapped", "in_view")
+    rows, files, run = [], [], None
+    for key, label in EVIDENCE_STORES:
+        path = d / f"occlusion_{key}.json"
+        if not path.exists():
+            continue
+        doc = _load(path)
+        files.append(path)
+        run = run or doc.get("run")
+        for what, sh, rec in (("every miss (no support test)", doc["misses_all"], None),
+                              ("supported misses", (doc.get("model_rule") or {}).get("misses_kept"),
+                               (doc.get("model_rule") or {}).get("recall"))):
+            if sh is None:
+                continue
+            rows.append([label, what, str(sh["n"])] + [_f(sh[c], ".1f", 100, " %") for c in cats]
+                        + [_f((rec or {}).get("gone", 1.0), ".0f", 100, " %")])
+    if not rows:
+        return missing(ctx, d / "occlusion_cal.json", "python scripts/evidence_occlusion.py MAPDIR DATASET --out "
+                                                      "docs/results/evidence/occlusion_cal.json")
+    head = ["store", "misses", "n", "object gone", "present, hidden by something unmapped",
+            "present, hidden by a mapped object", "present and in view", "misses on gone points kept"]
+    return _table(head, rows) + "\n" + measured(ctx, run, files)
+
+
+@block("evidence-repeats", "DIR/occlusion_{cal,s2,busy}.json: how often a point is missed again within a session")
+def evidence_repeats(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    rows, files = [], []
+    for key, label in EVIDENCE_STORES:
+        path = d / f"occlusion_{key}.json"
+        if not path.exists():
+            continue
+        r = _load(path)["repeats"]
+        files.append(path)
+        b = r["by_category"]
+        rows.append([label, _f(r["looks_per_point_session"], ".2f"), _f(r["p_miss"], ".2f"),
+                     _f(r["p_miss_after_detection"], ".2f"), _f(r["p_miss_after_miss"], ".2f"),
+                     _f(b.get("gone"), ".2f"), _f(b.get("occluded_unmapped"), ".2f"), _f(b.get("in_view"), ".2f")])
+    if not rows:
+        return missing(ctx, d / "occlusion_cal.json", "python scripts/evidence_occlusion.py MAPDIR DATASET --out ...")
+    head = ["store", "looks per point and session", "P(miss)", "P(miss | the session's previous look detected it)",
+            "P(miss | previous look missed it)", "… point gone", "… hidden by something unmapped", "… present in view"]
+    return _table(head, rows) + "\n" + measured(ctx, _load(files[0]).get("run"), files)
+
+
+@block("evidence-support-grid", "FILE (default results/evidence/occlusion_grid_cal.json): the support rules measured")
+def evidence_support_grid(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/evidence/occlusion_grid_cal.json")
+    if not path.exists():
+        return missing(ctx, path, "python scripts/evidence_occlusion.py MAPDIR DATASET --out " + str(path.relative_to(ROOT)))
+    doc = _load(path)
+    rows = []
+    for r in doc["depth_rules"]:
+        rule = r["rule"]
+        rows.append([f"nearer map point within {rule['radius_px']:g} px, nearer by > {100 * rule['depth_tol']:.0f} %",
+                     _f(r["kept_share"], ".0f", 100, " %"), _f(r["recall"]["gone"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_unmapped"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_mapped"], ".0f", 100, " %"), _f(r["misses_kept"]["gone"], ".1f", 100, " %")])
+    for r in doc["share_rules"]:
+        rule = r["rule"]
+        rows.append([f"≥ {100 * rule['min_share']:.0f} % of ≥ {rule['min_points']} neighbours within "
+                     f"{rule['radius_px']:g} px re-found" + (f" (3D gap > {rule['exclude_rel']:g} × depth)" if rule["exclude_rel"] else ""),
+                     _f(r["kept_share"], ".0f", 100, " %"), _f(r["recall"]["gone"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_unmapped"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_mapped"], ".0f", 100, " %"), _f(r["misses_kept"]["gone"], ".1f", 100, " %")])
+    head = ["a miss is kept when", "misses kept", "… of those on gone points", "… on points hidden by something unmapped",
+            "… hidden by a mapped object", "gone share of the kept misses"]
+    base = doc["misses_all"]
+    return (f"Every miss: {base['n']} on {_load(path)['meta']['localized']} queries, {100 * base['gone']:.1f} % on gone "
+            "points.\n\n" + _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path]))
+
+
+@block("evidence-calibration", "DIR/calibration_{s2,busy}.json (default results/evidence): models vs ground truth")
+def evidence_calibration(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    out, files = [], []
+    for key, label in EVIDENCE_STORES:
+        path = d / f"calibration_{key}.json"
+        if not path.exists():
+            continue
+        doc = _load(path)
+        files.append(path)
+        md = _script("evidence_calibration").markdown(doc)
+        png = path.with_suffix(".png")
+        fig = f"\n![reliability, {label}]({ctx.link(png)})\n" if png.exists() else ""
+        em = (doc["models"].get("self") or {}).get("em") or {}
+        note = (f"EM: {em.get('looks')} looks at {em.get('points')} points, {em.get('iterations')} iterations; "
+                f"{_f(em.get('points_departed'), '.0f')} points gone by their last look (its posterior).") if em else ""
+        out.append(f"**{label}** ({doc['eval_map']['prior']['n']} point-query pairs, "
+                   f"{doc['eval_map']['prior']['n_departed']} on gone points). {note}\n\n" + md + fig
+                   + "\n" + measured(ctx, doc.get("run"), [path]))
+    if not out:
+        return missing(ctx, d / "calibration_s2.json", "python scripts/evidence_calibration.py STORE MAPDIR --work DIR "
+                                                       "--out docs/results/evidence/calibration_s2.json")
+    return "\n".join(out)
+
+
+@block("evidence-static", "FILE (default results/evidence/static_fox.json): the models on a static real scene")
+def evidence_static(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/evidence/static_fox.json")
+    if not path.exists():
+        return missing(ctx, path, f"python scripts/evidence_static_scene.py --work /tmp/fox --out {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("evidence_static_scene").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
 # ----------------------------------------------------------------------------- benchmarks
 
 

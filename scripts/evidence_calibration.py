@@ -164,8 +164,42 @@ def main(argv: list[str] | None = None) -> int:
     doc["seconds"] = time.perf_counter() - t_start
     doc["run"] = provenance.finish(run)
     atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
+    plot_reliability(doc, Path(args.out).with_suffix(".png"))
     print(markdown(doc))
     return 0
+
+
+def plot_reliability(doc: dict[str, Any], path: Path) -> None:
+    """Reliability diagram of the beliefs with each model (and the prior alone), one PNG."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from presist.persistence.atomic import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(5.0, 4.6))
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    colors = {"prior": "0.35", "shipped": "tab:blue", "self": "tab:orange", "gt": "tab:green",
+              "shipped_independent": "tab:red"}
+    for name, e in doc["eval_map"].items():
+        rel = [r for r in e["reliability"] if r["n"]]
+        ax.plot([r["mean_s"] for r in rel], [r["present"] for r in rel], marker="o", ms=3, color=colors.get(name),
+                label=f"{name} (Brier {e['brier']:.3f}, ECE {e['ece']:.3f})")
+    ax.set_xlabel("predicted S(t_query), per decile")
+    ax.set_ylabel("share still present (ground truth)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"{doc['store']['name']}: beliefs with evidence, uninformative prior", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def markdown(doc: dict[str, Any]) -> str:

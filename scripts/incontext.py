@@ -190,8 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         "zero_shot": {}, "incontext": {}, "same_looks": True,
     }
     if "vis" in zero:
+        from presist.mapping.dataset import load as load_dataset
+
         doc["vis_source"] = {"priors": str(args.vis_priors), "dataset": str(args.vis_dataset),
-                             "matched": float(zero["vis"][2])}
+                             "name": load_dataset(args.vis_dataset).name, "matched": float(zero["vis"][2])}
         zero["vis"] = zero["vis"][:2]
     for name, (q25, q75) in zero.items():
         kk, ll = weibull_from_quantiles(np.asarray(q25, np.float64), np.asarray(q75, np.float64))
@@ -332,7 +334,8 @@ def markdown(doc: dict[str, Any]) -> str:
                 f"through the persistence filter (P_M {doc['config']['p_miss']:g}, P_F {doc['config']['p_false']:g})."
                 if doc.get("same_looks") else "Zero-shot rows get the sighting only; `oracle + looks` gets the "
                 "in-context window too.")
-             + (f" `vis`: PreSIST-Vis's predictions on {doc['vis_source']['dataset']} (not in its training), drawn "
+             + (f" `vis`: PreSIST-Vis's predictions on {doc['vis_source'].get('name', doc['vis_source']['dataset'])} "
+                "(a store it was not trained on), drawn "
                 f"per query from masks of the same label and context ({100 * doc['vis_source']['matched']:.0f} % "
                 "matched on both, the rest on the context)." if doc.get("vis_source") else ""), ""]
     for key, name in (("mae", "MAE ↓"), ("bacc", "B-Acc ↑"), ("brier", "Brier ↓")):

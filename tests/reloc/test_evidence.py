@@ -569,3 +569,35 @@ def test_session_fold_is_one_observation_with_the_geometric_mean_likelihoods(wor
     one = pmap.bank.copy()
     one.update(3, False, 1.2 * DAY, 0.6, 0.2)
     assert float(three.bank.predict(3 * DAY, 3)) == pytest.approx(float(one.predict(3 * DAY, 3)), rel=1e-9)
+
+
+def test_support_test_leaves_points_beside_a_nearer_surface_unsearched(world):
+    """A wall point with a much nearer map point projecting 10 px from it (something in front the
+    map knows only sparsely) is neither detected nor missed; the same point without it is missed."""
+    import pycolmap
+
+    pmap, views = world
+    model = _graded_model()
+    assert model.support == {"radius_px": 24.0, "depth_tol": 0.5}  # the shipped test
+    target = 30
+    vis = visibility(pmap.xyz, views, _pose(0.0), K, None, (W, H))
+    assert vis.expected[target]
+    near = pmap.xyz[target] * 0.3 + np.array([0.075, 0.0, 0.0])  # depth 3 (< 0.5 x 10), ~10 px aside
+    xyz = np.vstack([pmap.xyz, near])
+    n = len(xyz)
+    bank = FilterBank(np.ones(n), np.full(n, 10 * DAY), 0.0)
+    pm2 = PersistentMap(root=None, reconstruction=pycolmap.Reconstruction(), point_ids=np.arange(100, 100 + n), xyz=xyz,
+                        q25=np.ones(n), q75=np.full(n, 2.0), k=bank.k, lam=bank.lam, t0=bank.t0, votes=np.ones(n, np.int32),
+                        bank=bank, descriptors=None)
+    views2 = MapViews(np.r_[views.point_idx, n - 1], np.r_[views.image_idx, 0], np.r_[views.point2D_idx, 0],
+                      views.image_names, views.centers)
+    rng = np.random.default_rng(2)
+    md = _unit(rng, n)
+    kw = dict(kp=np.zeros((0, 2)), qdesc=np.zeros((0, 128), np.float32), map_desc=md)
+    ev = query_evidence(pm2, views2, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), model, **kw)
+    assert target not in ev.rows and ev.n_unsupported >= 1
+    off = DetectionModel.from_dict({**model.to_dict(), "support": None})
+    ev2 = query_evidence(pm2, views2, _pose(0.0), K, None, (W, H), np.zeros(0, np.int64), off, **kw)
+    assert target in ev2.rows[~ev2.detected] and ev2.n_unsupported == 0
+    with pytest.raises(EvidenceError, match="support"):
+        DetectionModel(support={"radius_px": 24.0})
