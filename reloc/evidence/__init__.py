@@ -19,30 +19,38 @@ After a query is localized (pose = the final refined pose), the map points are c
   visible, not an inlier and not dropped by the query's pruning.
 * everything else gives no observation.
 
-The rates are calibrated on a synthetic store's ground truth (``presist calibrate``), stored in
-``map.json`` (``detection_model``) and overridable (``--detection-model FILE``, ``--p-miss``,
-``--p-false``). The built-in default is ``persistence/data/detection_model.json``.
+The search skips points the view does not support (the model's ``support``: a map point within
+24 px nearer than half the depth; :func:`supported`). The rates are calibrated on a synthetic
+store's ground truth (``presist calibrate``) or, without it, by EM over a log of the map's own
+localizations (``presist calibrate --self``), stored in ``map.json`` (``detection_model``) and
+overridable (``--detection-model FILE``, ``--p-miss``, ``--p-false``). The built-in default is
+``persistence/data/detection_model.json``.
 
 **The evidence log** (append-only JSONL). Line 1 is a header naming the map (point count and
-a hash of its point ids) and the detection model; then one record per processed query in time
-order::
+a hash of its point ids), the detection model and how records are folded (``fold``); then one
+record per processed query in time order::
 
     {"kind": "query", "image", "session", "time", "localized", "detected": [point3D ids],
      "missed": [ids], "p_miss_detected": [..], "p_miss_missed": [..], "p_false": float,
-     "p_false_detected": [..], "p_false_missed": [..]}
+     "p_false_detected": [..], "p_false_missed": [..], "outcome_detected": [..], "outcome_missed": [..],
+     "bin_detected": [..], "bin_missed": [..], "unsupported": int, "row": {results.jsonl line}}
 
-(the two ``p_false_*`` lists only with one P_F per observation, detector ``"graded"``; log
-version 2; version-1 logs, one ``p_false`` per record, are still read.)
+(log version 3: ``p_false_*`` / ``outcome_*`` only with the graded detector, ``row`` when the run
+writes a results file; versions 1 and 2 are still read and replayed with independent looks.)
 
-The map's filters with evidence are a deterministic replay of map + log (:func:`replay`).
-Each record is written with one ``write`` + fsync; a record torn by a kill (the last line,
-without its newline or not valid JSON) is dropped on the next open and that query is redone,
-so nothing is counted twice. Ordering rule: records must not go back in time (an error naming
-the line), and a record before a point's last observation (e.g. a query older than the map) is
-an error naming the point, never a silent reorder (the filter needs monotone time).
+The map's filters with evidence are a deterministic replay of map + log (:func:`replay`, folding
+with the header's fold, :mod:`.fold`). One writer at a time (an OS lock on ``LOG.lock``, naming
+its holder). Each record is written with one ``write`` + fsync, carrying its query's results row:
+one durable unit per query, so a run killed anywhere resumes to exactly what an uninterrupted run
+gives (``EvidenceUpdater``); a record torn by a kill (the last line, without its newline or not
+valid JSON) is dropped on the next open and that query is redone. Ordering rule: records must not
+go back in time (an error naming the line), and a record before a point's last observation (e.g.
+a query older than the map) is an error naming the point, never a silent reorder (the filter
+needs monotone time).
 
 Modules (one concern each): :mod:`.model` (the detection model, :func:`resolve_model`),
-:mod:`.detect` (one query's search and outcomes), :mod:`.log` (the log, :func:`replay`),
+:mod:`.detect` (one query's search, support test and outcomes), :mod:`.fold` (records into
+filters), :mod:`.log` (the log, :func:`replay`), :mod:`.selfcal` (``presist calibrate --self``),
 :mod:`.updater` (the hook on the query path, ``presist localize --update``), :mod:`.truth`
 (ground truth per point, the existence bank) and :mod:`.calibration` (``presist calibrate``).
 They build on the query path (``reloc.localize``), which imports none of them.
@@ -60,7 +68,7 @@ from .model import (
     EvidenceError,
     resolve_model,
 )
-from .detect import QueryEvidence, inlier_offsets, query_evidence, search_rows, window_match
+from .detect import QueryEvidence, inlier_offsets, query_evidence, search_rows, supported, window_match
 from .fold import DEFAULT_FOLD, FOLDS, RecordFolder
 from .log import (
     LOG_FORMAT,
@@ -124,6 +132,7 @@ __all__ = [
     "replay",
     "resolve_model",
     "search_rows",
+    "supported",
     "updater_from_args",
     "window_match",
     "write_model_to_map",

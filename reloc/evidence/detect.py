@@ -28,26 +28,38 @@ class QueryEvidence:
 def nearer_nearby(uv: np.ndarray, depth: np.ndarray, valid: np.ndarray, rows: np.ndarray, radius_px: float,
                   depth_tol: float) -> np.ndarray:
     """True for each of ``rows`` that has a map point (any ``valid`` one: in the image, in front)
-    projecting within ``radius_px`` of it and nearer than (1 - depth_tol) x its depth: a point
-    next to a nearer surface of the map (a shelf edge, a cart, a few points of something in
-    front). One cKDTree ball query."""
+    projecting within ``radius_px`` of it in both image axes (a (2r+1)^2 px window) and nearer than
+    (1 - depth_tol) x its depth: a point next to a nearer surface of the map (a shelf edge, a
+    cart, a few points of something in front). The nearest depth per pixel is rasterized
+    (projections rounded to the pixel) and min-filtered over the window (``cv2.erode`` with a
+    rectangle, separable), so the cost depends on the image size only."""
+    import cv2
+
     rows = np.asarray(rows, dtype=np.int64)
     out = np.zeros(rows.size, bool)
-    cand = np.flatnonzero(valid)
+    cand = np.flatnonzero(valid & np.isfinite(uv).all(axis=1))
     if rows.size == 0 or cand.size == 0:
         return out
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(uv[cand])
-    for k, nb in enumerate(tree.query_ball_point(uv[rows], float(radius_px))):
-        if nb:
-            out[k] = depth[cand[nb]].min() < (1.0 - depth_tol) * depth[rows[k]]
+    px = np.rint(uv[cand]).astype(np.int64)
+    lo = px.min(axis=0)
+    pr = np.rint(uv[rows]).astype(np.int64)
+    ok = np.isfinite(uv[rows]).all(axis=1)
+    r = int(np.ceil(radius_px))
+    shape = (int(max(px[:, 1].max(), pr[ok, 1].max(initial=0)) - lo[1]) + 1 + 2 * r,
+             int(max(px[:, 0].max(), pr[ok, 0].max(initial=0)) - lo[0]) + 1 + 2 * r)
+    grid = np.full(shape, np.inf, np.float32)
+    np.minimum.at(grid, (px[:, 1] - lo[1] + r, px[:, 0] - lo[0] + r), depth[cand].astype(np.float32))
+    window = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
+    nearest = cv2.erode(grid, window, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    y, x = pr[:, 1] - lo[1] + r, pr[:, 0] - lo[0] + r
+    inside = ok & (y >= 0) & (y < shape[0]) & (x >= 0) & (x < shape[1])
+    out[inside] = nearest[y[inside], x[inside]] < (1.0 - depth_tol) * depth[rows[inside]]
     return out
 
 
 def supported(model: DetectionModel, vis: Visibility, rows: np.ndarray) -> np.ndarray:
     """Which searched ``rows`` the view supports (``model.support``): no map point within
-    ``radius_px`` of the projection is nearer by more than ``depth_tol``. A point next to a
+    ``radius_px`` of the projection (in both image axes) is nearer by more than ``depth_tol``. A point next to a
     nearer surface is likely hidden by it or by what stands there that the map knows only
     sparsely or not at all (on the synthetic store: 20 % of the misses are on present points
     occluded in the image, and they cluster at such edges; docs/evidence.md), so the search

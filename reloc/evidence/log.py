@@ -211,6 +211,16 @@ class EvidenceLog:
             if contents.header is None:
                 raise EvidenceError(f"{self.path}: not a presist evidence log (no header)")
             check_header(self.path, contents.header, pmap)
+            recorded = contents.header.get("detection_model")
+            try:  # as this code reads it (fields added since are filled in as from_dict does)
+                recorded = DetectionModel.from_dict(recorded).to_dict() if recorded is not None else None
+            except EvidenceError as e:
+                raise EvidenceError(f"{self.path}:1: detection_model: {e}") from None
+            if recorded is not None and _model_key(recorded) != _model_key(model.to_dict()):
+                raise EvidenceError(
+                    f"{self.path}: recorded with another detection model ({str(recorded.get('source'))[:120]!r}; this run: "
+                    f"{model.source[:120]!r}); its records' rates would mix with this model's. Use a new --evidence file, "
+                    "or rerun with the log's model (--detection-model FILE)")
             have = header_fold(contents.header)
             if fold is not None and fold != have:
                 raise EvidenceError(f"{self.path}: this log folds its records {have!r} (its header); asked for "
@@ -266,6 +276,11 @@ class EvidenceLog:
         self.check_order(rec)
         self._write(rec)
         self.records.append({**rec, "_line": len(self.records) + 2})
+
+
+def _model_key(d: dict[str, Any]) -> str:
+    """What makes two detection models the same for a log: everything but where they came from."""
+    return json.dumps({k: v for k, v in d.items() if k not in ("source", "counts")}, sort_keys=True)
 
 
 def make_record(pmap: PersistentMap, im: ImageRecord, ev: QueryEvidence | None) -> dict[str, Any]:

@@ -601,3 +601,13 @@ def test_support_test_leaves_points_beside_a_nearer_surface_unsearched(world):
     assert target in ev2.rows[~ev2.detected] and ev2.n_unsupported == 0
     with pytest.raises(EvidenceError, match="support"):
         DetectionModel(support={"radius_px": 24.0})
+
+
+def test_a_log_is_resumed_only_with_the_model_it_was_recorded_with(world, tmp_path):
+    pmap, views = world
+    EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)).close()
+    EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)).close()  # same: fine
+    with pytest.raises(EvidenceError, match="another detection model"):
+        EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=0.5, p_false=P_F, **INLIER))
+    with pytest.raises(EvidenceError, match="folds its records 'session'"):
+        EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), fold="independent")
