@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     graded = DetectionModel.load(a.graded) if a.graded else DetectionModel()
     if graded.detector == "graded":
         models["graded"] = graded
+        if graded.support:  # what the support test (a min filter over the image) costs
+            models["graded, no support test"] = DetectionModel.from_dict({**graded.to_dict(), "support": None})
     queries = select_queries(ds)[: a.queries]
     res: dict[str, list[tuple[float, float]]] = {k: [] for k in models}
     for im in queries:
@@ -75,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             res[name].append(best)
     for name, v in res.items():
         cpu, wall = (np.array(x) * 1e3 for x in zip(*v))
-        print(f"{name:7s} {len(v)} queries: CPU ms min {cpu.min():.1f} median {np.median(cpu):.1f} max {cpu.max():.1f}; "
+        print(f"{name:24s} {len(v)} queries: CPU ms min {cpu.min():.1f} median {np.median(cpu):.1f} max {cpu.max():.1f}; "
               f"wall ms median {np.median(wall):.1f}")
     if a.out is not None:
         rows = []

@@ -208,6 +208,7 @@ class EvidenceLog:
                 print(f"{self.path}: dropped a torn last record (interrupted run); that query is redone",
                       file=sys.stderr)
                 contents = read_log(self.path)
+        if self.path.exists() and self.path.stat().st_size:  # (a torn header leaves an empty file: new log)
             if contents.header is None:
                 raise EvidenceError(f"{self.path}: not a presist evidence log (no header)")
             check_header(self.path, contents.header, pmap)

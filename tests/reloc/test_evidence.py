@@ -611,3 +611,13 @@ def test_a_log_is_resumed_only_with_the_model_it_was_recorded_with(world, tmp_pa
         EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=0.5, p_false=P_F, **INLIER))
     with pytest.raises(EvidenceError, match="folds its records 'session'"):
         EvidenceLog(tmp_path / "ev.jsonl", pmap, DetectionModel(p_miss=P_M, p_false=P_F, **INLIER), fold="independent")
+
+
+def test_a_log_killed_while_writing_its_header_starts_again(world, tmp_path):
+    pmap, views = world
+    log = tmp_path / "ev.jsonl"
+    EvidenceLog(log, pmap, DetectionModel(**INLIER)).close()
+    head = log.read_bytes()
+    log.write_bytes(head[: len(head) // 2])  # killed inside the header's write
+    again = EvidenceLog(log, pmap, DetectionModel(**INLIER))
+    assert again.records == [] and log.read_bytes() == head

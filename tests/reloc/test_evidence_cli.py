@@ -126,3 +126,27 @@ def test_evidence_options_are_checked(tiny, capsys):
     assert "--update" in capsys.readouterr().err
     assert main(["localize", str(root / "map"), str(ds_dir), "--out", str(root / "r.jsonl"), "--update"]) == 2
     assert "--evidence" in capsys.readouterr().err
+
+
+def test_calibrate_self_fits_the_outcome_tables_from_the_maps_own_log(tiny, capsys):
+    root, ds_dir, ds, log, res = tiny
+    from presist.reloc.evidence import DetectionModel
+
+    out = root / "self_model.json"
+    assert main(["calibrate", "--self", str(root / "map"), "--evidence", str(log), "--out", str(out)]) == 0
+    assert "EM over" in capsys.readouterr().out
+    m = DetectionModel.load(out)
+    base = DetectionModel()
+    assert m.detector == "graded" and "self-calibrated" in m.source and m.counts["em"]["looks"] > 0
+    assert m.support == base.support and m.offset_edges == base.offset_edges
+    po = {k: np.asarray(v) for k, v in m.p_outcome.items()}
+    assert np.allclose(po["present"].sum(0), 1.0, atol=0.01) and np.allclose(po["departed"].sum(0), 1.0, atol=0.01)
+    # the self-calibrated model runs the loop like any other
+    assert main(["localize", str(root / "map"), str(ds_dir), "--out", str(root / "r_self.jsonl"), "--update",
+                 "--evidence", str(root / "ev_self.jsonl"), "--detection-model", str(out),
+                 "--feature-cache", str(root / "feat")]) == 0
+    # --self takes a log, not a dataset
+    assert main(["calibrate", "--self", str(root / "map"), str(ds_dir), "--evidence", str(log)]) == 2
+    assert "--self" in capsys.readouterr().err
+    assert main(["calibrate", str(root / "map")]) == 2
+    assert "DATASET" in capsys.readouterr().err
