@@ -436,8 +436,8 @@ def evidence_repeats(ctx: Ctx, args: list[str]) -> str:
                      _f(b.get("gone"), ".2f"), _f(b.get("occluded_unmapped"), ".2f"), _f(b.get("in_view"), ".2f")])
     if not rows:
         return missing(ctx, d / "occlusion_cal.json", "python scripts/evidence_occlusion.py MAPDIR DATASET --out ...")
-    head = ["store", "looks per point and session", "P(miss)", "P(miss | the session's previous look detected it)",
-            "P(miss | previous look missed it)", "… point gone", "… hidden by something unmapped", "… present in view"]
+    head = ["store", "looks per point and session", "P(miss)", "P(miss), the session's last look detected it",
+            "P(miss), the last look missed it", "… point gone", "… hidden by something unmapped", "… present in view"]
     return _table(head, rows) + "\n" + measured(ctx, _load(files[0]).get("run"), files)
 
 

@@ -31,9 +31,12 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from presist.mapping import Dataset, PersistentMap
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -51,6 +54,22 @@ def reloc_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return {"queries": len(rows), "localized": len(ok), "inlier_ratio": float(np.mean(ratio)) if ratio else None,
             "iterations": float(np.mean(its)) if its else None, "t_err_median": float(np.median(terr)) if terr else None,
             "departed_kept": float(np.mean(kept)) if kept else None}
+
+
+def departed_by_last_look(pmap: PersistentMap, ds: Dataset, log: Path) -> int:
+    """Ground truth: how many of the points a log looked at had gone by their last look."""
+    from presist.reloc.evidence import point_truth, read_log
+
+    truth = point_truth(pmap, ds)
+    last: dict[int, float] = {}
+    for r in read_log(log).records:
+        for pid in list(r["detected"]) + list(r["missed"]):
+            last[int(pid)] = float(r["time"])
+    if not last:
+        return 0
+    rows = pmap.rows_of(np.fromiter(last, dtype=np.int64))
+    t = np.fromiter(last.values(), dtype=np.float64)
+    return int((truth.removed[rows] <= t).sum())
 
 
 def model_distance(model: Any, ref: Any) -> dict[str, Any]:
@@ -151,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         doc["eval_map"].setdefault("prior", {k: e["prior"][k] for k in keep})
         doc["eval_map"][name]["per_day"] = [{"day": d["day"], "brier": d["evidence"]["brier"], "mae": d["evidence"]["mae"],
                                              "bacc": d["evidence"]["bacc"]} for d in e["per_day"]]
+    doc["eval_map"] = {"prior": doc["eval_map"].pop("prior"), **doc["eval_map"]}  # the prior's row first
     doc["eval_map"]["prior"]["per_day"] = [{"day": d["day"], "brier": d["prior"]["brier"], "mae": d["prior"]["mae"],
                                             "bacc": d["prior"]["bacc"]} for d in json.loads((work / "eval_shipped.json").read_text())["per_day"]]
     for name in ["none", *runs, "existence"]:
@@ -160,6 +180,19 @@ def main(argv: list[str] | None = None) -> int:
         doc["models"][name] = {"source": m.source, "vs_gt": model_distance(m, models["gt"]) if name != "gt" else None}
         if name == "self":
             doc["models"][name]["em"] = (m.counts or {}).get("em")
+    # EM's settings, offline on the shipped run's log (no relocalization): how far each lands from gt
+    variants = work / "self_variants.json"
+    if not variants.exists():
+        rows = []
+        for k, fit in ((0.0, False), (1000.0, False), (0.0, True), (1000.0, True)):
+            m = self_calibrate(pmap, work / "ev_shipped.jsonl", prior_strength=k, fit_hazard=fit)
+            em = (m.counts or {}).get("em") or {}
+            rows.append({"prior_strength": k, "fit_hazard": fit, "vs_gt": model_distance(m, models["gt"]),
+                         "points_departed": em.get("points_departed"), "hazard_scale": em.get("hazard_scale"),
+                         "iterations": em.get("iterations")})
+        atomic_write_text(variants, json.dumps(rows, indent=1))
+    doc["self_variants"] = json.loads(variants.read_text())
+    doc["points_departed_truth"] = departed_by_last_look(pmap, ds, work / "ev_shipped.jsonl")
     doc["timings_s"] = timings
     doc["seconds"] = time.perf_counter() - t_start
     doc["run"] = provenance.finish(run)
@@ -214,6 +247,15 @@ def markdown(doc: dict[str, Any]) -> str:
         vs = (doc["models"].get(name.replace("_independent", "")) or {}).get("vs_gt") if name != "prior" else None
         lines.append(f"| {label.get(name, name)} | {f(e['brier'], '.4f')} | {f(e['ece'], '.4f')} | {f(e['mae'])} | "
                      f"{f(e['bacc'])} | {f(vs['mean_abs_log_lr']) if vs else '—'} |")
+    if doc.get("self_variants"):
+        lines += ["", f"| EM settings (offline, over the shipped run's log) | mean abs log LR vs gt | "
+                      f"recorded kind differs from gt | points gone by their last look (truth: "
+                      f"{doc.get('points_departed_truth', '—')}) | prior hazard scale |", "|---|---|---|---|---|"]
+        for v in doc["self_variants"]:
+            what = ("map prior as is" if not v["fit_hazard"] else "prior hazard fitted") + (
+                f", Dirichlet {v['prior_strength']:g}" if v["prior_strength"] else "")
+            lines.append(f"| {what} | {f(v['vs_gt']['mean_abs_log_lr'])} | {f(v['vs_gt']['kind_differs'])} | "
+                         f"{f(v['points_departed'], '.0f')} | {f(v['hazard_scale'], '.2f')} |")
     lines += ["", "| relocalization | inlier ratio | iterations | kept on departed | median t err |", "|---|---|---|---|---|"]
     for name, r in rl.items():
         rn = "none" if name == "none" else name

@@ -56,8 +56,9 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
     use_off = detector == "graded" and base.n_offsets > 1  # base: only its bin edges are used
     # Per expected-visible (point, query) pair: bin, present?, and the detection distance
     # (0 for an inlier, else the nearest descriptor in the window, inf: no keypoint in it).
-    bins_all, present_all, dist_all, inl_all, off_all = [], [], [], [], []
+    bins_all, present_all, dist_all, inl_all, off_all, row_all, sess_all = [], [], [], [], [], [], []
     n_q = 0
+    sessions: list[str] = []
     disable = None if progress is None else not progress
     for im in tqdm(select_queries(ds), desc="calibrate", unit="img", disable=disable):
         res = loc.localize_one(ds, im)
@@ -82,6 +83,9 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
         dist_all.append(d)
         inl_all.append(inl)
         off_all.append(off)
+        row_all.append(e)
+        sess_all.append(np.full(e.size, n_q - 1))  # query index; its session below
+        sessions.append(str(im.session))
     if n_q == 0 or sum(b.size for b in bins_all) == 0:
         raise EvidenceError(f"{ds.root}: no localized query with expected-visible points; cannot calibrate")
     b, pres, d = np.concatenate(bins_all), np.concatenate(present_all), np.concatenate(dist_all)
@@ -116,6 +120,13 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
         nokp = np.bincount(b[pres & np.isinf(d)], minlength=n_bins).reshape(shape)
     else:
         detected = inl
+    if detector == "graded":  # the kind the evidence step records under the tables just calibrated
+        po = {k: np.asarray(v, np.float64).reshape(base.n_outcomes, -1) for k, v in p_outcome.items()}
+        kind = po["present"][out, b] >= po["departed"][out, b]
+    else:
+        kind = detected
+    rho = session_correlation(np.concatenate(row_all), np.concatenate(sess_all), np.array(sessions), pres, kind)
+    counts["session_rho_pairs"] = rho[1]
     n_vis = np.bincount(b[pres], minlength=n_bins).reshape(shape)
     n_miss = np.bincount(b[pres & ~detected], minlength=n_bins).reshape(shape)
     gone_vis, gone_det = int((~pres).sum()), int((~pres & detected).sum())
@@ -125,6 +136,7 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
     if detector in ("guided", "graded"):
         counts["no_keypoint_present"] = np.round(nokp / np.maximum(n_vis, 1), 4).tolist()
     extra = {"detector": detector, "radius_px": base.radius_px, "support": base.support if detector != "inlier" else None,
+             "session_rho": rho[0],
              "max_distance": float(max_distance if max_distance is not None else base.max_distance),
              "distance_edges": list(base.distance_edges),
              "offset_edges": list(base.offset_edges) if detector == "graded" else [], "p_outcome": p_outcome}
@@ -139,6 +151,23 @@ def calibrate(pmap: PersistentMap, ds: Dataset, localize_conf: LocalizeConfig | 
                 "queries": n_q, **counts},
         **extra,
     )
+
+
+def session_correlation(rows: np.ndarray, query: np.ndarray, sessions: np.ndarray, present: np.ndarray,
+                        kind: np.ndarray) -> tuple[float | None, int]:
+    """(correlation, pairs): the correlation of the recorded kind (detection = 1) of consecutive
+    looks at one present point within one session (``query``: each look's query index in time
+    order, ``sessions``: each query's session), clipped to [0, 1]; None without pairs."""
+    sess = sessions[query]
+    order = np.lexsort((query, rows, sess))
+    r, s, q, p, k = rows[order], sess[order], query[order], present[order], kind[order]
+    pair = (r[1:] == r[:-1]) & (s[1:] == s[:-1]) & (q[1:] != q[:-1]) & p[1:] & p[:-1]
+    if pair.sum() < 2:
+        return None, int(pair.sum())
+    a, c = k[:-1][pair].astype(np.float64), k[1:][pair].astype(np.float64)
+    if a.std() == 0 or c.std() == 0:
+        return None, int(pair.sum())
+    return float(np.round(np.clip(np.corrcoef(a, c)[0, 1], 0.0, 1.0), 3)), int(pair.sum())
 
 
 def write_model_to_map(map_dir: str | os.PathLike, model: DetectionModel) -> None:
@@ -162,6 +191,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "points' states (presist.reloc.evidence.selfcal)")
     parser.add_argument("--evidence", metavar="LOG", help="--self: an evidence log of this map (presist localize --update)")
     parser.add_argument("--max-iter", type=int, default=200, help="--self: EM iterations at most (200)")
+    parser.add_argument("--prior-strength", type=float, default=0.0, metavar="K",
+                        help="--self: a Dirichlet prior centred on the log's model, K pseudo-looks per bin and class "
+                             "(default 0: none)")
+    parser.add_argument("--fit-hazard", action="store_true",
+                        help="--self: fit one factor on the map prior's hazard jointly (default: the map's prior as is)")
     parser.add_argument("--out", metavar="MODEL_JSON", help="write the detection model here")
     parser.add_argument("--write-map", action="store_true", help="store the model in MAPDIR/map.json (detection_model)")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (as presist localize)")
@@ -219,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
                                     "--evidence LOG (no DATASET)")
             from .selfcal import self_calibrate
 
-            model = self_calibrate(pmap, args.evidence, min_count=args.min_count, max_iter=args.max_iter)
+            model = self_calibrate(pmap, args.evidence, min_count=args.min_count, max_iter=args.max_iter,
+                                   prior_strength=args.prior_strength, fit_hazard=args.fit_hazard)
         else:
             if args.dataset is None:
                 raise EvidenceError("DATASET (with ground truth) is needed; without ground truth use "

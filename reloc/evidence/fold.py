@@ -1,21 +1,28 @@
-"""How a log's query records are folded into the filters: each look independent, or one effective
-observation per point per session.
+"""How a log's query records are folded into the filters: the looks of one session at a point as
+correlated observations (their effective number from the detector's measured correlation), or
+each look independent.
 
 The persistence filter multiplies in every observation as if the detector's outcomes were
 independent given the point's state. Looks at one point within one session (one walk, minutes
-apart, from nearby poses, under the same light, with the same shopper in front) are not: a point
-hidden behind something the map does not know, or an identical item restocked beside it, gives
-the same outcome to every query of the walk, and N such looks would count as N independent
-misses. ``fold = "session"`` (the default for new logs) folds a session's looks at a point into
-**one effective observation**: the session's likelihoods L1 = P(outcome | present) and
-L0 = P(outcome | departed) are combined as their geometric means over the session's looks,
-(prod L1)^(1/n), (prod L0)^(1/n) -- the tempered likelihood with total weight one per session
--- and applied once, at the time of the session's latest look. Online, every new look at a point
-in its current session undoes the session's observation (:meth:`FilterBank.set_state` back to
-the state before the session) and applies the re-averaged one, so the filters are always what
-the looks so far give, O(1) per observation. Evidence between sessions (days apart) still adds
-up as independent. ``fold = "independent"``: every look multiplies in (logs of version 1 and 2,
-written before the fold, are replayed this way).
+apart, from nearby poses, under the same light, with the same shopper in front) are not: on the
+calibration store the recorded kind (detection / miss) of two consecutive looks at a present
+point within a session has a correlation of about a third (``DetectionModel.session_rho``,
+measured by ``presist calibrate``), and a point hidden behind something the map does not know is
+missed by nearly every look of the walk. ``fold = "session"`` (the default for new logs) treats
+a session's n looks at a point as equicorrelated with correlation rho: they carry the evidence of
+n_eff = n / (1 + (n - 1) rho) independent looks (the design effect), so the session's log
+likelihoods log P(outcome | present) and log P(outcome | departed) are summed over its looks and
+scaled by n_eff / n -- rho = 1 is one effective observation per session (the geometric means of
+the looks' likelihoods), rho = 0 every look independent. The session's observation is applied
+once, at its latest look; online, every new look at a point in its current session undoes the
+session's observation (:meth:`FilterBank.set_state` back to the state before the session) and
+applies the re-derived one, so the filters are always what the looks so far give, O(1) per
+observation. Evidence between sessions (days apart) adds up as independent. ``fold =
+"independent"``: every look multiplies in (logs of version 1 and 2, written before the fold, are
+replayed this way). The folded observation is passed to the filter scaled so that its larger
+likelihood is 0.5: the posterior depends only on the likelihood ratio, and the scaling keeps it
+exact when the product of many looks is tiny (``log_lik`` of such a filter is that of the scaled
+observation).
 """
 from __future__ import annotations
 
@@ -54,10 +61,12 @@ class RecordFolder:
     module doc). The state of the current session per point lives here, so one folder must see a
     log's records from the first one (a replay) and nothing else in between."""
 
-    def __init__(self, bank: FilterBank, pmap: PersistentMap, fold: str = DEFAULT_FOLD):
+    def __init__(self, bank: FilterBank, pmap: PersistentMap, fold: str = DEFAULT_FOLD, rho: float = 1.0):
         if fold not in FOLDS:
             raise EvidenceError(f"evidence fold must be one of {FOLDS}, got {fold!r}")
-        self.bank, self.pmap, self.fold = bank, pmap, fold
+        if not 0.0 <= float(rho) <= 1.0:
+            raise EvidenceError(f"evidence fold: the looks' correlation rho must be in [0, 1], got {rho!r}")
+        self.bank, self.pmap, self.fold, self.rho = bank, pmap, fold, float(rho)
         n = len(bank)
         self._codes: dict[str, int] = {}
         self._anon = 0
@@ -131,8 +140,12 @@ class RecordFolder:
         self.count[rows] += 1
         self.sum_l1[rows] += l1
         self.sum_l0[rows] += l0
-        # The effective observation: geometric means of the likelihoods, written as a detection
-        # (P_M = 1 - L1, P_F = L0), which the filter reads as exactly those likelihoods.
-        g1 = np.exp(self.sum_l1[rows] / self.count[rows])
-        g0 = np.exp(self.sum_l0[rows] / self.count[rows])
-        bank.update(rows, True, t, np.clip(1.0 - g1, 1e-12, 1 - 1e-12), np.clip(g0, 1e-12, 1 - 1e-12))
+        # The effective observation: the session's log likelihoods times n_eff / n = 1 / (1 + (n - 1) rho),
+        # scaled so that the larger likelihood is 0.5 (only the ratio matters to the posterior), written
+        # as a detection (P_M = 1 - L1, P_F = L0), which the filter reads as exactly those likelihoods.
+        f = 1.0 / (1.0 + (self.count[rows] - 1) * self.rho)
+        a1, a0 = self.sum_l1[rows] * f, self.sum_l0[rows] * f
+        top = np.maximum(a1, a0) + np.log(2.0)
+        g1 = np.exp(np.maximum(a1 - top, -690.0))
+        g0 = np.exp(np.maximum(a0 - top, -690.0))
+        bank.update(rows, True, t, 1.0 - g1, g0)

@@ -145,8 +145,16 @@ def header_fold(header: dict[str, Any] | None) -> str:
     return fold
 
 
+def header_rho(header: dict[str, Any] | None) -> float:
+    """The looks' correlation a session fold uses: the header model's ``session_rho`` (1: one
+    observation per session, for models calibrated before it was measured)."""
+    model = (header or {}).get("detection_model") or {}
+    rho = model.get("session_rho")
+    return 1.0 if rho is None else float(rho)
+
+
 def folder_for(bank: FilterBank, pmap: PersistentMap, header: dict[str, Any] | None) -> RecordFolder:
-    return RecordFolder(bank, pmap, header_fold(header))
+    return RecordFolder(bank, pmap, header_fold(header), header_rho(header))
 
 
 def replay(pmap: PersistentMap, log: str | os.PathLike, bank: FilterBank | None = None,

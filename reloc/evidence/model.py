@@ -43,8 +43,8 @@ def _shipped(key: str) -> Any:
     doc = _shipped_doc()
     if key == "offset_edges" and key not in doc:
         return []  # a built-in model from before the offset bins
-    if key == "support" and key not in doc:
-        return None  # a built-in model from before the support test
+    if key in ("support", "session_rho") and key not in doc:
+        return None  # a built-in model from before the support test / the measured correlation
     return copy.deepcopy(doc[key])  # a fresh copy: a model's tables are its own
 
 
@@ -127,6 +127,11 @@ class DetectionModel(DictConfig):
     # (1 - depth_tol) x its depth. None: every expected-visible point (models calibrated before
     # the test). The rates are calibrated with the test in place.
     support: dict[str, Any] | None = field(default_factory=lambda: _shipped("support"))
+    # The correlation of the recorded kind (detection / miss) of consecutive looks at a present
+    # point within one session (``presist calibrate``); the log's session fold counts a session's n
+    # looks as n / (1 + (n - 1) rho) independent ones (``fold``). None: 1, one effective
+    # observation per session (models calibrated before it was measured).
+    session_rho: float | None = field(default_factory=lambda: _shipped("session_rho"))
 
     @classmethod
     def from_dict(cls, d: Any) -> DetectionModel:
@@ -137,21 +142,25 @@ class DetectionModel(DictConfig):
         # A stored model from before the offset bins: its outcome tables have none.
         if isinstance(d, dict) and "offset_edges" not in d:
             d = {**d, "offset_edges": []}
-        # ... from before the support test: calibrated over every miss.
+        # ... from before the support test: calibrated over every miss; before the correlation.
         if isinstance(d, dict) and "support" not in d:
             d = {**d, "support": None}
+        if isinstance(d, dict) and "session_rho" not in d:
+            d = {**d, "session_rho": None}
         return super().from_dict(d)
 
     @classmethod
     def inlier_default(cls) -> DetectionModel:
         """The built-in calibration of the old detector (detection = inlier only)."""
         return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
-                   offset_edges=[], support=None,
+                   offset_edges=[], support=None, session_rho=None,
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
         if self.support is not None:
             self.support = check_support(self.support)
+        if self.session_rho is not None and not 0.0 <= float(self.session_rho) <= 1.0:
+            raise EvidenceError(f"detection model: session_rho must be in [0, 1] (a correlation), got {self.session_rho!r}")
         if self.detector not in DETECTORS:
             raise EvidenceError(f"detection model: detector must be one of {DETECTORS}, got {self.detector!r}")
         if not self.radius_px > 0:

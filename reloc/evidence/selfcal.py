@@ -11,8 +11,9 @@ states by EM over the evidence log (version 3 records carry each observation's o
 * given the outcome tables L1[b, o] = P(o | present, bin b) and L0[b, o] = P(o | departed, b),
   the posterior of T over the gaps between a point's looks is the persistence filter's
   (E-step, exact, vectorized over all points: prefix sums of log L1, suffix sums of log L0);
-  looks of one session are tempered as the log folds them (weight 1 / looks in the session,
-  ``fold = "session"``), so the E-step believes the evidence exactly as much as the filter does;
+  looks of one session are tempered as the log folds them (weight 1 / (1 + (n - 1) rho) for n
+  looks in the session, ``fold = "session"``), so the E-step believes the evidence exactly as
+  much as the filter does;
 * each look's posterior probability of presence gamma weights its outcome into the present
   counts and 1 - gamma into the departed ones (M-step, Laplace-smoothed; a bin with less than
   ``min_count`` effective looks of a class takes that class's shares over all bins).
@@ -33,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .fold import record_likelihoods
-from .log import check_header, header_fold, read_log, refuse_baked
+from .log import check_header, header_fold, header_rho, read_log, refuse_baked
 from .model import RATE_HI, RATE_LO, DetectionModel, EvidenceError
 
 if TYPE_CHECKING:
@@ -72,6 +73,7 @@ def _log_observations(pmap: PersistentMap, log: str | os.PathLike) -> tuple[dict
         raise EvidenceError(f"{p}: no observations to calibrate from (no localized query in the log)")
     obs = {"row": np.concatenate(rows), "t": np.concatenate(times), "out": np.concatenate(outs),
            "bin": np.concatenate(bins), "session": np.concatenate(sess), "fold": header_fold(header),
+           "rho": header_rho(header),
            "records": len(contents.records)}
     n_out, n_bin = model.n_outcomes, (len(model.angle_edges) - 1) * (len(model.scale_edges) - 1)
     if obs["out"].max(initial=0) >= n_out or obs["bin"].max(initial=0) >= n_bin:
@@ -138,35 +140,46 @@ def e_step(log_s: np.ndarray, seg_start: np.ndarray, seg_len: np.ndarray, la: np
 
 
 def self_calibrate(pmap: PersistentMap, log: str | os.PathLike, min_count: float = 50.0, max_iter: int = 200,
-                   tol: float = 1e-6, fold: str | None = None) -> DetectionModel:
+                   tol: float = 1e-6, fold: str | None = None, prior_strength: float = 0.0,
+                   fit_hazard: bool = False) -> DetectionModel:
     """The graded outcome tables fitted by EM to LOG's looks (module doc); the returned model has
-    the log's bins, window and support test."""
+    the log's bins, window and support test. ``prior_strength`` > 0: a Dirichlet prior centred on
+    the log's own model with that many pseudo-looks per bin and class (MAP-EM), so that outcomes
+    the log cannot tell apart keep their starting rates instead of drifting. ``fit_hazard``: the
+    E-step's prior is the map's filter with its hazard scaled by one factor beta for all points,
+    fitted jointly (a map built with an uninformative prior says everything stays; with beta = 1
+    EM would explain only the clearest departures and bias the departed tables)."""
     obs, model = _log_observations(pmap, log)
     fold = fold or obs["fold"]
     order = np.lexsort((obs["t"], obs["row"]))
     row, t, out, b, sess = (obs[k][order] for k in ("row", "t", "out", "bin", "session"))
     seg_start, seg_len = _segments(row)
-    # The prior belief per look: the map's filter (prior + map-time sightings) at the look's time.
-    log_s = np.log(np.maximum(_prior_at(pmap, row, t), 1e-300))
+    # The prior belief per look: the map's filter (prior + map-time sightings) at the look's time,
+    # log p = log_ratio - beta x(t), with its hazard x scaled by beta (fitted below, or 1).
+    lr0, x = _prior_terms(pmap, row, t)
     weight = np.ones(row.size)
-    if fold == "session":
+    if fold == "session":  # as the filter folds them: n looks of a session count n / (1 + (n - 1) rho)
         key = np.char.add(np.char.add(row.astype(str), "|"), sess.astype(str))
         _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-        weight = 1.0 / cnt[inv]
+        weight = 1.0 / (1.0 + (cnt[inv] - 1) * obs["rho"])
     n_out = model.n_outcomes
     shape = (len(model.angle_edges) - 1, len(model.scale_edges) - 1)
     n_bin = int(np.prod(shape))
     th1 = np.asarray(model.p_outcome["present"], np.float64).reshape(n_out, n_bin)
     th0 = np.asarray(model.p_outcome["departed"], np.float64).reshape(n_out, n_bin)
+    start1, start0 = th1.copy(), th0.copy()
     prev = -np.inf
     it = 0
     ll = np.zeros(0)
+    beta = 1.0
     for it in range(1, max_iter + 1):
         la = weight * np.log(th1[out, b])
         lb = weight * np.log(th0[out, b])
-        gamma, ll = e_step(log_s, seg_start, seg_len, la, lb)
-        th1 = _m_step(out, b, gamma, n_out, n_bin, min_count)
-        th0 = _m_step(out, b, 1.0 - gamma, n_out, n_bin, min_count)
+        if fit_hazard:
+            beta = _best_beta(lr0, x, seg_start, seg_len, la, lb, beta)
+        gamma, ll = e_step(np.minimum(lr0 - beta * x, 0.0), seg_start, seg_len, la, lb)
+        th1 = _m_step(out, b, gamma, n_out, n_bin, min_count, start1, prior_strength)
+        th0 = _m_step(out, b, 1.0 - gamma, n_out, n_bin, min_count, start0, prior_strength)
         cur = float(ll.mean())
         if cur - prev < tol:
             break
@@ -177,8 +190,12 @@ def self_calibrate(pmap: PersistentMap, log: str | os.PathLike, min_count: float
     d.update(p_outcome={"present": np.round(np.clip(th1, RATE_LO, RATE_HI), 4).reshape(n_out, *shape).tolist(),
                         "departed": np.round(np.clip(th0, RATE_LO, RATE_HI), 4).reshape(n_out, *shape).tolist()},
              source=f"self-calibrated (EM over {Path(log).name}: {obs['records']} records, {row.size} looks at "
-                    f"{seg_start.size} points, fold {fold}, {it} iterations) from: {model.source}",
+                    f"{seg_start.size} points, fold {fold}, {it} iterations"
+                    + (f", Dirichlet prior of {prior_strength:g} looks per bin and class" if prior_strength > 0 else "")
+                    + (f", the prior's hazard x {beta:.3g}" if fit_hazard else "")
+                    + f") from: {model.source}",
              counts={"em": {"iterations": it, "log_lik_per_point": float(ll.mean()), "looks": int(row.size),
+                            "prior_strength": float(prior_strength), "hazard_scale": float(beta),
                             "points": int(seg_start.size), "effective_present": np.round(eff1.reshape(shape), 1).tolist(),
                             "effective_departed": np.round(eff0.reshape(shape), 1).tolist(),
                             "points_departed": float((1 - gamma[seg_start + seg_len - 1]).sum())}})
@@ -189,17 +206,52 @@ def self_calibrate(pmap: PersistentMap, log: str | os.PathLike, min_count: float
     return DetectionModel.from_dict(d)
 
 
-def _prior_at(pmap: PersistentMap, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """The map's filter belief at each look: exp(log_ratio - x(t)) (>= its last map-time sighting)."""
+def _prior_terms(pmap: PersistentMap, rows: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(log_ratio, x(t)) of the map's filter at each look: its belief is exp(log_ratio - x(t)) at
+    t >= its last map-time sighting (``FilterBank``'s state), x = ((t - t0) / lam)^k."""
     bank = pmap.bank
     tt = np.maximum(t, np.asarray(bank.last_time)[rows])
-    return np.asarray(bank.predict(tt, rows))
+    el = np.maximum(tt - np.asarray(bank.t0)[rows], 0.0)
+    x = (el / np.asarray(bank.lam)[rows]) ** np.asarray(bank.k)[rows]
+    return np.asarray(bank.log_ratio)[rows].astype(np.float64), x
 
 
-def _m_step(out: np.ndarray, b: np.ndarray, w: np.ndarray, n_out: int, n_bin: int, min_count: float) -> np.ndarray:
+def _best_beta(lr0: np.ndarray, x: np.ndarray, seg_start: np.ndarray, seg_len: np.ndarray, la: np.ndarray,
+               lb: np.ndarray, start: float) -> float:
+    """The hazard scale maximizing the log-likelihood of the looks given the tables (golden-section
+    search on log beta, within a factor 20 of ``start`` and [1e-3, 1e3])."""
+    def f(lg: float) -> float:
+        return float(e_step(np.minimum(lr0 - np.exp(lg) * x, 0.0), seg_start, seg_len, la, lb)[1].sum())
+
+    lo, hi = max(np.log(start) - 3.0, np.log(1e-3)), min(np.log(start) + 3.0, np.log(1e3))
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = f(a), f(b)
+    for _ in range(14):
+        if fa > fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = f(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = f(b)
+    return float(np.exp((lo + hi) / 2.0))
+
+
+def _m_step(out: np.ndarray, b: np.ndarray, w: np.ndarray, n_out: int, n_bin: int, min_count: float,
+            start: np.ndarray | None = None, strength: float = 0.0) -> np.ndarray:
+    """Outcome shares per bin from weighted counts: Laplace-smoothed, or with ``strength``
+    pseudo-looks distributed as ``start`` (MAP); a bin with < ``min_count`` looks takes the
+    overall shares (of counts plus pseudo-counts)."""
     n = np.zeros((n_out, n_bin))
     np.add.at(n, (out, b), w)
+    if strength > 0 and start is not None:
+        n = n + strength * start / start.sum(0, keepdims=True)
+    else:
+        n = n + 1.0
     tot = n.sum(0)
-    share = (n + 1.0) / (tot + n_out)
-    overall = (n.sum(1) + 1.0) / (tot.sum() + n_out)
-    return np.clip(np.where(tot >= min_count, share, overall[:, None]), RATE_LO, RATE_HI)
+    share = n / tot
+    overall = n.sum(1) / tot.sum()
+    raw = tot - (strength if strength > 0 and start is not None else n_out)
+    return np.clip(np.where(raw >= min_count, share, overall[:, None]), RATE_LO, RATE_HI)

@@ -111,7 +111,7 @@ def _recorded(rec: dict, pid: int) -> tuple:
 @pytest.mark.parametrize("fold", ["independent", "session"])
 def test_misses_from_good_views_lower_survival_as_the_closed_form_says(world, tmp_path, fold):
     pmap, views = world
-    model = DetectionModel(p_miss=P_M, p_false=P_F, **INLIER)
+    model = DetectionModel(p_miss=P_M, p_false=P_F, session_rho=1.0, **INLIER)  # rho 1: one observation per session
     up = EvidenceUpdater(pmap, tmp_path / "ev.jsonl", model, views=views, fold=fold)
     target = 30  # a wall point in the middle, seen head-on
     others = [i for i in range(len(pmap.xyz)) if i != target]
@@ -621,3 +621,24 @@ def test_a_log_killed_while_writing_its_header_starts_again(world, tmp_path):
     log.write_bytes(head[: len(head) // 2])  # killed inside the header's write
     again = EvidenceLog(log, pmap, DetectionModel(**INLIER))
     assert again.records == [] and log.read_bytes() == head
+
+
+def test_session_fold_counts_correlated_looks_by_their_design_effect(world):
+    """n looks of a session with correlation rho count as n / (1 + (n - 1) rho) independent ones:
+    three equal misses at rho = 0.25 are two misses, at rho = 0 three, at rho = 1 one."""
+    from presist.reloc.evidence import RecordFolder
+
+    pmap, views = world
+    pid = int(pmap.point_ids[3])
+    for rho, n_eff in ((0.25, 2), (0.0, 3), (1.0, 1)):
+        folder = RecordFolder(pmap.bank.copy(), pmap, "session", rho=rho)
+        for j in range(3):
+            folder.apply({"kind": "query", "image": f"m{j}", "session": "s1", "time": 1.2 * DAY, "localized": True,
+                          "detected": [], "missed": [pid], "p_miss_detected": [], "p_miss_missed": [0.6],
+                          "p_false": 0.2, "p_false_detected": [], "p_false_missed": [0.2]})
+        want = pmap.bank.copy()
+        for _ in range(n_eff):
+            want.update(3, False, 1.2 * DAY, 0.6, 0.2)
+        assert float(folder.bank.predict(3 * DAY, 3)) == pytest.approx(float(want.predict(3 * DAY, 3)), rel=1e-9), rho
+    with pytest.raises(EvidenceError, match="rho"):
+        RecordFolder(pmap.bank.copy(), pmap, "session", rho=1.5)

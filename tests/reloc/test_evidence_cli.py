@@ -107,6 +107,9 @@ def test_calibrate_writes_a_model_the_map_then_uses(tiny):
     po = {k: np.asarray(v) for k, v in model.p_outcome.items()}
     assert po["present"].shape == (model.n_outcomes, 3, 3) and np.allclose(po["present"].sum(0), 1.0, atol=0.01)
     assert DetectionModel.of_map(PersistentMap.load(root / "map_cal")) == model
+    # the correlation of consecutive looks within a session, which the log's session fold uses
+    assert model.session_rho is None or 0.0 <= model.session_rho <= 1.0
+    assert model.counts["session_rho_pairs"] >= 0
     assert model.offset_edges == DetectionModel().offset_edges  # the built-in model's offset bins
     # Other offset bins (or none): the outcome tables follow them.
     for arg, edges in (("1.5", [1.5]), ("", [])):

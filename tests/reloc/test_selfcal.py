@@ -109,3 +109,22 @@ def test_self_calibration_needs_outcomes_and_a_graded_log(tmp_path):
     EvidenceLog(inl, pmap, DetectionModel(detector="inlier")).close()
     with pytest.raises(EvidenceError, match="graded"):
         self_calibrate(pmap, inl)
+
+
+def test_the_hazard_scale_is_fitted_when_the_maps_prior_is_wrong(tmp_path):
+    """Looks simulated with departures 5x as fast as the map's prior says: with the prior as is EM
+    explains too few departures; fitting one hazard factor finds about 5^k and the true tables."""
+    rng = np.random.default_rng(3)
+    pmap = _world(3000)
+    truth = _model(PRESENT, DEPARTED)
+    fast = _world(3000)
+    fast.bank = FilterBank(pmap.bank.k, pmap.bank.lam / 5.0, 0.0)  # the world's true law
+    fast.lam = fast.bank.lam
+    T = _simulated_log(tmp_path / "ev.jsonl", fast, truth, truth, rng)
+    got = self_calibrate(pmap, tmp_path / "ev.jsonl", fit_hazard=True)
+    em = got.counts["em"]
+    assert em["hazard_scale"] == pytest.approx(5.0 ** float(pmap.bank.k[0]), rel=0.3)
+    assert em["points_departed"] == pytest.approx(float((T <= 10 * DAY).sum()), rel=0.15)
+    np.testing.assert_allclose(np.asarray(got.p_outcome["departed"])[:, 0, 0], DEPARTED, atol=0.03)
+    plain = self_calibrate(pmap, tmp_path / "ev.jsonl")
+    assert plain.counts["em"]["points_departed"] < em["points_departed"]
