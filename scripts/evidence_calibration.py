@@ -36,7 +36,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from presist.mapping import Dataset, PersistentMap
+    from presist.mapping import PersistentMap
+    from presist.mapping.dataset import Dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
