@@ -17,6 +17,7 @@ import pytest
 from tests.tiny_map import tiny_map
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1"}
+RUN_FIELDS = ("run_query", "map_load")
 
 
 def _presist(*args: str, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -30,9 +31,11 @@ def _localize(mapdir: Path, ds: Path, out: Path, log: Path, cache: Path, env: di
 
 
 def _rows(path: Path) -> list[dict]:
-    """results.jsonl rows without their timings (all else must match to the bit)."""
+    """results.jsonl rows without their timings and what describes the run rather than the query
+    (its position in the run, the map's load cost on a run's first query): all else must match to
+    the bit."""
     rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    return sorted(({k: v for k, v in r.items() if not k.startswith("time_")} for r in rows),
+    return sorted(({k: v for k, v in r.items() if not k.startswith("time_") and k not in RUN_FIELDS} for r in rows),
                   key=lambda r: (r["time"], r["image"]))
 
 
