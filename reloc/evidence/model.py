@@ -43,6 +43,8 @@ def _shipped(key: str) -> Any:
     doc = _shipped_doc()
     if key == "offset_edges" and key not in doc:
         return []  # a built-in model from before the offset bins
+    if key in ("support", "session_rho") and key not in doc:
+        return None  # a built-in model from before the support test / the measured correlation
     return copy.deepcopy(doc[key])  # a fresh copy: a model's tables are its own
 
 
@@ -52,6 +54,20 @@ def _shipped(key: str) -> Any:
 # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
 INLIER_P_MISS = [[0.6243, 0.7882, 0.7342], [0.8689, 0.9454, 0.9757], [0.928, 0.9876, 0.9959]]
 INLIER_P_FALSE = 0.0743
+
+
+SUPPORT_KEYS = ("radius_px", "depth_tol")
+
+
+def check_support(sup: Any) -> dict[str, Any]:
+    """A valid support-test config (see DetectionModel.support) or an EvidenceError naming the field."""
+    if not isinstance(sup, dict) or set(sup) != set(SUPPORT_KEYS):
+        raise EvidenceError(f"detection model: support must be null or {{{', '.join(map(repr, SUPPORT_KEYS))}}}, "
+                            f"got {sup!r}")
+    out = {"radius_px": float(sup["radius_px"]), "depth_tol": float(sup["depth_tol"])}
+    if not (out["radius_px"] > 0 and 0 <= out["depth_tol"] < 1):
+        raise EvidenceError(f"detection model: support needs radius_px > 0 and depth_tol in [0, 1), got {sup!r}")
+    return out
 
 
 @dataclass
@@ -105,6 +121,17 @@ class DetectionModel(DictConfig):
     # offset, read from map.json / log headers / files without this field).
     offset_edges: list[float] = field(default_factory=lambda: _shipped("offset_edges"))
     p_outcome: dict[str, Any] | None = field(default_factory=lambda: _shipped("p_outcome"))
+    # The support test of the search after the pose (``detect.supported``): {"radius_px",
+    # "depth_tol"}; an expected-visible point (not an inlier) is searched for -- and can be
+    # missed -- only when no map point projecting within radius_px of it is nearer than
+    # (1 - depth_tol) x its depth. None: every expected-visible point (models calibrated before
+    # the test). The rates are calibrated with the test in place.
+    support: dict[str, Any] | None = field(default_factory=lambda: _shipped("support"))
+    # The correlation of the recorded kind (detection / miss) of consecutive looks at a present
+    # point within one session (``presist calibrate``); the log's session fold counts a session's n
+    # looks as n / (1 + (n - 1) rho) independent ones (``fold``). None: 1, one effective
+    # observation per session (models calibrated before it was measured).
+    session_rho: float | None = field(default_factory=lambda: _shipped("session_rho"))
 
     @classmethod
     def from_dict(cls, d: Any) -> DetectionModel:
@@ -115,16 +142,25 @@ class DetectionModel(DictConfig):
         # A stored model from before the offset bins: its outcome tables have none.
         if isinstance(d, dict) and "offset_edges" not in d:
             d = {**d, "offset_edges": []}
+        # ... from before the support test: calibrated over every miss; before the correlation.
+        if isinstance(d, dict) and "support" not in d:
+            d = {**d, "support": None}
+        if isinstance(d, dict) and "session_rho" not in d:
+            d = {**d, "session_rho": None}
         return super().from_dict(d)
 
     @classmethod
     def inlier_default(cls) -> DetectionModel:
         """The built-in calibration of the old detector (detection = inlier only)."""
         return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
-                   offset_edges=[],
+                   offset_edges=[], support=None, session_rho=None,
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
 
     def __post_init__(self) -> None:
+        if self.support is not None:
+            self.support = check_support(self.support)
+        if self.session_rho is not None and not 0.0 <= float(self.session_rho) <= 1.0:
+            raise EvidenceError(f"detection model: session_rho must be in [0, 1] (a correlation), got {self.session_rho!r}")
         if self.detector not in DETECTORS:
             raise EvidenceError(f"detection model: detector must be one of {DETECTORS}, got {self.detector!r}")
         if not self.radius_px > 0:
