@@ -17,8 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from presist.mapping.dataset import Dataset, DatasetError, load
 from presist.persistence.atomic import atomic_write_text
@@ -28,6 +30,7 @@ from presist.persistence.lang.client import ClientConfig, LangError, api_key_fro
 from presist.persistence.lang.durations import DurationError, format_duration, parse_duration
 from presist.persistence.lang.pipeline import DEFAULT_HORIZONS_S, SOURCES, LangConfig, MaskItem, RunResult, predict
 from presist.persistence.lang.views import ViewOptions
+from presist.persistence.priors_file import PriorRecord
 
 __all__ = ["add_arguments", "iter_mask_items", "run", "select_images"]
 
@@ -93,6 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser, source: str = "lang") -> None
     c.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     c.add_argument("--refresh", action="store_true", help="ask again even when an answer is cached")
     c.add_argument("--failures", metavar="PATH", help="failed masks (default <out>.failures.jsonl)")
+    from presist.mapping.priors_ray import add_ray_arguments  # no ray import: only the options
+
+    add_ray_arguments(parser, "lang")
 
 
 def select_images(ds: Dataset, names: list[str] | None) -> list[str]:
@@ -122,6 +128,123 @@ def iter_mask_items(ds: Dataset, names: list[str]) -> Iterator[MaskItem]:
         image = ds.load_image(name)
         for mid in sorted(inst):
             yield MaskItem(name, image, ids == mid, int(mid), inst[mid].label or None)
+
+
+# ----------------------------------------------------------------------------- Ray
+
+RAY_FLUSH_EVERY_S = 10.0
+
+
+class LangActor:
+    """One slot on one VLM server: runs the serial pipeline on batches of images."""
+
+    def __init__(self, dataset: str, client: dict[str, Any], config: dict[str, Any], source: str,
+                 cache_dir: str | None):
+        from presist.persistence.lang.cache import ResponseCache
+
+        self.ds = load(dataset)
+        self.client, self.config, self.source = client, config, source
+        self.cache = None if cache_dir is None else ResponseCache(cache_dir)
+
+    def predict(self, names: list[str]) -> dict[str, Any]:
+        from presist.persistence.lang.client import ClientConfig
+        from presist.persistence.lang.pipeline import LangConfig, predict
+
+        total = sum(len(self.ds.instances(n)) for n in names)
+        res = predict(iter_mask_items(self.ds, names), ClientConfig(**self.client), self.cache,
+                      LangConfig.from_any(self.config), source=self.source, total=total, progress=False)
+        return {"names": names,
+                "records": [PriorRecord(p.image_name, p.mask_id, p.q25, p.q75, self.source, p.confidence, p.extra)
+                            for p in res.predictions],
+                "failures": [f.to_json() for f in res.failures], "stats": res.stats.to_json()}
+
+
+def lang_priors_ray(ds_root: str | Path, names: list[str], out: Path, address: str, endpoints: list[str],
+                    client: dict[str, Any], config: dict[str, Any], source: str, cache_dir: str | None,
+                    actors_per_server: int = 1, batch_images: int = 4, flush_every_s: float = RAY_FLUSH_EVERY_S,
+                    log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The lang priors of ``names`` on a Ray cluster: (records written to ``out``, failures, summed stats).
+
+    Resume: images whose every mask is in ``out`` from this source, model and prompt version are not
+    asked again (the answer cache makes the others cheap too)."""
+    import ray
+
+    from presist.mapping.priors_ray import Collector
+    from presist.mapping.ray_cluster import connect
+    from presist.persistence.priors_file import PriorsFileError, read_priors
+
+    t0 = time.perf_counter()
+    ds = load(ds_root)
+    keys = [(n, int(m)) for n in names for m in sorted(ds.instances(n))]
+    order = {k: j for j, k in enumerate(keys)}
+    old: list[PriorRecord] = []
+    if out.exists():
+        try:
+            old = read_priors(out, known=set(keys))
+        except PriorsFileError:
+            old = []
+        ok = [r for r in old if r.source == source and r.extra.get("model") == config["model"]
+              and r.extra.get("prompt_version") == PROMPT_VERSION]
+        if len(ok) < len(old):
+            log(f"{source}: {len(old) - len(ok)} line(s) of {out} are from another source, model or prompt version; "
+                "asking again")
+        by: dict[str, list[PriorRecord]] = {}
+        for r in ok:
+            by.setdefault(r.image, []).append(r)
+        old = [r for n in names if n in by and len(by[n]) == len(ds.instances(n)) for r in by[n]]
+    col = Collector(out, old, order, flush_every_s)
+    todo = [n for n in names if n not in col.by_image]
+    if col.by_image:
+        log(f"{source}: {len(col.by_image)} images already in {out}, {len(todo)} to go")
+    connect(address)
+    per_server = max(1, int(config.get("concurrency", 8)) // max(1, actors_per_server))
+    Actor = ray.remote(num_cpus=0.25, max_restarts=-1, max_task_retries=-1)(LangActor)
+    actors = []
+    for url in endpoints:
+        for _ in range(max(1, actors_per_server)):
+            actors.append(Actor.remote(str(ds.root), {**client, "base_url": url, "max_connections": per_server},
+                                       {**config, "concurrency": per_server}, source, cache_dir))
+    batches = [todo[i:i + max(1, batch_images)] for i in range(0, len(todo), max(1, batch_images))]
+    failures: list[dict[str, Any]] = []
+    stats: dict[str, float] = {}
+    busy: dict[Any, int] = {}  # object ref -> actor index
+    load_of = [0] * len(actors)
+    it = iter(batches)
+    try:
+        while True:
+            while len(busy) < 2 * len(actors):  # at most two batches queued per actor
+                b = next(it, None)
+                if b is None:
+                    break
+                a = min(range(len(actors)), key=lambda i: load_of[i])
+                busy[actors[a].predict.remote(b)] = a
+                load_of[a] += 1
+            if not busy:
+                break
+            ready, _ = ray.wait(list(busy), num_returns=1)
+            for ref in ready:
+                load_of[busy.pop(ref)] -= 1
+                got = ray.get(ref)
+                per: dict[str, list[PriorRecord]] = {n: [] for n in got["names"]}
+                for r in got["records"]:
+                    per[r.image].append(r)
+                failed = {f["image"] for f in got["failures"]}
+                for n, recs in per.items():
+                    if n not in failed and recs:
+                        col.add(n, recs)
+                    elif recs:  # an image with some failed masks: keep its priors, redo it on a rerun
+                        col.by_image.setdefault(n, recs)
+                failures += got["failures"]
+                for k, v in got["stats"].items():
+                    if isinstance(v, (int, float)):
+                        stats[k] = stats.get(k, 0) + v
+    finally:
+        col.flush()
+        for a in actors:
+            ray.kill(a)
+    stats["wall_s"] = time.perf_counter() - t0
+    return {"records": col.records(), "failures": failures, "stats": stats, "duplicates": col.duplicates,
+            "asked_images": len(todo), "servers": len(endpoints), "actors": len(actors)}
 
 
 def _write_failures(path: Path, result: RunResult) -> None:
@@ -176,6 +299,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     failures_path = Path(args.failures) if args.failures else Path(str(out) + ".failures.jsonl")
     cache = None if args.no_cache else ResponseCache(default_cache_dir(args.cache))
+    if getattr(args, "ray", None):
+        return _run_ray(args, prog, ds, names, out, failures_path, cfg, client_cfg, cache, source)
+    if "," in args.endpoint:
+        return fail(f"--endpoint {args.endpoint!r}: several servers (comma separated) need --ray")
     try:
         result = predict(iter_mask_items(ds, names), client_cfg, cache, cfg, source=source, total=total)
     except LangError as e:
@@ -203,6 +330,36 @@ def run(args: argparse.Namespace) -> int:
     line += ", no cache)" if cache is None else f", cache {cache.root})"
     print(line)
     return 1 if result.failures else 0
+
+
+def _run_ray(args: argparse.Namespace, prog: str, ds: Dataset, names: list[str], out: Path, failures_path: Path,
+             cfg: LangConfig, client_cfg: ClientConfig, cache: ResponseCache | None, source: str) -> int:
+    import dataclasses
+
+    from presist.mapping.ray_cluster import RayUnavailableError
+
+    endpoints = [u.strip() for u in args.endpoint.split(",") if u.strip()]
+    client = {f.name: getattr(client_cfg, f.name) for f in dataclasses.fields(client_cfg)}
+    config = cfg.to_dict() if hasattr(cfg, "to_dict") else dataclasses.asdict(cfg)
+    try:
+        got = lang_priors_ray(ds.root, names, out, args.ray, endpoints, client, config, source,
+                              None if cache is None else str(cache.root), args.ray_actors_per_server, args.ray_batch)
+    except (LangError, RayUnavailableError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    fails = got["failures"]
+    if fails:
+        atomic_write_text(failures_path, "".join(json.dumps(f) + "\n" for f in fails))
+    elif failures_path.exists():
+        failures_path.unlink()
+    st = got["stats"]
+    line = (f"{prog}: {len(got['records'])} masks in {out} ({got['asked_images']} images asked on {got['servers']} "
+            f"server(s), {got['actors']} Ray actors); {len(fails)} failed; {int(st.get('chat_sent', 0))} chat requests "
+            f"sent, {int(st.get('chat_cached', 0))} answers from cache; {st['wall_s']:.1f} s")
+    if fails:
+        line += f"; failures → {failures_path}"
+    print(line)
+    return 1 if fails else 0
 
 
 def main(argv: list[str] | None = None) -> int:

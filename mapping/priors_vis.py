@@ -86,6 +86,22 @@ def checkpoint_id(path: str | Path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:16]
 
 
+def resume_records(out: Path, keys: list[tuple[str, int]], cid: str,
+                   log: Callable[[str], None] = print) -> list[PriorRecord]:
+    """What ``out`` already holds from checkpoint ``cid`` for these masks (a resumed run keeps it)."""
+    if not out.exists():
+        return []
+    try:
+        old = read_priors(out, known=set(keys))
+    except PriorsFileError:
+        return []
+    if old and all(r.source == "vis" and r.extra.get("checkpoint") == cid for r in old):
+        return old
+    if old:
+        log(f"vis: {out} holds priors of another source or checkpoint; predicting all images again")
+    return []
+
+
 def predict_dataset(dataset: str | Path, out: str | Path, checkpoint: str | Path | None = None, role: str = "map",
                     weights: str | None = None, device: str | None = None, progress: bool = True,
                     log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -105,17 +121,7 @@ def predict_dataset(dataset: str | Path, out: str | Path, checkpoint: str | Path
     pred = VisPredictor(ckpt, weights=weights, device=device)
     cid = checkpoint_id(ckpt)
     out = Path(out)
-    records: list[PriorRecord] = []
-    if out.exists():
-        # Resume: keep what this checkpoint already predicted for this dataset's masks.
-        try:
-            old = read_priors(out, known=set(keys))
-        except PriorsFileError:
-            old = []
-        if old and all(r.source == "vis" and r.extra.get("checkpoint") == cid for r in old):
-            records = old
-        elif old:
-            log(f"vis: {out} holds priors of another source or checkpoint; predicting all images again")
+    records = resume_records(out, keys, cid, log)
     done = {r.image for r in records}
     todo = [n for n in names if n not in done]
     if done:
@@ -160,6 +166,111 @@ def train_on_datasets(datasets: list[str], priors: list[str], out: str | Path, m
     return train(images, out, cfg, train_cfg, device=device, progress=progress, log=log, provenance=prov)
 
 
+# ------------------------------------------------------------------------------------ Ray
+
+RAY_FLUSH_EVERY_S = 10.0
+
+
+class VisActor:
+    """One model per actor (Ray Data's ``map_batches`` callable class): image names in, one row per mask out."""
+
+    def __init__(self, dataset: str, checkpoint: str, weights: str | None, device: str | None, threads: int,
+                 checkpoint_id: str):
+        import torch
+
+        from presist.persistence.vis.infer import VisPredictor
+
+        torch.set_num_threads(max(1, threads))
+        self.ds = load(dataset)
+        self.pred = VisPredictor(checkpoint, weights=weights, device=device)
+        self.cid = checkpoint_id
+
+    def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        cols: dict[str, list[Any]] = {k: [] for k in ("image", "mask_id", "q25", "q75", "confidence", "model_s")}
+        for name in (str(n) for n in batch["image"]):
+            labels, ids = _ids_with_pixels(self.ds, name)
+            t0 = time.perf_counter()
+            p = self.pred.predict(name, _rgb(self.ds, name), labels, ids)
+            dt = time.perf_counter() - t0
+            n = len(p.mask_ids)
+            cols["image"] += [name] * n
+            cols["mask_id"] += [int(m) for m in p.mask_ids]
+            cols["q25"] += [float(v) for v in p.q25]
+            cols["q75"] += [float(v) for v in p.q75]
+            cols["confidence"] += [float(v) for v in p.confidence]
+            cols["model_s"] += [dt / max(n, 1)] * n
+        return {k: np.asarray(v) for k, v in cols.items()}
+
+
+def vis_priors_ray(dataset: str | Path, out: str | Path, address: str, checkpoint: str | Path | None = None,
+                   role: str = "map", weights: str | None = None, device: str | None = None,
+                   threads: int | None = None, workers: int | None = None, batch_images: int = 4,
+                   flush_every_s: float = RAY_FLUSH_EVERY_S, progress: bool = True,
+                   log: Callable[[str], None] = print) -> dict[str, Any]:
+    """:func:`presist.mapping.priors_vis.predict_dataset` on a Ray cluster (same file, same resume)."""
+    import ray
+
+    from presist.mapping.priors_ray import Collector
+    from presist.mapping.ray_cluster import connect
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT
+
+    t0 = time.perf_counter()
+    ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    ds = load(dataset)
+    keys = ds.mask_keys(None if role == "all" else role)
+    if not keys:
+        raise ValueError(f"no instance masks in the {role} images of {ds.root} (masks/<image>.png + masks/<image>.json)")
+    names = list(dict.fromkeys(k[0] for k in keys))
+    cid = checkpoint_id(ckpt)
+    out = Path(out)
+    records = resume_records(out, keys, cid, log)
+    done = {r.image for r in records}
+    todo = [n for n in names if n not in done]
+    if done:
+        log(f"vis: {len(done)} images already in {out}, {len(todo)} to go")
+    order = {k: j for j, k in enumerate(keys)}
+    col = Collector(out, records, order, flush_every_s)
+    info = connect(address, log=log if progress else None)
+    threads = max(1, threads or 1)
+    use_gpu = info.gpus > 0 and device != "cpu"
+    n_act = workers or (int(info.gpus) if use_gpu else max(1, int(info.cpus) // threads))
+    n_act = max(1, min(n_act, len(todo) or 1))
+    t_model = 0.0
+    if todo:
+        from ray.data import DataContext
+
+        import logging
+
+        ctx = DataContext.get_current()
+        ctx.enable_progress_bars = bool(progress)
+        ctx.verbose_progress = False
+        logging.getLogger("ray.data").setLevel(logging.WARNING)  # its per-operator INFO lines, not ours
+        items = ray.data.from_items([{"image": n} for n in todo], override_num_blocks=max(1, len(todo) // max(batch_images, 1)))
+        # ``num_cpus``: the actor's torch threads; one GPU per actor when there are GPUs.
+        res = items.map_batches(
+            VisActor, batch_size=max(1, batch_images), concurrency=n_act,
+            fn_constructor_kwargs={"dataset": str(ds.root), "checkpoint": str(ckpt), "weights": weights,
+                                   "device": device if not use_gpu else (device or "cuda"), "threads": threads,
+                                   "checkpoint_id": cid},
+            num_cpus=threads, num_gpus=1 if use_gpu else 0)  # Ray Data restarts a dead actor, reruns its batch
+        for b in res.iter_batches(batch_size=None, batch_format="numpy"):
+            per: dict[str, list[PriorRecord]] = {}
+            for name, m, a, q, c, s in zip(b["image"], b["mask_id"], b["q25"], b["q75"], b["confidence"],
+                                           b["model_s"]):
+                per.setdefault(str(name), []).append(
+                    PriorRecord(str(name), int(m), float(a), float(q), "vis", float(c), {"checkpoint": cid}))
+                t_model += float(s)
+            for name, recs in per.items():
+                col.add(name, recs)
+    col.flush()
+    missing = [n for n in names if n not in col.by_image]
+    if missing:
+        raise RuntimeError(f"vis --ray: {len(missing)} image(s) came back without priors, first {missing[0]}")
+    return {"masks": sum(len(v) for v in col.by_image.values()), "images": len(names), "predicted_images": len(todo),
+            "model_s": t_model, "seconds": time.perf_counter() - t0, "checkpoint": str(ckpt),
+            "device": ("cuda" if use_gpu else "cpu") + f" x{n_act} Ray actors", "duplicates": col.duplicates}
+
+
 # ------------------------------------------------------------------------------------ CLI
 
 
@@ -181,6 +292,9 @@ def _add_priors_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=ROLES, default="map", help="masks of which images (default: map)")
     p.add_argument("--device", help="torch device (default: cuda when present, else cpu)")
     p.add_argument("--threads", type=int, metavar="N", help=THREADS_HELP)
+    from presist.mapping.priors_ray import add_ray_arguments  # no ray import: only the options
+
+    add_ray_arguments(p, "vis")
 
 
 def _add_train_arguments(t: argparse.ArgumentParser) -> None:
@@ -284,6 +398,8 @@ def run(args: argparse.Namespace) -> int:
     from presist.persistence.vis.model import VisError
 
     action = getattr(args, "vis_command", None)
+    if getattr(args, "ray", None) and action != "train":
+        return _run_ray(args, prog="presist priors vis" if action is None else "presist vis predict")
     if getattr(args, "threads", None):
         import torch
 
@@ -314,6 +430,23 @@ def run(args: argparse.Namespace) -> int:
     print(f"{prog}: {info['masks']} masks of {info['images']} {args.role} images → {args.out} "
           f"(checkpoint {info['checkpoint']}, {info['device']}; {info['predicted_images']} images predicted, "
           f"{1000 * info['model_s'] / n_img:.0f} ms per image; predictor time {info['seconds']:.2f} s)")
+    return 0
+
+
+def _run_ray(args: argparse.Namespace, prog: str) -> int:
+    from presist.mapping.ray_cluster import RayUnavailableError
+    from presist.persistence.vis.model import VisError
+
+    try:
+        info = vis_priors_ray(args.dataset, args.out, args.ray, args.checkpoint, args.role, args.weights, args.device,
+                              threads=args.threads, workers=args.ray_workers, batch_images=args.ray_batch)
+    except (VisError, DatasetError, PriorsFileError, ValueError, RayUnavailableError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    n_img = max(info["predicted_images"], 1)
+    print(f"{prog}: {info['masks']} masks of {info['images']} {args.role} images → {args.out} "
+          f"(checkpoint {info['checkpoint']}, {info['device']}; {info['predicted_images']} images predicted, "
+          f"{1000 * info['model_s'] / n_img:.0f} ms per image in the actors; {info['seconds']:.2f} s)")
     return 0
 
 
