@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from presist.mapping.ray_cluster import RayUnavailableError
+
 from .localize import LocalizeConfig, LocalizeError
 from .matching import MatchConfig
 from .pruning import PruneConfig
@@ -79,6 +81,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .evidence.updater import add_localize_arguments
 
     add_localize_arguments(parser)
+    add_ray_arguments(parser)
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    from presist.mapping.ray_cluster import add_ray_argument  # no ray import: only the option
+
+    g = parser.add_argument_group("Ray (queries sharded over a cluster's workers)")
+    add_ray_argument(g, "the map goes once into the object store; the same lines as without it")
+    g.add_argument("--ray-workers", type=int, metavar="N",
+                   help="localizer actors (default: the cluster's CPUs; each loads the map once)")
+    g.add_argument("--ray-shard", type=int, metavar="N", help="queries per task (default: about 4 tasks per actor)")
 
 
 def add_correspondence_arguments(parser: argparse.ArgumentParser) -> None:
@@ -130,8 +143,10 @@ def run(args: argparse.Namespace) -> int:
                                 "with --correspondences / --hloc")
         # Evidence updates change the map after each query: those runs stay serial, in time order.
         workers = 1 if evidence is not None else args.workers
-        got = run_correspondences(args, conf)  # --correspondences / --hloc: another matcher's matches
-        if got is not None:
+        got = run_correspondences(args, conf) if not getattr(args, "ray", None) else None
+        if getattr(args, "ray", None):
+            rows = run_ray(args, conf, evidence)
+        elif got is not None:  # --correspondences / --hloc: another matcher's matches
             rows, conf = got
         else:
             rows = localize_to_file(args.map, args.dataset, args.out, conf, args.images,
@@ -142,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
 
                 draw_extremes(args.map, args.dataset, args.out, conf, rows, args.viz,
                               feature_cache=args.feature_cache)
-    except (DatasetError, LocalizeError, ValueError) as e:
+    except (DatasetError, LocalizeError, ValueError, RayUnavailableError) as e:
         if getattr(args, "verbose", False):
             raise
         print(f"presist localize: {e}", file=sys.stderr)
@@ -182,6 +197,22 @@ def _latency_text(rows: list[dict[str, Any]]) -> str:
     if lat["map_load_s"] is not None:
         parts.append(f"map load {lat['map_load_s']:.2f} s")
     return (", " + ", ".join(parts)) if parts else ""
+
+
+def run_ray(args: argparse.Namespace, conf: LocalizeConfig, evidence: Any) -> list[dict[str, Any]]:
+    """``--ray ADDRESS``: ``reloc.ray_localize`` (``reloc.ray_update`` with ``--update``)."""
+    if args.correspondences is not None or args.hloc is not None:
+        raise LocalizeError("--ray shards presist's own matching; given correspondences (--correspondences / --hloc) "
+                            "run without it")
+    if getattr(args, "viz", 0):
+        raise LocalizeError("--viz draws from this process: run it without --ray (the results file is the same)")
+    if evidence is not None:
+        raise LocalizeError("--update with --ray is not available yet: run --update without --ray (serial, in time order)")
+    from .ray_localize import localize_to_file_ray
+
+    return localize_to_file_ray(args.map, args.dataset, args.out, args.ray, conf, args.images,
+                                workers=args.ray_workers, shard_size=args.ray_shard,
+                                feature_cache=args.feature_cache, log=print)
 
 
 def run_correspondences(args: argparse.Namespace,
