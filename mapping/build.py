@@ -166,8 +166,11 @@ def build_map(
     work: str | os.PathLike | None = None,
     verbose: bool = False,
     log: Callable[[str], None] = print,
+    ray: str | None = None,
 ) -> PersistentMap:
-    """Build MAPDIR ``out`` from the dataset's map images; returns the loaded map."""
+    """Build MAPDIR ``out`` from the dataset's map images; returns the loaded map.
+
+    ``ray``: a Ray cluster address for the feature extraction (``mapping.ray_extract``)."""
     cfg = MapConfig.from_any(config)
     t_total = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else load(dataset)
@@ -194,7 +197,7 @@ def build_map(
         log(f"{len(without)} of {len(map_keys)} map masks have no line in {priors} and do not vote "
             f"(first: {without[0][0]} mask {without[0][1]})")
 
-    sfm = run_sfm(ds, images, work, cfg.sfm, verbose=verbose, log=log)
+    sfm = run_sfm(ds, images, work, cfg.sfm, verbose=verbose, log=log, ray=ray)
     timings.update(sfm.timings)
     rec = sfm.reconstruction
 
@@ -355,9 +358,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f"persistence filter: missed-detection probability of a map observation ({MapConfig.p_miss:g})")
     p.add_argument("--p-false", type=float, default=MapConfig.p_false,
                    help=f"persistence filter: false-alarm probability ({MapConfig.p_false:g})")
+    from presist.mapping.ray_cluster import add_ray_argument  # no ray import: only the option
+
+    add_ray_argument(parser.add_argument_group("Ray"), "the feature extraction runs as Ray tasks (the same database)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from presist.mapping.ray_cluster import RayUnavailableError
     from presist.mapping.sfm import quiet_colmap
 
     verbose = bool(getattr(args, "verbose", False))
@@ -384,8 +391,9 @@ def run(args: argparse.Namespace) -> int:
                 sift=sift,
             ),
         )
-        pmap = build_map(args.dataset, args.out, args.priors, cfg, args.work, verbose=verbose)
-    except (DatasetError, BuildError, SfMError, ValueError) as e:
+        pmap = build_map(args.dataset, args.out, args.priors, cfg, args.work, verbose=verbose,
+                         ray=getattr(args, "ray", None))
+    except (DatasetError, BuildError, SfMError, ValueError, RayUnavailableError) as e:
         print(f"presist map: error: {e}", file=sys.stderr)
         return 2
     m = pmap.meta

@@ -254,9 +254,12 @@ def order_new_images(db_path: Path, names: Sequence[str]) -> int:
 
 
 def extract(
-    ds: Dataset, images: Sequence[ImageRecord], work: Path, config: SfMConfig, reused: list[str]
+    ds: Dataset, images: Sequence[ImageRecord], work: Path, config: SfMConfig, reused: list[str],
+    ray: str | None = None,
 ) -> dict[str, int]:
-    """SIFT for every image not yet in the database; returns dataset -> COLMAP camera ids."""
+    """SIFT for every image not yet in the database; returns dataset -> COLMAP camera ids.
+
+    ``ray``: a cluster address (``mapping.ray_extract``: the same database, SIFT as Ray tasks)."""
     db_path = work / "database.db"
     state_path = work / "work.json"
     sift = resolve_conf(config.sift)
@@ -284,6 +287,20 @@ def extract(
         for im in todo:
             groups.setdefault(im.camera, []).append(im.name)
         bar = _tqdm(total=len(todo), desc="SIFT", unit="img")
+        if ray is not None:
+            from presist.mapping.ray_extract import extract_features_ray
+
+            chunks = []
+            for cam_id, names in groups.items():
+                cam = ds.cameras[cam_id]
+                chunk = max(4, math.ceil(len(names) / 20))  # the serial run's chunks: the same cameras
+                params = (",".join(repr(float(v)) for v in colmap_params(cam)) if cam.params is not None else "")
+                reader_doc = {"camera_model": cam.model, "camera_params": params,
+                              "default_focal_length_factor": config.default_focal_length_factor}
+                chunks += [(cam_id, names[i : i + chunk], reader_doc) for i in range(0, len(names), chunk)]
+            extract_features_ray(ray, db_path, ds.root / "images", chunks, sift, config.num_threads, camera_ids,
+                                 on_chunk=lambda names: bar.update(len(names)))
+            groups = {}
         for cam_id, names in groups.items():
             cam = ds.cameras[cam_id]
             chunk = max(4, math.ceil(len(names) / 20))  # a few calls so the bar moves
@@ -911,8 +928,11 @@ def run_sfm(
     config: SfMConfig | Mapping[str, Any] | None = None,
     verbose: bool = False,
     log: Callable[[str], None] = print,
+    ray: str | None = None,
 ) -> SfMResult:
-    """Features, matching and incremental mapping of ``images``; resumes from ``work``."""
+    """Features, matching and incremental mapping of ``images``; resumes from ``work``.
+
+    ``ray``: extract the SIFT on that Ray cluster (``mapping.ray_extract``; the same database)."""
     cfg = SfMConfig.from_any(config)
     quiet_colmap(verbose)
     if len(images) < 2:
@@ -923,7 +943,7 @@ def run_sfm(
     timings: dict[str, float] = {}
 
     t = time.perf_counter()
-    camera_ids = extract(ds, images, work, cfg, reused)
+    camera_ids = extract(ds, images, work, cfg, reused, ray=ray)
     timings["sift_s"] = time.perf_counter() - t
 
     notes: list[str] = []
