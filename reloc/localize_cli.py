@@ -92,6 +92,9 @@ def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--ray-workers", type=int, metavar="N",
                    help="localizer actors (default: the cluster's CPUs; each loads the map once)")
     g.add_argument("--ray-shard", type=int, metavar="N", help="queries per task (default: about 4 tasks per actor)")
+    g.add_argument("--ray-window", type=float, metavar="S",
+                   help="with --update: queries of a window of S seconds (default 3600) localize against the map as "
+                        "of the window's start, their evidence merged into the log in time order (reloc.ray_update)")
 
 
 def add_correspondence_arguments(parser: argparse.ArgumentParser) -> None:
@@ -207,7 +210,11 @@ def run_ray(args: argparse.Namespace, conf: LocalizeConfig, evidence: Any) -> li
     if getattr(args, "viz", 0):
         raise LocalizeError("--viz draws from this process: run it without --ray (the results file is the same)")
     if evidence is not None:
-        raise LocalizeError("--update with --ray is not available yet: run --update without --ray (serial, in time order)")
+        from .ray_update import localize_update_ray
+
+        return localize_update_ray(args, conf)
+    if getattr(args, "ray_window", None) is not None:
+        raise LocalizeError("--ray-window applies to --update runs")
     from .ray_localize import localize_to_file_ray
 
     return localize_to_file_ray(args.map, args.dataset, args.out, args.ray, conf, args.images,
