@@ -248,7 +248,7 @@ def vis_priors_ray(dataset: str | Path, out: str | Path, address: str, checkpoin
         items = ray.data.from_items([{"image": n} for n in todo], override_num_blocks=max(1, len(todo) // max(batch_images, 1)))
         # ``num_cpus``: the actor's torch threads; one GPU per actor when there are GPUs.
         res = items.map_batches(
-            VisActor, batch_size=max(1, batch_images), concurrency=n_act,
+            VisActor, batch_size=max(1, batch_images), compute=ray.data.ActorPoolStrategy(size=n_act),
             fn_constructor_kwargs={"dataset": str(ds.root), "checkpoint": str(ckpt), "weights": weights,
                                    "device": device if not use_gpu else (device or "cuda"), "threads": threads,
                                    "checkpoint_id": cid},

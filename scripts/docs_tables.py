@@ -593,6 +593,101 @@ def bench_query(ctx: Ctx, args: list[str]) -> str:
     return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+# ----------------------------------------------------------------------------- Ray (docs/ray.md)
+
+# Inputs of the model on paper that this machine cannot measure (no GPU, no cluster, no VLM server):
+# each is shown as an assumption beside the measured figures it is combined with.
+RAY_ASSUMED = {
+    "vis_gpu_s_per_image": (0.05, "PreSIST-Vis (DINOv2 ViT-L, 476×644) per image on one GPU"),
+    "lang_h_per_map": (2.3, "PreSIST-Lang per map on one VLM server (the paper's figure)"),
+    "images_per_store": (100, "map images per store (the demo store)"),
+    "queries_per_store": (80, "queries per store and day (the demo store)"),
+    "points_per_store": (1_000_000, "points per store map"),
+    "gpus_per_machine": (8, "GPUs per machine"),
+    "cores_per_machine": (64, "CPU cores per machine"),
+    "servers_per_machine": (1, "VLM servers per machine (one per 8 GPUs)"),
+    "network_gb_s": (1.25, "network between machines, GB/s (10 Gbit/s)"),
+}
+
+
+def _ray_bench(ctx: Ctx, args: list[str]) -> tuple[dict[str, Any] | None, Path, str | None]:
+    return _bench(ctx, args, "results/ray/bench.json",
+                  "python scripts/bench_ray.py --repeat 3 --out {out}")
+
+
+@block("bench-ray", "FILE (default results/ray/bench.json): scripts/bench_ray.py --out")
+def bench_ray(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _ray_bench(ctx, args)
+    if doc is None:
+        return note or ""
+    return (f"A local cluster ({doc['cluster']}; Ray {doc['ray']}); medians with (min–max, number of runs):\n\n"
+            + _script("bench_ray").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path]))
+
+
+def _hours(s: float) -> str:
+    return f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
+
+
+@block("ray-model", "FILE (default results/ray/bench.json): the model on paper from bench_ray.py's figures")
+def ray_model(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _ray_bench(ctx, args)
+    if doc is None:
+        return note or ""
+    a = {k: v for k, (v, _) in RAY_ASSUMED.items()}
+    ov, loc, tr = doc["overheads"], doc["localize"], doc["transfer"]
+    task = ov["task_s_pipelined"]
+    # Per query at the model's map size: bench_query's fastest search on its largest synthetic map
+    # (measured, this machine), else this run's tiny map (a lower bound).
+    q_s, q_from = loc["serial_s_per_query"]["median"], f"the tiny map's {loc['points']:,} points"
+    bq = RESULTS / "bench_query" / "bench_query.json"
+    files = [path]
+    if bq.exists():
+        big = max(_load(bq).get("synthetic") or [{}], key=lambda r: r.get("points", 0))
+        if big.get("rows"):
+            q_s = min(v["median_ms"] for v in big["rows"].values()) / 1e3
+            q_from = f"{big['points']:,} points, bench_query's fastest search"
+            files.append(bq)
+    map_bytes = tr["bytes"] * a["points_per_store"] / tr["points"]
+    rows = []
+    for stores in (1_000, 100_000):
+        for n in (1, 10, 100):
+            gpus, cores, servers = n * a["gpus_per_machine"], n * a["cores_per_machine"], n * a["servers_per_machine"]
+            imgs = stores * a["images_per_store"]
+            vis = imgs * (a["vis_gpu_s_per_image"] + task) / gpus
+            lang = stores * a["lang_h_per_map"] * 3600 / servers
+            queries = stores * a["queries_per_store"]
+            loc_s = queries * (q_s + task) / cores
+            ship = stores * map_bytes / (n * a["network_gb_s"] * 1e9)  # each map once to one machine
+            rows.append([f"{stores:,}", str(n), _hours(vis), _hours(lang), _hours(loc_s + ship), _hours(ship)])
+    assumed = "\n".join(f"- {text}: **{v:g}** (assumed)" for v, text in RAY_ASSUMED.values())
+    return ("Measured on this machine: Ray's per-task overhead "
+            f"{1e3 * task:.1f} ms; localization {1e3 * q_s:.0f} ms per query on one core ({q_from}); "
+            f"a {a['points_per_store']:,}-point map {map_bytes / 1e6:.0f} MB. Not measurable here, so assumed:\n\n"
+            + assumed + "\n\n"
+            + _table(["stores", "machines", "vis priors", "lang priors", "localize (a day's queries)",
+                      "of which map transfer"], rows)
+            + "\n" + "".join(measured(ctx, _load(f).get("run"), [f]) for f in files))
+
+
+@block("ray-update", "FILE (default results/ray/update.json): scripts/bench_ray_update.py --out")
+def ray_update(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/ray/update.json",
+                             "python scripts/bench_ray_update.py demo_out --out {out}")
+    if doc is None:
+        return note or ""
+    rows = [[r["run"], f"{r['localized']}/{r['queries']}", _f(r["inlier_ratio"], ".1f", 100, " %"),
+             "—" if r["inlier_ratio_vs_serial"] is None or r["window_s"] == 0.0
+             else f"{100 * r['inlier_ratio_vs_serial']:+.2f} pt",
+             _f(r["iterations"], ".1f"), _f(r["t_err_median"], ".3f"), "—" if r["records"] is None else str(r["records"]),
+             f"{r['wall_s']:.0f} s"] for r in doc["rows"]]
+    gap = doc.get("query_gap_s") or {}
+    return (f"The demo's store ({doc['rows'][0]['queries']} queries; {doc['workers']} Ray workers; queries "
+            f"{gap.get('min', 0):g} s apart within a session, sessions up to {gap.get('max', 0):g} s apart):\n\n"
+            + _table(["run", "localized", "inlier ratio", "vs serial loop", "iterations", "t err median",
+                      "records", "wall"], rows)
+            + "\n" + measured(ctx, doc.get("run"), [path]))
+
+
 # ----------------------------------------------------------------------------- code-derived blocks
 
 
