@@ -139,10 +139,13 @@ def bench_localize(ds: Path, mapdir: Path, work: Path, repeat: int) -> dict[str,
 
 
 def bench_transfer(ray: Any, mapdir: Path, work: Path, points: int, repeat: int) -> dict[str, Any]:
+    """``mapdir``'s files scaled to ``points`` (its bytes per point: the demo's map is a better
+    template than the tiny one, whose 545 points carry its images' keypoints)."""
     from presist.mapping.persistent_map import PersistentMap
     from presist.mapping.ray_cluster import pack_dir, unpack_dir
 
     n0 = len(PersistentMap.load(mapdir))
+    mapdir = Path(mapdir)
     big = work / "map_1m"
     shutil.rmtree(big, ignore_errors=True)
     total = 0
@@ -184,13 +187,15 @@ def bench_transfer(ray: Any, mapdir: Path, work: Path, points: int, repeat: int)
         assert n == len(blob)
         del ref, blob
     shutil.rmtree(big, ignore_errors=True)
-    return {"points": points, "tiny_map_points": n0, "bytes": total, "pack_s": _spread(packs), "put_s": _spread(puts),
+    return {"points": points, "template": str(mapdir), "template_points": n0, "bytes": total, "pack_s": _spread(packs), "put_s": _spread(puts),
             "task_get_s": _spread(gets), "unpack_s": _spread(unpacks)}
 
 
-def markdown(doc: dict[str, Any]) -> str:
-    """The measured figures (the model on paper is rendered by scripts/docs_tables.py from them)."""
-    ov, vis, loc, tr = doc["overheads"], doc["vis"], doc["localize"], doc["transfer"]
+def markdown(doc: dict[str, Any], transfer: dict[str, Any] | None = None) -> str:
+    """The measured figures (the model on paper is rendered by scripts/docs_tables.py from them);
+    ``transfer``: the map transfer of another run (``--parts transfer --template MAPDIR``)."""
+    ov, vis, loc = doc["overheads"], doc["vis"], doc["localize"]
+    tr = transfer or doc["transfer"]
 
     def s(x: dict[str, float], scale: float = 1.0, unit: str = "s", spec: str = ".2f") -> str:
         return (f"{scale * x['median']:{spec}} {unit} ({scale * x['min']:{spec}}–{scale * x['max']:{spec}}, "
@@ -208,10 +213,11 @@ def markdown(doc: dict[str, Any]) -> str:
          s(loc["serial_s_per_query"], 1e3, "ms", ".0f")],
         ["localize on Ray, 1 worker, whole run", s(loc["ray_wall_s"]["1"])],
         ["localize on Ray, 2 workers, whole run", s(loc["ray_wall_s"]["2"])],
-        [f"1M-point map ({tr['bytes'] / 1e6:.0f} MB): pack (tar)", s(tr["pack_s"])],
-        ["1M-point map: ray.put", s(tr["put_s"])],
-        ["1M-point map: read in a task (same node)", s(tr["task_get_s"])],
-        ["1M-point map: unpack in the task", s(tr["unpack_s"])],
+        [f"{tr['points']:,}-point map ({tr['bytes'] / 1e6:.0f} MB, {tr['bytes'] / tr['points']:.0f} B per point as "
+         f"{Path(tr.get('template', 'the tiny map')).name}): pack (tar)", s(tr["pack_s"])],
+        ["the map: ray.put", s(tr["put_s"])],
+        ["the map: read in a task (same node)", s(tr["task_get_s"])],
+        ["the map: unpacked in the task", s(tr["unpack_s"])],
     ]
     return "| what | measured |\n|---|---|\n" + "".join(f"| {a} | {b} |\n" for a, b in rows)
 
@@ -221,6 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_ray"), help="store, map and outputs (reused)")
     ap.add_argument("--repeat", type=int, default=2, help="runs of each measurement (2)")
     ap.add_argument("--points", type=int, default=1_000_000, help="map size shipped through the object store")
+    ap.add_argument("--template", type=Path, metavar="MAPDIR",
+                    help="the map whose bytes per point the shipped map has (default: the tiny map; better: a "
+                         "demo's map_table)")
+    ap.add_argument("--parts", default="overheads,vis,localize,transfer",
+                    help="what to measure (comma separated; default all)")
     ap.add_argument("--out", type=Path, metavar="FILE.json", help="write the figures (docs/results/ray/bench.json)")
     args = ap.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -235,12 +246,20 @@ def main(argv: list[str] | None = None) -> int:
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
     doc: dict[str, Any] = {"cluster": "local, ray.init(num_cpus=2): workers are processes of this machine",
                            "ray": ray.__version__}
-    doc["overheads"] = overheads(ray)
-    doc["vis"] = bench_vis(ds, args.work, args.repeat)
-    doc["localize"] = bench_localize(ds, mapdir, args.work, args.repeat)
-    doc["transfer"] = bench_transfer(ray, mapdir, args.work, args.points, args.repeat)
+    parts = {x.strip() for x in args.parts.split(",") if x.strip()}
+    if "overheads" in parts:
+        doc["overheads"] = overheads(ray)
+    if "vis" in parts:
+        doc["vis"] = bench_vis(ds, args.work, args.repeat)
+    if "localize" in parts:
+        doc["localize"] = bench_localize(ds, mapdir, args.work, args.repeat)
+    if "transfer" in parts:
+        doc["transfer"] = bench_transfer(ray, args.template or mapdir, args.work, args.points, args.repeat)
     doc["run"] = provenance.finish(run)
-    print(markdown(doc))
+    if {"overheads", "vis", "localize", "transfer"} <= parts:
+        print(markdown(doc))
+    else:
+        print(doc)
     if args.out:
         provenance.write_json(args.out, doc)
         print(f"-> {args.out}")

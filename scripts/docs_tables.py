@@ -598,8 +598,8 @@ def bench_query(ctx: Ctx, args: list[str]) -> str:
 # Inputs of the model on paper that this machine cannot measure (no GPU, no cluster, no VLM server):
 # each is shown as an assumption beside the measured figures it is combined with.
 RAY_ASSUMED = {
-    "vis_gpu_s_per_image": (0.05, "PreSIST-Vis (DINOv2 ViT-L, 476×644) per image on one GPU"),
-    "lang_h_per_map": (2.3, "PreSIST-Lang per map on one VLM server (the paper's figure)"),
+    "vis_gpu_s_per_image": (0.05, "PreSIST-Vis (DINOv2 ViT-L, 476×644) per image on one GPU, seconds"),
+    "lang_h_per_map": (2.3, "PreSIST-Lang per map on one VLM server, hours (the paper's figure)"),
     "images_per_store": (100, "map images per store (the demo store)"),
     "queries_per_store": (80, "queries per store and day (the demo store)"),
     "points_per_store": (1_000_000, "points per store map"),
@@ -620,11 +620,17 @@ def bench_ray(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _ray_bench(ctx, args)
     if doc is None:
         return note or ""
+    tpath = RESULTS / "ray" / "transfer.json"  # the map transfer measured with a demo map as template
+    tdoc = _load(tpath) if tpath.exists() else None
     return (f"A local cluster ({doc['cluster']}; Ray {doc['ray']}); medians with (min–max, number of runs):\n\n"
-            + _script("bench_ray").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path]))
+            + _script("bench_ray").markdown(doc, None if tdoc is None else tdoc["transfer"]) + "\n"
+            + measured(ctx, doc.get("run"), [path])
+            + ("" if tdoc is None else "\nThe map transfer: " + measured(ctx, tdoc.get("run"), [tpath])))
 
 
 def _hours(s: float) -> str:
+    if s >= 2 * 86400:
+        return f"{s / 86400:,.0f} days"
     return f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
 
 
@@ -635,12 +641,15 @@ def ray_model(ctx: Ctx, args: list[str]) -> str:
         return note or ""
     a = {k: v for k, (v, _) in RAY_ASSUMED.items()}
     ov, loc, tr = doc["overheads"], doc["localize"], doc["transfer"]
+    tpath = RESULTS / "ray" / "transfer.json"
+    if tpath.exists():
+        tr = _load(tpath)["transfer"]
     task = ov["task_s_pipelined"]
     # Per query at the model's map size: bench_query's fastest search on its largest synthetic map
     # (measured, this machine), else this run's tiny map (a lower bound).
     q_s, q_from = loc["serial_s_per_query"]["median"], f"the tiny map's {loc['points']:,} points"
     bq = RESULTS / "bench_query" / "bench_query.json"
-    files = [path]
+    files = [path] + ([tpath] if tpath.exists() else [])
     if bq.exists():
         big = max(_load(bq).get("synthetic") or [{}], key=lambda r: r.get("points", 0))
         if big.get("rows"):
@@ -659,8 +668,8 @@ def ray_model(ctx: Ctx, args: list[str]) -> str:
             loc_s = queries * (q_s + task) / cores
             ship = stores * map_bytes / (n * a["network_gb_s"] * 1e9)  # each map once to one machine
             rows.append([f"{stores:,}", str(n), _hours(vis), _hours(lang), _hours(loc_s + ship), _hours(ship)])
-    assumed = "\n".join(f"- {text}: **{v:g}** (assumed)" for v, text in RAY_ASSUMED.values())
-    return ("Measured on this machine: Ray's per-task overhead "
+    assumed = "\n".join(f"- {text}: **{v:,}** (assumed)" for v, text in RAY_ASSUMED.values())
+    return ("Measured on this machine (2 shared cores, under load: see the lines below): Ray's per-task overhead "
             f"{1e3 * task:.1f} ms; localization {1e3 * q_s:.0f} ms per query on one core ({q_from}); "
             f"a {a['points_per_store']:,}-point map {map_bytes / 1e6:.0f} MB. Not measurable here, so assumed:\n\n"
             + assumed + "\n\n"
