@@ -347,6 +347,12 @@ def _run_ray(args: argparse.Namespace, prog: str, ds: Dataset, names: list[str],
     except (LangError, RayUnavailableError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # an actor's LangError that Ray could not re-raise as itself
+        cause = getattr(e, "cause", None)
+        if isinstance(cause, LangError):
+            print(f"{prog}: error: {cause}", file=sys.stderr)
+            return 2
+        raise
     fails = got["failures"]
     if fails:
         atomic_write_text(failures_path, "".join(json.dumps(f) + "\n" for f in fails))

@@ -136,3 +136,15 @@ def test_lang_on_ray_two_servers_same_priors_cache_and_resume(ray_local, tmp_pat
         assert 0 < len(asked) < n_sent
         assert {r.key for r in read_priors(out)} == set(want)
     assert len(MASKS["a.jpg"]) == 2
+
+
+def test_lang_on_ray_unreachable_server_is_a_clear_error(ray_local, tmp_path, capsys):
+    from tests.persistence import test_lang_pipeline as tl
+    from tests.persistence.openai_stub import free_port
+
+    ds = getattr(tl.dataset, "__wrapped__", tl.dataset)(tmp_path)
+    dead = f"http://127.0.0.1:{free_port()}/v1"
+    assert tl.run_cli("lang", ds, tmp_path / "p.jsonl", dead, tmp_path / "c", "--retries", "1", "--ray", "local") == 2
+    assert "error" in capsys.readouterr().err
+    assert tl.run_cli("lang", ds, tmp_path / "p.jsonl", f"{dead},{dead}", tmp_path / "c", "--retries", "0") == 2
+    assert "need --ray" in capsys.readouterr().err
