@@ -690,11 +690,20 @@ def ray_update(ctx: Ctx, args: list[str]) -> str:
              _f(r["iterations"], ".1f"), _f(r["t_err_median"], ".3f"), "—" if r["records"] is None else str(r["records"]),
              f"{r['wall_s']:.0f} s"] for r in doc["rows"]]
     gap = doc.get("query_gap_s") or {}
+    by = {r["window_s"]: r for r in doc["rows"]}
+    kept = ""
+    if None in by and 0.0 in by and by[0.0]["inlier_ratio"] != by[None]["inlier_ratio"]:
+        gain = by[0.0]["inlier_ratio"] - by[None]["inlier_ratio"]
+        shares = [f"{100 * (r['inlier_ratio'] - by[None]['inlier_ratio']) / gain:.0f} % with {w:g} s windows"
+                  for w, r in sorted((w, r) for w, r in by.items() if w)]
+        kept = ("\nOf the serial loop's inlier-ratio gain over no evidence, the windows keep " + ", ".join(shares)
+                + ". The accuracy columns are deterministic (no spread over reruns); the walls are single runs on "
+                "a loaded machine, and the first row's includes building the map's search graph once.\n")
     return (f"The demo's store ({doc['rows'][0]['queries']} queries; {doc['workers']} Ray workers; queries "
             f"{gap.get('min', 0):g} s apart within a session, sessions up to {gap.get('max', 0):g} s apart):\n\n"
             + _table(["run", "localized", "inlier ratio", "vs serial loop", "iterations", "t err median",
                       "records", "wall"], rows)
-            + "\n" + measured(ctx, doc.get("run"), [path]))
+            + kept + "\n" + measured(ctx, doc.get("run"), [path]))
 
 
 # ----------------------------------------------------------------------------- code-derived blocks
