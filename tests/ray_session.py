@@ -18,8 +18,15 @@ def ray_cluster() -> Any:
         import ray
     except ImportError:  # pragma: no cover - `make test` installs the ray extra
         pytest.skip("ray is not installed (pip install 'presist[ray]'; make test installs it)")
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    for attempt in range(2):
+        if ray.is_initialized():
+            break
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+        except Exception:  # "node timed out during startup" on a machine busy with other jobs: once more
+            ray.shutdown()
+            if attempt:
+                raise
     return ray
 
 
