@@ -50,6 +50,8 @@ nav:
       - PreSIST-Lang: lang.md
       - Evaluating priors: evaluation.md
   - The evidence loop: evidence.md
+  - Evidence over weeks: evidence-weeks.md
+  - Ray clusters: ray.md
   - Seeing the map: show.md
   - Measured:
       - Query speed and scale: speed.md
