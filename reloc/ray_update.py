@@ -22,11 +22,15 @@ against the serial loop: a query does not see the evidence of the queries before
 window (with ``W`` below the time between two queries it is the serial loop exactly).
 ``docs/ray.md`` has the measured inlier-ratio difference on the demo's store.
 
-What this assumes of the evidence log (``reloc.evidence.log``): ``EvidenceLog(path, pmap, model,
-vis_conf)`` opens or creates it (dropping a torn tail), ``.done`` holds the logged images,
+What this uses of the evidence log (``reloc.evidence.log``): ``EvidenceLog(path, pmap, model,
+vis_conf)`` takes the log's OS lock (a second writer, serial or Ray, is refused naming this run) and
+opens or creates it (dropping a torn tail), ``.done`` holds the logged images,
 ``.check_order(rec)`` / ``.append(rec)`` append one record; ``make_record(pmap, image, evidence)``
 makes a query's record and ``apply_record(bank, pmap, rec)`` folds one in; ``replay(pmap, path,
-until=t)`` gives the filters with the records before ``t``. The evidence of a query is
+until=t)`` gives the filters with the records before ``t``, folded as the log's header says (one
+effective observation per point per session by default). Records carry no results row (the
+serial loop's durable unit): a query logged without its line is localized again against the same
+window-start filters, which gives the same line. The evidence of a query is
 ``reloc.evidence.detect.query_evidence`` as ``EvidenceUpdater.after_query`` calls it.
 """
 from __future__ import annotations
@@ -156,6 +160,7 @@ def localize_update_to_file_ray(
     need = [(q, k) for q, k in zip(queries, win) if q.name not in writer.done or q.name not in elog.done]
     if not need:
         writer.flush()
+        elog.close()
         return [r for r in writer.mine if r["image"] in {q.name for q in queries}]
     info = connect(address, log=log)
     ref = ray.put(map_blob(pmap, conf))
@@ -192,6 +197,7 @@ def localize_update_to_file_ray(
             del bank_ref
     finally:
         writer.flush()
+        elog.close()  # the log's OS lock: a later writer may open it
         for a in actors:
             ray.kill(a)
         del ref

@@ -44,7 +44,9 @@ def _rows(path):
 
 
 def _records(path):
-    return [{k: v for k, v in r.items() if k != "_line"} for r in _lines(path)[1:]]
+    # "row": the serial loop's record also carries its results line (its durable unit); the Ray
+    # windows write lines after the window's records, so their records have none
+    return [{k: v for k, v in r.items() if k not in ("_line", "row")} for r in _lines(path)[1:]]
 
 
 def _run(tiny, name, *extra):
