@@ -11,7 +11,6 @@ import argparse
 import os
 import sys
 import time
-from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,10 +27,17 @@ from presist.mapping.association import (
 )
 from presist.mapping.dataset import Dataset, DatasetError, load
 from presist.mapping.persistent_map import PersistentMap
+# The prior and filter initialisation shared with attach and extend (re-exported from here).
+from presist.mapping.point_priors import (  # noqa: F401
+    P_MISS_UNSEEN,
+    PriorConfig,
+    first_observation_times,
+    init_filter_bank,
+    read_prior_map,
+)
 from presist.mapping.priors import duration_arg
 from presist.mapping.sfm import MATCHERS, ODOMETRY_MAPPING, SfMConfig, SfMError, config_dict, run_sfm
 from presist.mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
-from presist.persistence.config import DictConfig
 
 if TYPE_CHECKING:
     import pycolmap
@@ -42,81 +48,16 @@ class BuildError(ValueError):
 
 
 @dataclass
-class PriorConfig(DictConfig):
-    """The background prior and the filter initialisation, shared by ``presist map`` and
-    ``presist attach`` (the same model gets the same filters either way)."""
-
-    _error: ClassVar[type[Exception]] = BuildError
-    background_q25: float = BACKGROUND_Q25
-    background_q75: float = BACKGROUND_Q75
-    p_miss: float = 0.2  # filter init: one detection per distinct map observation time
-    p_false: float = 0.05
-
-    def __post_init__(self) -> None:
-        if not 0 < self.background_q25 < self.background_q75:
-            raise self._error(
-                f"background prior: need 0 < q25 < q75 seconds, got {self.background_q25}, {self.background_q75}"
-            )
-        self._check_rates("p_miss", "p_false")
-
-    def _check_rates(self, *names: str) -> None:
-        for name in names:
-            v = getattr(self, name)
-            if not 0 < v < 1:
-                raise self._error(f"{name}: must be in (0, 1), got {v}")
-
-
-@dataclass
 class MapConfig(PriorConfig):
     _error: ClassVar[type[Exception]] = BuildError
     _what: ClassVar[str] = "map option"
 
-    p_miss_unseen: float = 0.8  # multi-session maps: a later map image that should have seen a point and did not
+    p_miss_unseen: float = P_MISS_UNSEEN  # multi-session maps: a later map image that should have seen a point and did not
     sfm: SfMConfig = field(default_factory=SfMConfig)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_rates("p_miss_unseen")
-
-
-def read_prior_map(path: str | os.PathLike, ds: Dataset) -> tuple[dict[tuple[str, int], tuple[float, float, float | None]], dict[str, Any]]:
-    """(image, mask_id) -> (q25, q75, confidence) from a priors file, validated against the dataset's masks."""
-    from presist.persistence.priors_file import read_priors
-
-    # Every mask of the dataset is "known": a file written with --role all is fine here,
-    # its query lines are simply not used by the map.
-    records = read_priors(path, known=set(ds.mask_keys(None)))
-    table = {(r.image, int(r.mask_id)): (float(r.q25), float(r.q75), r.confidence) for r in records}
-    info = {
-        "path": str(Path(path).resolve()),
-        "lines": len(records),
-        "sources": dict(Counter(r.source for r in records)),
-    }
-    return table, info
-
-
-def first_observation_times(point_idx: np.ndarray, obs_time: np.ndarray, n: int) -> np.ndarray:
-    t0 = np.full(n, np.inf)
-    np.minimum.at(t0, point_idx, obs_time)
-    return t0
-
-
-def init_filter_bank(
-    k: np.ndarray, lam: np.ndarray, point_idx: np.ndarray, obs_time: np.ndarray, p_miss: float, p_false: float
-):
-    """Bank with t0 = first observation; one detection per distinct (point, time), in time order."""
-    from presist.persistence.filter import FilterBank
-
-    n = len(k)
-    t0 = first_observation_times(point_idx, obs_time, n)
-    # Points that lost every observation (cannot happen for a COLMAP track) start now.
-    t0[~np.isfinite(t0)] = 0.0
-    bank = FilterBank(k, lam, t0)
-    if len(point_idx):
-        pairs = np.unique(np.stack([obs_time, point_idx.astype(np.float64)], axis=1), axis=0)
-        # np.unique sorts rows by time first: every filter sees its times in order.
-        bank.update(pairs[:, 1].astype(np.int64), True, pairs[:, 0], p_miss, p_false)
-    return bank
 
 
 def align_to_ground_truth(rec: pycolmap.Reconstruction, ds: Dataset) -> tuple[Sim3 | None, dict[str, Any]]:
@@ -166,14 +107,23 @@ def build_map(
     work: str | os.PathLike | None = None,
     verbose: bool = False,
     log: Callable[[str], None] = print,
+    sessions: list[str] | None = None,
 ) -> PersistentMap:
-    """Build MAPDIR ``out`` from the dataset's map images; returns the loaded map."""
+    """Build MAPDIR ``out`` from the dataset's map images (only those of ``sessions`` when given, e.g.
+    one day's walk of a long store); returns the loaded map."""
     cfg = MapConfig.from_any(config)
     t_total = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else load(dataset)
     out = Path(out)
     work = Path(work) if work is not None else out.parent / f"{out.name}.work"
     images = ds.by_role("map")
+    if sessions:
+        unknown = [s for s in sessions if s not in {im.session for im in images}]
+        if unknown:
+            have = sorted({im.session for im in images})
+            raise BuildError(f"{ds.root / 'images.jsonl'}: no map images in session {unknown[0]!r} "
+                             f"(map sessions: {', '.join(have[:8])}{', ...' if len(have) > 8 else ''})")
+        images = [im for im in images if im.session in set(sessions)]
     if len(images) < 2:
         raise BuildError(f"{ds.root / 'images.jsonl'}: {len(images)} image(s) with role 'map'; need at least 2")
     names = [im.name for im in images]
@@ -188,7 +138,7 @@ def build_map(
         log("no instance masks on the map images: every point gets the background prior")
     elif priors is None:
         log("no --priors given: every point gets the background prior")
-    map_keys = ds.mask_keys("map")
+    map_keys = [k for k in ds.mask_keys("map") if k[0] in set(names)]
     without = [k for k in map_keys if k not in prior_table] if priors is not None else []
     if without:
         log(f"{len(without)} of {len(map_keys)} map masks have no line in {priors} and do not vote "
@@ -257,6 +207,8 @@ def build_map(
     }
     meta = {
         "dataset": {"path": str(ds.root.resolve()), "name": ds.name},
+        # The sessions whose images the map holds (presist extend refuses to add one twice).
+        "sessions": list(dict.fromkeys(im.session for im in images)),
         "priors": {**prior_info, "masks_without_prior": len(without),
                    "first_without_prior": list(without[0]) if without else None},
         "background_prior": {"q25": cfg.background_q25, "q75": cfg.background_q75},
@@ -311,6 +263,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--priors", metavar="PRIORS_JSONL", help="per-mask priors from `presist priors`")
     parser.add_argument("--out", required=True, metavar="MAPDIR", help="output map folder")
     parser.add_argument("--work", metavar="DIR", help="COLMAP work dir (default MAPDIR.work); a rerun resumes from it")
+    parser.add_argument("--session", action="append", metavar="NAME",
+                        help="map only the map images of this session (repeatable; default: every map image), "
+                             "e.g. one day's walk of a long store")
     s = parser.add_argument_group("reconstruction")
     s.add_argument("--matcher", choices=MATCHERS, default="auto",
                    help="auto: exhaustive up to --exhaustive-max images, above it sequential (+ retrieval) "
@@ -384,7 +339,8 @@ def run(args: argparse.Namespace) -> int:
                 sift=sift,
             ),
         )
-        pmap = build_map(args.dataset, args.out, args.priors, cfg, args.work, verbose=verbose)
+        pmap = build_map(args.dataset, args.out, args.priors, cfg, args.work, verbose=verbose,
+                         sessions=getattr(args, "session", None))
     except (DatasetError, BuildError, SfMError, ValueError) as e:
         print(f"presist map: error: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ MAPDIR/
                     FilterBank arrays (k, lam, t0, log_lik, log_ratio, last_time, n_obs)
   descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids; optional
                     for maps made by `presist attach` without --database/--hloc-features
+  archive.npz       (compacted maps) the retired points, to restore them (mapping.archive)
 ```
 Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees
 a half-written map.
@@ -24,11 +25,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from presist.mapping.archive import FILENAME as ARCHIVE_FILE
+from presist.mapping.archive import PointArchive
 from presist.mapping.sim3 import Sim3
 from presist.persistence.filter import FilterBank
 
 if TYPE_CHECKING:
     import pycolmap
+
+    from presist.mapping.dataset import Dataset
 
 FORMAT = "presist-map"
 VERSION = 1
@@ -54,6 +59,7 @@ class PersistentMap:
     descriptors: np.ndarray | None  # (N, 128) uint8, as mapping.features.extract_sift returns; None: none
     sim3: Sim3 | None = None  # gt_from_map
     meta: dict[str, Any] = field(default_factory=dict)
+    archive: PointArchive | None = None  # retired points of a compacted map (mapping.compact)
 
     def __len__(self) -> int:
         return int(len(self.point_ids))
@@ -141,6 +147,24 @@ class PersistentMap:
         c = Camera(str(camera_id), model, int(cam.width), int(cam.height), params)
         return c.K(), c.dist_coeffs()
 
+    # ------------------------------------------------------------------ maintenance
+    def extend(self, dataset: Dataset | str | os.PathLike, session: str, out: str | os.PathLike,
+               priors: str | os.PathLike | None = None, config: Any = None, **kw: Any) -> PersistentMap:
+        """A new map at ``out``: this one with the map images of ``session`` registered into it, new
+        points triangulated and the session's evidence about the old points in their filters
+        (:func:`mapping.extend.extend_map`; this map is not changed)."""
+        from presist.mapping.extend import extend_map
+
+        return extend_map(self, dataset, session, out, priors=priors, config=config, **kw)
+
+    def compact(self, out: str | os.PathLike, below: float = 0.05, at: float | None = None,
+                restore: list[int] | None = None, **kw: Any) -> PersistentMap:
+        """A new map at ``out`` without the points whose survival at ``at`` is below ``below`` (they go
+        to its archive), or with the archived ``restore`` ids back (:func:`mapping.compact.compact_map`)."""
+        from presist.mapping.compact import compact_map
+
+        return compact_map(self, out, below=below, at=at, restore=restore, **kw)
+
     def image_poses(self) -> dict[str, np.ndarray]:
         """cam_from_map 3x4 of every registered map image, by name."""
         out = {}
@@ -175,6 +199,8 @@ class PersistentMap:
             )
             if self.descriptors is not None:  # attached maps may have none (pruning API only)
                 np.save(tmp / "descriptors.npy", np.ascontiguousarray(self.descriptors))
+            if self.archive is not None:  # with the map, so that both are renamed into place together
+                self.archive.save(tmp / ARCHIVE_FILE)
             meta = dict(self.meta)
             meta.update(format=FORMAT, version=VERSION, num_points=len(self))
             meta["sim3"] = None if self.sim3 is None else self.sim3.to_json()
@@ -232,6 +258,7 @@ class PersistentMap:
         rec = pycolmap.Reconstruction()
         rec.read(root / "sparse")
         sim3 = Sim3.from_json(meta["sim3"]) if meta.get("sim3") else None
+        archive = PointArchive.load(root / ARCHIVE_FILE) if (root / ARCHIVE_FILE).exists() else None
         return cls(
             root=root,
             reconstruction=rec,
@@ -247,6 +274,7 @@ class PersistentMap:
             descriptors=desc,
             sim3=sim3,
             meta=meta,
+            archive=archive,
         )
 
 

@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vis": ("presist.mapping.priors_vis", "PreSIST-Vis: train the vision-only prior predictor (vis train) -> checkpoint"),
     "map": ("presist.mapping.build", "build a persistence-aware COLMAP map from a dataset's map images"),
     "attach": ("presist.mapping.attach", "persistence for an existing COLMAP / hloc model (no SfM) -> MAPDIR"),
+    "extend": ("presist.mapping.extend_cli", "register a later session's map images into a map -> NEWMAP (new points, evidence)"),
+    "compact": ("presist.mapping.compact_cli", "archive the points whose survival fell below S -> NEWMAP (--restore undoes it)"),
     "localize": ("presist.reloc.localize_cli", "localize query images with survival pruning + EPnP RANSAC"),
     "show": ("presist.reloc.show", "draw a map's survival S(t): heat-maps of map images, or a PLY point cloud"),
     "eval": ("presist.mapping.evaluate_priors", "score priors files against tracks.jsonl: MAE / balanced accuracy / Brier over horizons"),

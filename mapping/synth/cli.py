@@ -17,7 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="replace a non-empty OUT")
     parser.add_argument("--tracks-only", action="store_true",
                         help="events only, no images: OUT/tracks.jsonl + tracks.json over --days (seconds)")
-    parser.add_argument("--days", type=float, default=40.0, help="with --tracks-only: days to simulate (default: 40)")
+    parser.add_argument("--days", type=float, default=None,
+                        help="days of the store: --preset long: daily walks and query sessions on days 0..N-1 "
+                             "(default 30); other presets: query sessions at 09:00 and 17:00 of days 1..N (default: "
+                             "the preset's own); with --tracks-only: days to simulate (default 40)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,16 +29,23 @@ def run(args: argparse.Namespace) -> int:
 
         try:
             t0 = time.perf_counter()
-            meta = write_tracks_only(args.out, args.days, args.seed, args.preset, force=args.force)
+            days = 40.0 if args.days is None else args.days
+            meta = write_tracks_only(args.out, days, args.seed, args.preset, force=args.force)
         except (FileExistsError, ValueError) as e:
             print(f"presist synth: {e}", file=sys.stderr)
             return 2
-        print(f"synth: {args.out}: {meta['n_tracks']} tracks over {args.days:g} days, "
+        print(f"synth: {args.out}: {meta['n_tracks']} tracks over {days:g} days, "
               f"{len(meta['look_times_s'])} looks, no images; {time.perf_counter() - t0:.1f} s")
         return 0
+    days = None
+    if args.days is not None:
+        if args.days != int(args.days):
+            print(f"presist synth: --days: a rendered store needs a whole number of days, got {args.days:g}", file=sys.stderr)
+            return 2
+        days = int(args.days)
     try:
-        out = generate(args.out, args.preset, args.seed, force=args.force, progress=True)
-    except FileExistsError as e:
+        out = generate(args.out, args.preset, args.seed, force=args.force, progress=True, days=days)
+    except (FileExistsError, ValueError) as e:
         print(f"presist synth: {e}", file=sys.stderr)
         return 2
     st = generate.last_stats  # type: ignore[attr-defined]

@@ -24,7 +24,21 @@ Processes (times in seconds since the start of the mapping session, day 0 10:00)
   session where the mapping walk sees them; their lifetimes are drawn conditionally on
   outlasting that view (the only departure from the context distribution, documented in
   ``tracks.jsonl`` with ``"forced": true``).
-* fixtures (shelf units, signs) never leave.
+* fixtures (shelf units, signs) never leave (by default; the long preset moves signs, below).
+
+Long-horizon events (the ``long`` preset, a month of daily walks; each off by default, so the other
+presets keep their bytes; the real-world reason and rate of each is in docs/synthetic-store.md):
+
+* nightly restock (``restock_nightly_h``): an emptied shelf slot is refilled at the next night
+  restock (06:00) instead of after an exponential delay: grocery shelves are filled by a night crew
+  before opening, once a day.
+* category resets (``reset_weeks``): every shelf face (one category) has its planogram reset every
+  ``U(4, 12)`` weeks (its own period, a random phase): at a reset every item on the face is taken
+  down and the face is restocked at once with the same items dealt to other slots (a permutation
+  among the slots of the same product kind), each new placement ``moved_from`` the item's old one.
+* relocated fixtures (``fixture_move_days``): the wall-mounted price boards and the hanging aisle
+  signs are moved now and then (a Poisson process, mean interval in days, per fixture): along
+  their wall / aisle by 0.5-1.5 m; the old placement ends and a new one (``moved_from``) begins.
 """
 from __future__ import annotations
 
@@ -136,6 +150,10 @@ class EventConfig:
     # staff refill it; context "cart". 0 (default) draws nothing, so other presets keep their bytes.
     n_restock: float = 0.0
     force_restock: int = 0
+    # Long-horizon events (long preset; None draws nothing, so other presets keep their bytes).
+    restock_nightly_h: float | None = None  # hours after 10:00 (-4: 06:00) at which emptied shelf slots refill
+    reset_weeks: tuple[float, float] | None = None  # category (shelf face) reset period range, weeks
+    fixture_move_days: float | None = None  # mean days between relocations of each movable fixture
 
 
 @dataclass
@@ -182,9 +200,14 @@ def simulate(
                   placed=-2.0 * YEAR, removed=None, appearance=fx.name)
     cat = store.catalogue
     shelf = {sid: s for sid, s in store.slots.items() if s.kind == "shelf"}
+    planogram = dict(store.planogram)  # the resets re-deal it
+    resets = _reset_times(store, cfg, t_end, rng) if cfg.reset_weeks is not None else None
     _renewal(world, shelf, "shelf_stock", -25.0 * DAY, t_end, rng, cfg,
-             planned=lambda sid: store.planogram[sid],
-             pool=lambda s: store.by_label[s.label], moves=True)
+             planned=lambda sid: planogram[sid],
+             pool=lambda s: store.by_label[s.label], moves=True,
+             nightly=cfg.restock_nightly_h, resets=resets, planogram=planogram)
+    if cfg.fixture_move_days is not None:
+        _move_fixtures(world, t_end, rng, cfg.fixture_move_days)
     endcap = {sid: s for sid, s in store.slots.items() if s.kind == "endcap"}
     promo_pool = sorted(cat)
     _renewal(world, endcap, "promo", -3.0 * DAY, t_end, rng, cfg, planned=None,
@@ -231,11 +254,17 @@ def _renewal(
     pool: Callable[[Slot], list[str]],
     moves: bool,
     parent: Placement | None = None,
+    nightly: float | None = None,
+    resets: list[tuple[float, int]] | None = None,
+    planogram: dict[str, str] | None = None,
 ) -> None:
     """Event-driven restocking of a set of slots between t0 and t_end (clipped at the parent's removal).
 
     ``planned``: the slot's planogram item, restocked with probability ``p_same`` (otherwise
     another item of the pool); None: the slot's previous item plays that role.
+    ``nightly``: emptied slots refill at the next night restock (that hour after 10:00 of a day)
+    instead of after an exponential delay. ``resets``: (time, face) category resets, which re-deal
+    ``planogram`` (the dict ``planned`` reads) among the face's slots of each product kind.
     """
     ctx = CONTEXTS[context]
     cat = world.store.catalogue
@@ -271,19 +300,29 @@ def _renewal(
     by_label: dict[str | None, list[str]] = {}
     for sid in sorted(slots):
         by_label.setdefault(slots[sid].label, []).append(sid)
+    for t_reset, face in resets or ():
+        heapq.heappush(heap, (t_reset, seq, "reset", str(face), -1))
+        seq += 1
     while heap:
         t, _, what, sid, pidx = heapq.heappop(heap)
         if t >= t_stop:
             break
+        if what == "reset":
+            assert planogram is not None
+            _reset_face(world, slots, int(sid), t, rng, occupant, planogram, place)
+            continue
         if what == "leave":
             p = world.placements[pidx]
+            if occupant.get(sid) is not p:
+                continue  # taken down earlier (a category reset): its own leave no longer applies
             occupant[sid] = None
             if moves and rng.random() < cfg.p_move:
                 empty = [s for s in by_label[slots[sid].label] if s != sid and occupant.get(s) is None]
                 if empty:
                     dest = empty[int(rng.integers(0, len(empty)))]
                     place(dest, p.appearance, t, moved_from=p.index)
-            heapq.heappush(heap, (t + rng.exponential(ctx.restock_mean), seq, "restock", sid, -1))
+            delay = _next_night(t, nightly) - t if nightly is not None else rng.exponential(ctx.restock_mean)
+            heapq.heappush(heap, (t + delay, seq, "restock", sid, -1))
             seq += 1
         elif occupant.get(sid) is None:
             options = pool(slots[sid])
@@ -293,6 +332,85 @@ def _renewal(
             else:
                 item = options[int(rng.integers(0, len(options)))]
             place(sid, item, t)
+
+
+def _next_night(t: float, hour: float) -> float:
+    """The first night restock (``hour`` after 10:00 of some day, e.g. -4: 06:00) after ``t``."""
+    return (math.floor((t - hour * HOUR) / DAY) + 1) * DAY + hour * HOUR
+
+
+def _reset_times(store: Store, cfg: EventConfig, t_end: float, rng: np.random.Generator) -> list[tuple[float, int]]:
+    """(time, face) of every category reset up to t_end: per shelf face a period U(reset_weeks) and a
+    phase U(0, period), so that faces reset at their own times; resets fall at 06:00 (before opening)."""
+    assert cfg.reset_weeks is not None
+    lo, hi = cfg.reset_weeks
+    out = []
+    for f in store.faces:
+        period = rng.uniform(lo, hi) * 7.0 * DAY
+        t = rng.uniform(0.0, period)
+        while t <= t_end:
+            out.append((_next_night(t, -4.0), f.index))
+            t += period
+    return sorted(out)
+
+
+def _reset_face(world: World, slots: dict[str, Slot], face: int, t: float, rng: np.random.Generator,
+                occupant: dict[str, Placement | None], planogram: dict[str, str],
+                place: Callable[..., None]) -> None:
+    """A category reset of one shelf face at ``t``: every item on it comes down, the face's planned
+    items are dealt anew among its slots of the same product kind, and every slot is stocked."""
+    on_face = sorted(sid for sid, s in slots.items() if s.face == face)
+    by_label: dict[str | None, list[str]] = {}
+    for sid in on_face:
+        by_label.setdefault(slots[sid].label, []).append(sid)
+    was_at: dict[str, Placement] = {}
+    for sid in on_face:
+        p = occupant.get(sid)
+        if p is not None:
+            p.removed = t
+            was_at.setdefault(p.appearance, p)
+            occupant[sid] = None
+    for label in sorted(by_label, key=str):
+        sids = by_label[label]
+        items = [planogram[s] for s in sids]
+        perm = rng.permutation(len(items))
+        for sid, k in zip(sids, perm):
+            planogram[sid] = items[int(k)]
+    for sid in on_face:
+        item = planogram[sid]
+        old = was_at.get(item)
+        place(sid, item, t, moved_from=None if old is None else old.index)
+
+
+# Fixtures that a store moves now and then (fixture_move_days): name prefix -> the axis they slide along.
+MOVABLE_FIXTURES = {"wall": 1, "aisle": 0}  # wall price boards slide along y, aisle signs along x
+
+
+def _move_fixtures(world: World, t_end: float, rng: np.random.Generator, mean_days: float) -> None:
+    """Relocate movable fixtures (a Poisson process per fixture): a new placement ``moved_from`` the
+    old one, its mesh offset ``pos`` 0.5-1.5 m along its axis (kept inside the store)."""
+    store = world.store
+    size = (store.size_x, store.size_y)
+    bounds = {f.name: (f.mesh.tris.reshape(-1, 3).min(0), f.mesh.tris.reshape(-1, 3).max(0)) for f in store.fixtures}
+    for p in [q for q in world.placements if q.kind == "fixture"]:
+        axis = next((a for pre, a in MOVABLE_FIXTURES.items() if p.appearance.startswith(pre)), None)
+        if axis is None:
+            continue
+        lo, hi = bounds[p.appearance]
+        cur = p
+        t = rng.exponential(mean_days * DAY)
+        while t <= t_end:
+            t_move = _next_night(t, -4.0)
+            shift = rng.uniform(0.5, 1.5) * (1.0 if rng.random() < 0.5 else -1.0)
+            off = cur.pos.copy()
+            lo_a, hi_a = lo[axis] + off[axis], hi[axis] + off[axis]
+            if lo_a + shift < 0.3 or hi_a + shift > size[axis] - 0.3:
+                shift = -shift  # towards the room there is
+            off[axis] += shift
+            cur.removed = t_move
+            cur = world.add(kind="fixture", label=cur.label, context="fixture", slot=cur.slot, pos=off, yaw=0.0,
+                            placed=t_move, removed=None, appearance=cur.appearance, moved_from=cur.index)
+            t += rng.exponential(mean_days * DAY)
 
 
 def _roaming(

@@ -69,7 +69,7 @@ import shutil
 import tempfile
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -99,6 +99,11 @@ class Preset:
     yaw_off: float = 35.0
     turns: bool = True  # walk the turns between aisle passes (False: passes only)
     events: EventConfig = field(default_factory=EventConfig)
+    # Long-horizon stores (long preset): a mapping walk every day (session day{d}_map at 10:00 of day
+    # d, d = 0 .. days-1) and the query sessions ``day_sessions`` on every one of those days.
+    daily_walks: bool = False
+    days: int | None = None
+    day_sessions: tuple[str, ...] = ()
 
 
 PRESETS: dict[str, Preset] = {
@@ -121,8 +126,31 @@ PRESETS: dict[str, Preset] = {
         events=EventConfig(n_carts=8.0, n_baskets=4.0, n_shoppers=8.0, force_carts=6, force_baskets=3,
                            force_shoppers=6, n_restock=2.0, force_restock=2),
     ),
+    # A month of one smaller store (two 2.8 m aisles, four categories, two display spots): a mapping
+    # walk at 10:00 every day (both aisles down and back, no turns, 20 images with odometry) and
+    # query sessions at 13:00, 17:00 and 20:00 of every day (4 images each), with the long-horizon
+    # events of mapping/synth/events.py: nightly restock, category resets, seasonal displays (the
+    # display context, weeks), relocated signs. Sized so that scripts/bench_maintenance.py (a fresh
+    # map per day among its strategies) runs in 1-2 h on 2 cores: docs/maintenance.md.
+    "long": Preset(
+        "long", LayoutConfig(n_aisles=2, n_segments=2, back_area=1.5, front_area=2.2, n_displays=2, n_corral=2),
+        480, 360, 375.0, n_map=20, query_sessions=(), n_query=4, turns=False,
+        events=EventConfig(restock_nightly_h=-4.0, reset_weeks=(4.0, 12.0), fixture_move_days=90.0),
+        daily_walks=True, days=30, day_sessions=("noon", "pm", "eve"),
+    ),
+    # The long preset's events and schedule on the tiny store (8 map images a day, one query session
+    # of 3 images at 17:00), 3 days: for tests and a quick look.
+    "long-tiny": Preset(
+        "long-tiny",
+        LayoutConfig(n_aisles=1, n_segments=2, back_area=1.2, front_area=2.2, n_displays=1, n_corral=2, catalogue_per_label=3),
+        320, 240, 250.0, n_map=8, query_sessions=(), n_query=3, turns=False,
+        events=EventConfig(n_carts=0.5, n_baskets=0.3, n_shoppers=0.5, force_carts=1, force_baskets=1, force_shoppers=1,
+                           restock_nightly_h=-4.0, reset_weeks=(4.0, 12.0), fixture_move_days=90.0),
+        daily_walks=True, days=3, day_sessions=("pm",),
+    ),
 }
-SESSION_CLOCK = {"am": 9.0, "pm": 17.0}  # o'clock; the mapping session starts at 10:00 on day 0
+SESSION_CLOCK = {"am": 9.0, "pm": 17.0, "noon": 13.0, "eve": 20.0}  # o'clock; the mapping session starts at 10:00 on day 0
+DEFAULT_DAYS = 30  # the long preset's month
 
 
 @dataclass
@@ -155,6 +183,8 @@ def intrinsics(p: Preset) -> np.ndarray:
 
 def _map_shots(p: Preset, store: Store, rng: np.random.Generator) -> list[Shot]:
     path = sample_path(mapping_keys(store, p.yaw_off, p.turns), p.n_map, connect=p.turns)
+    if p.daily_walks:
+        return [s for d in range(int(p.days or DEFAULT_DAYS)) for s in _walk(p, path, d, rng)]
     shots = []
     for i, (x, y, yaw) in enumerate(path):
         c = np.array([x + rng.normal(0, 0.01), y + rng.normal(0, 0.01), p.map_height + rng.normal(0, 0.01)])
@@ -163,12 +193,46 @@ def _map_shots(p: Preset, store: Store, rng: np.random.Generator) -> list[Shot]:
     return shots
 
 
+def _walk(p: Preset, path: np.ndarray, day: int, rng: np.random.Generator) -> list[Shot]:
+    """Day ``day``'s mapping walk at 10:00: the route of every day, driven a few centimetres off it
+    (one offset and heading bias per walk) with the per-frame jitter of the default walk."""
+    off = rng.normal(0, 0.04, 2)
+    yaw_bias = rng.normal(0, 1.0)
+    session = f"day{day}_map"
+    shots = []
+    for i, (x, y, yaw) in enumerate(path):
+        c = np.array([x + off[0] + rng.normal(0, 0.01), y + off[1] + rng.normal(0, 0.01), p.map_height + rng.normal(0, 0.01)])
+        pose = pose_matrix(c, math.radians(yaw + yaw_bias + rng.normal(0, 0.5)),
+                           math.radians(p.map_pitch + rng.normal(0, 0.5)), math.radians(rng.normal(0, 0.3)))
+        shots.append(Shot(f"{session}/{i + 1:04d}.jpg", session, day * DAY + i * p.map_dt, "map", pose))
+    return shots
+
+
+def with_days(p: Preset, days: int | None) -> Preset:
+    """The preset over ``days`` days: daily walks and their query sessions on days 0 .. days-1 (long),
+    or query sessions at 09:00 and 17:00 of days 1 .. days (the other presets; None: as defined)."""
+    if days is None:
+        return p
+    if int(days) != days or days < 1:
+        raise ValueError(f"days: need a whole number of days >= 1, got {days}")
+    days = int(days)
+    if p.daily_walks:
+        return replace(p, days=days)
+    return replace(p, query_sessions=tuple((d, s) for d in range(1, days + 1) for s in ("am", "pm")))
+
+
+def _sessions(p: Preset) -> tuple[tuple[int, str], ...]:
+    if p.daily_walks:
+        return tuple((d, s) for d in range(int(p.days or DEFAULT_DAYS)) for s in p.day_sessions)
+    return p.query_sessions
+
+
 def _query_shots(p: Preset, store: Store, rng: np.random.Generator) -> list[Shot]:
     legs = mapping_keys(store, p.yaw_off, p.turns)
     dense = sample_path(legs, 400, connect=p.turns)
     static = make_scene([store.background] + [f.mesh for f in store.fixtures])
     shots = []
-    for day, part in p.query_sessions:
+    for day, part in _sessions(p):
         session = f"day{day}_{part}"
         t0 = day * DAY + (SESSION_CLOCK[part] - 10.0) * HOUR
         for j in range(p.n_query):
@@ -211,16 +275,20 @@ def _map_view(shots: list[Shot], K: np.ndarray, w: int, h: int):
     return view
 
 
-def plan(preset: str | Preset = "default", seed: int = 0) -> Plan:
-    """Everything but the pixels: store, camera poses, world history and session looks."""
-    p = PRESETS[preset] if isinstance(preset, str) else preset
+def plan(preset: str | Preset = "default", seed: int = 0, days: int | None = None) -> Plan:
+    """Everything but the pixels: store, camera poses, world history and session looks.
+    ``days``: see :func:`with_days` (None: the preset's own)."""
+    p = with_days(PRESETS[preset] if isinstance(preset, str) else preset, days)
     r_tex, r_plan, r_path, r_query, r_events, r_look = _rngs(seed, 6)
     store = Store(p.layout, r_tex, r_plan)
     K = intrinsics(p)
     shots = _map_shots(p, store, r_path) + _query_shots(p, store, r_query)
     sessions = list(dict.fromkeys(s.session for s in shots))
     windows = [(min(s.time for s in shots if s.session == ss), max(s.time for s in shots if s.session == ss)) for ss in sessions]
-    world = simulate(store, [s.time for s in shots], windows, _map_view(shots, K, p.width, p.height), r_events, p.events)
+    # Minute-scale objects are forced into the first mapping walk only (a later walk's view would
+    # ask them to outlast days).
+    first_walk = [s for s in shots if s.role != "map" or s.session == shots[0].session]
+    world = simulate(store, [s.time for s in shots], windows, _map_view(first_walk, K, p.width, p.height), r_events, p.events)
     looks = {ss: Look.random(r_look) for ss in sessions}
     return Plan(p, seed, store, world, shots, looks, K)
 
@@ -274,15 +342,18 @@ def _prepare_out(out: Path, force: bool) -> None:
         raise FileExistsError(f"{out}: not empty; pass --force to replace it (or choose an empty/new OUT)")
 
 
-def generate(out: str | os.PathLike, preset: str = "default", seed: int = 0, force: bool = False, progress: bool = False) -> Path:
-    """Write the dataset into OUT (via OUT.tmp-*, renamed at the end); returns OUT."""
+def generate(out: str | os.PathLike, preset: str = "default", seed: int = 0, force: bool = False, progress: bool = False,
+             days: int | None = None) -> Path:
+    """Write the dataset into OUT (via OUT.tmp-*, renamed at the end); returns OUT. ``days``: see
+    :func:`with_days` (None: the preset's own)."""
     if preset not in PRESETS:
         raise ValueError(f"preset: {preset!r} is not one of {', '.join(PRESETS)}")
+    with_days(PRESETS[preset], days)  # a bad --days fails before anything is written
     out = Path(out)
     _prepare_out(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    pl = plan(preset, seed)
+    pl = plan(preset, seed, days)
     p = pl.preset
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f"{out.name}.tmp-"))
     try:
@@ -312,6 +383,7 @@ def generate(out: str | os.PathLike, preset: str = "default", seed: int = 0, for
             "generator": "presist synth",
             "preset": p.name,
             "seed": int(seed),
+            **({"days": int(p.days or DEFAULT_DAYS)} if p.daily_walks else {} if days is None else {"days": int(days)}),
             "world": "grocery store, z up, metres",
             "sessions": list(dict.fromkeys(s.session for s in shots)),
             "contexts": {

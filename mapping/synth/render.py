@@ -85,6 +85,12 @@ def cast(scene: object, center: np.ndarray, dirs_world: np.ndarray) -> dict[str,
     return {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_uvs", "primitive_normals")}
 
 
+def is_static_fixture(p: Placement) -> bool:
+    """A fixture that stands where it was built for the whole history: part of the static scene.
+    Relocated fixtures (their placements end or start at a move) are drawn with the objects."""
+    return p.kind == "fixture" and p.removed is None and p.moved_from is None
+
+
 class Renderer:
     def __init__(self, world: World, K: np.ndarray, width: int, height: int):
         self.world = world
@@ -96,8 +102,9 @@ class Renderer:
         fixtures = {f.name: f for f in self.store.fixtures}
         static_parts = [self.store.background]
         static_obj = [np.full(len(self.store.background), -1, np.int32)]
+        self._fixtures = fixtures
         for p in world.placements:
-            if p.kind == "fixture":
+            if is_static_fixture(p):
                 m = fixtures[p.appearance].mesh
                 self._meshes[p.index] = m
                 static_parts.append(m)
@@ -131,6 +138,11 @@ class Renderer:
             s.person_mesh(b, p.pos, p.yaw, p.variant)
         elif p.kind == "display":
             s.display_mesh(b, s.slots[p.slot], p.variant)
+        elif p.kind == "fixture":  # a relocated one (events.fixture_move_days): the fixture's mesh, offset
+            base = self._fixtures[p.appearance].mesh
+            m = MeshPart(base.tris + np.asarray(p.pos, np.float32), base.uv, base.region, base.density, base.flat)
+            self._meshes[p.index] = m
+            return m
         else:
             raise ValueError(f"placement {p.index}: unknown kind {p.kind!r}")
         m = b.build()
@@ -138,7 +150,7 @@ class Renderer:
         return m
 
     def state(self, present: list[Placement]) -> SceneState:
-        dyn = sorted(p.index for p in present if p.kind != "fixture")
+        dyn = sorted(p.index for p in present if not is_static_fixture(p))
         key = tuple(dyn)
         if key != self._state_key or self._state is None:
             parts = [self.static] + [self.object_mesh(self.world.placements[i]) for i in dyn]

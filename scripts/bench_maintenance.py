@@ -1,0 +1,337 @@
+"""Long-term map maintenance on a long store: four strategies, day by day.
+
+    python scripts/bench_maintenance.py DATASET --out DIR [--days N] [--prior vis|table|oracle]
+        [--compact-every 7] [--json docs/results/maintenance/maintenance.json]
+
+DATASET is a ``presist synth --preset long`` store (a mapping walk ``day{d}_map`` every day, query
+sessions through each day). Per day d, the day's queries are localized against
+
+* ``static``: the day-0 map (``presist map --session day0_map``), no pruning;
+* ``static+prune``: the same map, pruning at S(t) < 0.25 with the offline prior (``--prior``, default
+  PreSIST-Vis, the best offline one in the demo), the evidence loop on (one log over all days);
+* ``maintained``: day 0's map, then every day the previous day's map with its evidence baked in
+  (``presist update``), extended with the day's walk (``presist extend``) and compacted every
+  ``--compact-every`` days (``presist compact``, survival < 0.05); pruning and evidence as above;
+* ``remapped``: a fresh map of the day's walk alone (``presist map --session day{d}_map``), the
+  reference a team would otherwise pay for; pruning and evidence (within the day) as above;
+* ``existence``: the day-0 map pruned by ground truth (the points whose object has left): the upper
+  bound of pruning a static map, labelled as ground truth.
+
+``DIR/maintenance.json``: ``{"days": [{"day", "strategy", "inlier_ratio", "iterations_mean",
+"localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s", ...}], "goals",
+"run"}`` and ``DIR/maintenance.png`` (each figure against days). ``map_cost_s`` is the CPU seconds
+(all threads of this process; the machine is shared, so wall time would count others' load) of
+making that day's map: a fresh SfM for remapped, bake + extend (+ compact) for maintained, day 0's
+SfM for both on day 0; ``prior_cost_s`` the CPU seconds of that day's walk's priors (the same for
+maintained and remapped). ``map_wall_s`` beside it.
+
+Resumable: each (strategy, day) finished is recorded in ``DIR/state.json`` with its row, and every
+stage under it resumes on its own (maps are written atomically, results and evidence logs resume),
+so a kill loses at most the unit in flight. ``--json FILE`` also writes a copy of maintenance.json
+(the docs render theirs from docs/results/maintenance/).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import provenance  # noqa: E402
+
+STRATEGIES = ("static", "static+prune", "maintained", "remapped", "existence")
+THRESHOLD = 0.25
+LOCALIZED_T_M, LOCALIZED_R_DEG = 0.05, 1.0
+
+
+class Clock:
+    """CPU seconds (process, all threads) and wall seconds of a block."""
+
+    def __enter__(self) -> Clock:
+        self.c, self.w = time.process_time(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cpu, self.wall = time.process_time() - self.c, time.perf_counter() - self.w
+
+
+class State:
+    def __init__(self, path: Path, key: dict[str, Any]):
+        self.path = path
+        self.doc: dict[str, Any] = {"key": key, "units": {}, "costs": {}}
+        if path.exists():
+            old = json.loads(path.read_text())
+            if old.get("key") != key:
+                raise SystemExit(f"{path}: holds a run with {old.get('key')}; use another --out for {key}")
+            self.doc = old
+
+    def save(self) -> None:
+        provenance.write_json(self.path, self.doc)
+
+    def unit(self, strategy: str, day: int) -> dict[str, Any] | None:
+        return self.doc["units"].get(f"{strategy}/{day}")
+
+    def set_unit(self, strategy: str, day: int, row: dict[str, Any]) -> None:
+        self.doc["units"][f"{strategy}/{day}"] = row
+        self.save()
+
+    def cost(self, name: str) -> dict[str, Any] | None:
+        return self.doc["costs"].get(name)
+
+    def set_cost(self, name: str, value: dict[str, Any]) -> None:
+        self.doc["costs"][name] = value
+        self.save()
+
+
+def day_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The day's figures of one strategy from its results lines."""
+    ratios = [r["inlier_ratio"] for r in rows if r.get("inlier_ratio") is not None]
+    iters = [r["iterations"] for r in rows if r.get("iterations") is not None]
+    t = [r["t_err"] if (r.get("success") and r.get("t_err") is not None) else math.inf for r in rows]
+    ok = [bool(r.get("success")) and r.get("t_err") is not None and r["t_err"] < LOCALIZED_T_M
+          and r.get("r_err_deg") is not None and r["r_err_deg"] < LOCALIZED_R_DEG for r in rows]
+    return {"queries": len(rows), "inlier_ratio": float(np.mean(ratios)) if ratios else None,
+            "iterations_mean": float(np.mean(iters)) if iters else None,
+            "localized_share": float(np.mean(ok)) if rows else None,
+            "t_median": float(np.median(t)) if t and np.isfinite(np.median(t)) else None}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset", type=Path, help="a presist synth --preset long store")
+    ap.add_argument("--out", type=Path, required=True, help="work and output folder (a rerun resumes)")
+    ap.add_argument("--days", type=int, default=None, help="only the first N days (default: every day of the store)")
+    ap.add_argument("--prior", choices=("vis", "table", "oracle"), default="vis",
+                    help="the offline prior of the pruned strategies (default vis: PreSIST-Vis, shipped checkpoint)")
+    ap.add_argument("--compact-every", type=int, default=7, help="maintained: compact every N days (7)")
+    ap.add_argument("--below", type=float, default=0.05, help="maintained: compact below this survival (0.05)")
+    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, metavar="FILE", help="also write maintenance.json here")
+    a = ap.parse_args(argv)
+    run_meta = provenance.run_info(None if argv is None else [sys.argv[0], *argv])
+
+    from presist.mapping import PersistentMap
+    from presist.mapping.build import build_map
+    from presist.mapping.dataset import load
+    from presist.mapping.sfm import quiet_colmap
+    from presist.reloc.evidence import EvidenceUpdater, existence_map, replay
+    from presist.reloc.evidence.log import log_id, read_log
+    from presist.reloc.localize import LocalizeConfig
+    from presist.reloc.pruning import PruneConfig
+    from presist.reloc.ransac import RansacConfig
+    from presist.reloc.results import localize_to_file
+
+    quiet_colmap(False)
+    ds = load(a.dataset)
+    walks = sorted({im.session for im in ds.by_role("map")}, key=lambda s: int(s.split("_")[0][3:]))
+    days = len(walks) if a.days is None else min(a.days, len(walks))
+    if days < 1 or not walks[0].startswith("day0"):
+        raise SystemExit(f"{a.dataset}: expected daily walks day0_map, day1_map, ... (presist synth --preset long)")
+    out = a.out
+    out.mkdir(parents=True, exist_ok=True)
+    state = State(out / "state.json", {"dataset": str(a.dataset.resolve()), "prior": a.prior, "seed": a.seed,
+                                       "compact_every": a.compact_every, "below": a.below})
+    cache = out / "query_features"
+    map_conf = {"sfm": {"seed": a.seed, "poses": "sfm"}}  # no ground-truth poses into any map
+
+    # ------------------------------------------------------------ priors of every walk (once)
+    priors = out / f"priors_{a.prior}.jsonl"
+    if state.cost("priors") is None or not priors.exists():
+        from presist.reloc import cli
+
+        argv_p = ["priors", a.prior, str(a.dataset), "--out", str(priors)]
+        if a.prior == "vis":
+            argv_p += ["--threads", "1"]
+        with Clock() as c:
+            if cli.main(argv_p) != 0:
+                raise SystemExit(f"presist {' '.join(argv_p)} failed")
+        state.set_cost("priors", {"cpu_s": c.cpu, "wall_s": c.wall, "images": len(ds.by_role("map"))})
+    prior_cpu_per_image = state.cost("priors")["cpu_s"] / max(1, state.cost("priors")["images"])
+
+    def walk_images(d: int) -> int:
+        return sum(im.session == walks[d] for im in ds.by_role("map"))
+
+    def fresh_map(d: int, mapdir: Path) -> dict[str, Any]:
+        name = f"map_{walks[d]}"
+        if state.cost(name) is None or not (mapdir / "map.json").exists():
+            with Clock() as c:
+                build_map(ds, mapdir, priors, map_conf, work=mapdir.parent / f"{mapdir.name}.work",
+                          log=lambda s: None, sessions=[walks[d]])
+            state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall})
+        return state.cost(name)
+
+    def localize(strategy: str, d: int, mapdir: Path | PersistentMap, prune: bool, log: Path | None,
+                 bank_from: PersistentMap | None = None) -> dict[str, Any]:
+        res = out / strategy / "results" / f"day{d}.jsonl"
+        res.parent.mkdir(parents=True, exist_ok=True)
+        queries = [im.name for im in ds.by_role("query") if im.session.startswith(f"day{d}_")]
+        conf = LocalizeConfig(name=strategy, seed=a.seed, prune=PruneConfig(enabled=prune, threshold=THRESHOLD),
+                              ransac=RansacConfig(seed=a.seed))
+        ev = None
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+            ev = lambda pmap: EvidenceUpdater(pmap, log)  # noqa: E731
+        rows = localize_to_file(mapdir, ds, res, conf, images=queries, feature_cache=cache, evidence=ev)
+        return day_rows(rows)
+
+    day0 = out / "static" / "map"
+    existence = None
+    for d in range(days):
+        log_line = [f"day {d}:"]
+        # ---------------------------------------------------------------- day 0's map
+        c0 = fresh_map(0, day0)
+        n0 = len(PersistentMap.load(day0).point_ids)
+        for strategy in a.strategies:
+            if state.unit(strategy, d) is not None:
+                continue
+            cost = {"map_cost_s": 0.0, "map_wall_s": 0.0, "prior_cost_s": 0.0}
+            if strategy == "static":
+                if d == 0:
+                    cost = {"map_cost_s": c0["cpu_s"], "map_wall_s": c0["wall_s"],
+                            "prior_cost_s": prior_cpu_per_image * walk_images(0)}
+                row = localize(strategy, d, day0, False, None)
+                n_pts = n0
+            elif strategy == "static+prune":
+                row = localize(strategy, d, day0, True, out / strategy / "evidence.jsonl")
+                n_pts = n0
+            elif strategy == "existence":
+                if existence is None:
+                    existence = existence_map(PersistentMap.load(day0), ds)
+                res = out / strategy / "results" / f"day{d}.jsonl"
+                res.parent.mkdir(parents=True, exist_ok=True)
+                queries = [im.name for im in ds.by_role("query") if im.session.startswith(f"day{d}_")]
+                conf = LocalizeConfig(name=strategy, seed=a.seed, prune=PruneConfig(threshold=0.5),
+                                      ransac=RansacConfig(seed=a.seed))
+                row = day_rows(localize_to_file(existence, ds, res, conf, images=queries, feature_cache=cache))
+                n_pts = n0
+            elif strategy == "remapped":
+                mapdir = day0 if d == 0 else out / strategy / f"map_day{d}"
+                c = fresh_map(d, mapdir)
+                cost = {"map_cost_s": c["cpu_s"], "map_wall_s": c["wall_s"],
+                        "prior_cost_s": prior_cpu_per_image * walk_images(d)}
+                row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
+                n_pts = len(PersistentMap.load(mapdir).point_ids)
+            else:  # maintained
+                mapdir = day0 if d == 0 else out / strategy / f"map_day{d}"
+                if d == 0:
+                    cost = {"map_cost_s": c0["cpu_s"], "map_wall_s": c0["wall_s"],
+                            "prior_cost_s": prior_cpu_per_image * walk_images(0)}
+                else:
+                    name = f"maintained_day{d}"
+                    if state.cost(name) is None or not (mapdir / "map.json").exists():
+                        prev = day0 if d == 1 else out / strategy / f"map_day{d - 1}"
+                        prev_log = out / strategy / "evidence" / f"day{d - 1}.jsonl"
+                        with Clock() as c:
+                            pmap = PersistentMap.load(prev)
+                            if prev_log.exists():  # presist update, in memory: the day's evidence baked in
+                                pmap.bank = replay(pmap, prev_log)
+                                pmap.k, pmap.lam, pmap.t0 = pmap.bank.k, pmap.bank.lam, pmap.bank.t0
+                                pmap.meta["evidence"] = [*pmap.meta.get("evidence", []), {
+                                    "log": str(prev_log.resolve()), "log_id": log_id(prev_log),
+                                    "records": len(read_log(prev_log).records)}]
+                            compact = a.compact_every > 0 and d % a.compact_every == 0
+                            target = mapdir.parent / f"{mapdir.name}.extended" if compact else mapdir
+                            new = pmap.extend(ds, walks[d], target, priors=priors, config={"seed": a.seed},
+                                              work=mapdir.parent / f"{mapdir.name}.work", log=lambda s: None)
+                            if compact:
+                                new.compact(mapdir, below=a.below, log=lambda s: None)
+                        state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall, "compacted": compact})
+                    c = state.cost(name)
+                    cost = {"map_cost_s": c["cpu_s"], "map_wall_s": c["wall_s"],
+                            "prior_cost_s": prior_cpu_per_image * walk_images(d)}
+                row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
+                n_pts = len(PersistentMap.load(mapdir).point_ids)
+            row = {"day": d, "strategy": strategy, **row, "n_points": n_pts, **cost}
+            state.set_unit(strategy, d, row)
+            log_line.append(f"{strategy} ratio {row['inlier_ratio'] or float('nan'):.3f} "
+                            f"loc {row['localized_share'] or 0:.2f} pts {n_pts}")
+        print(" | ".join(log_line), flush=True)
+
+    rows = [state.unit(s, d) for d in range(days) for s in a.strategies if state.unit(s, d) is not None]
+    for s in a.strategies:  # cumulative cost per strategy
+        acc = 0.0
+        for r in (r for r in rows if r["strategy"] == s):
+            acc += r["map_cost_s"]
+            r["map_cost_cumulative_s"] = acc
+    doc = {"run": provenance.finish(run_meta), "dataset": ds.name, "days_in_store": len(walks),
+           "prior": a.prior, "threshold": THRESHOLD, "compact_every": a.compact_every, "below": a.below,
+           "localized": {"t_m": LOCALIZED_T_M, "r_deg": LOCALIZED_R_DEG},
+           "costs": state.doc["costs"], "days": rows, "goals": goals(rows)}
+    provenance.write_json(out / "maintenance.json", doc)
+    if a.json is not None:
+        provenance.write_json(a.json, doc)
+    plot(rows, out / "maintenance.png")
+    g = doc["goals"]
+    print(json.dumps(g, indent=1))
+    return 0
+
+
+def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The issue's goals, checked on the rows: maintained within 95 % of remapped on inlier ratio and
+    localized share every day after the first week, at <= 25 % of its cumulative mapping cost, with
+    at most 2x the day-0 map's points on the last day."""
+    by = {(r["strategy"], r["day"]): r for r in rows}
+    days = sorted({r["day"] for r in rows})
+    late = [d for d in days if d >= 7 and ("maintained", d) in by and ("remapped", d) in by]
+    out: dict[str, Any] = {"days_checked": late}
+    for key in ("inlier_ratio", "localized_share"):
+        ratios = []
+        for d in late:
+            m, r = by[("maintained", d)][key], by[("remapped", d)][key]
+            ratios.append(None if m is None or not r else m / r)
+        vals = [v for v in ratios if v is not None]
+        out[f"{key}_ratio_min"] = min(vals) if vals else None
+        out[f"{key}_days_below_95pct"] = [d for d, v in zip(late, ratios) if v is None or v < 0.95]
+        out[f"{key}_met"] = bool(late) and not out[f"{key}_days_below_95pct"]
+    last = max((d for d in days if ("maintained", d) in by and ("remapped", d) in by), default=None)
+    if last is not None:
+        cm = sum(by[("maintained", d)]["map_cost_s"] for d in days if d <= last and ("maintained", d) in by)
+        cr = sum(by[("remapped", d)]["map_cost_s"] for d in days if d <= last and ("remapped", d) in by)
+        pm = sum(by[("maintained", d)]["prior_cost_s"] for d in days if d <= last and ("maintained", d) in by)
+        pr = sum(by[("remapped", d)]["prior_cost_s"] for d in days if d <= last and ("remapped", d) in by)
+        out["cost_ratio"] = cm / cr if cr else None
+        out["cost_ratio_with_priors"] = (cm + pm) / (cr + pr) if cr + pr else None
+        out["cost_met"] = out["cost_ratio"] is not None and out["cost_ratio"] <= 0.25
+        n0 = by[("maintained", days[0])]["n_points"]
+        out["points_ratio_last_day"] = by[("maintained", last)]["n_points"] / n0 if n0 else None
+        out["points_met"] = out["points_ratio_last_day"] is not None and out["points_ratio_last_day"] <= 2.0
+        out["last_day"] = last
+    return out
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = [("inlier_ratio", "inlier ratio"), ("iterations_mean", "RANSAC iterations (mean)"),
+            ("localized_share", "localized (t < 5 cm, R < 1°)"), ("t_median", "median t error (m)"),
+            ("n_points", "map points"), ("map_cost_cumulative_s", "cumulative mapping CPU s")]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, (key, title) in zip(axes.ravel(), figs):
+        for s in dict.fromkeys(r["strategy"] for r in rows):
+            pts = [(r["day"], r.get(key)) for r in rows if r["strategy"] == s and r.get(key) is not None]
+            if pts:
+                x, y = zip(*pts)
+                ax.plot(x, y, marker="o", ms=3, label=s)
+        ax.set_title(title)
+        ax.set_xlabel("day")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

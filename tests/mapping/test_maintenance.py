@@ -1,0 +1,288 @@
+"""Long-term maintenance: the long store, ``presist extend`` (old ids kept, new points with priors,
+the session's evidence in the old filters, MAPDIR untouched, bad input refused, a SIGKILL resumed)
+and ``presist compact`` (archive, --restore), on the long-tiny store (3 days, 8 map images a day)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from presist.mapping import PersistentMap
+from presist.mapping import dataset as D
+from presist.mapping.build import build_map
+from presist.mapping.compact import CompactError
+from presist.mapping.extend import ExtendError
+from presist.mapping.sfm import quiet_colmap
+from presist.mapping.synth import generate, plan
+from presist.mapping.synth.events import DAY, HOUR
+
+ROOT = Path(__file__).resolve().parents[2]
+# Known poses: the tests are about extend and compact, not about SfM of eight 320x240 frames.
+MAP_CONF = {"sfm": {"seed": 0, "poses": "known"}}
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def long_store(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """(dataset, oracle priors of every image, day-0 map) of the long-tiny store over 3 days."""
+    from presist.reloc import cli
+
+    quiet_colmap(False)
+    root = tmp_path_factory.mktemp("long")
+    ds, priors, day0 = root / "dataset", root / "priors.jsonl", root / "day0"
+    generate(ds, preset="long-tiny", seed=0)
+    assert cli.main(["priors", "oracle", str(ds), "--out", str(priors)]) == 0
+    build_map(ds, day0, priors, MAP_CONF, log=lambda s: None, sessions=["day0_map"])
+    return ds, priors, day0
+
+
+@pytest.fixture(scope="module")
+def extended(long_store: tuple[Path, Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    ds, priors, day0 = long_store
+    out = tmp_path_factory.mktemp("ext") / "day1"
+    PersistentMap.load(day0).extend(ds, "day1_map", out, priors=priors, log=lambda s: None)
+    return out
+
+
+# ----------------------------------------------------------------------------- the long store
+
+
+def test_long_store_has_a_walk_and_queries_every_day(long_store: tuple[Path, Path, Path]) -> None:
+    from presist.mapping.odometry import read_odometry
+
+    ds = D.load(long_store[0])
+    assert ds.meta["days"] == 3
+    walks = [s for s in ds.sessions if s.endswith("_map")]
+    assert walks == ["day0_map", "day1_map", "day2_map"]
+    for d in range(3):
+        walk = [im for im in ds.images if im.session == f"day{d}_map"]
+        assert len(walk) == 8 and all(im.role == "map" for im in walk)
+        assert min(im.time for im in walk) == d * DAY  # 10:00 of day d
+        q = [im for im in ds.images if im.session == f"day{d}_pm"]
+        assert len(q) == 3 and all(im.role == "query" and im.time >= d * DAY + 7 * HOUR for im in q)
+    odo = read_odometry(ds.root)
+    assert odo is not None and sorted(odo) == sorted(im.name for im in ds.by_role("map"))
+
+
+def test_days_reshape_the_rendered_presets_and_leave_the_defaults() -> None:
+    pl = plan("tiny", 0, days=2)
+    assert sorted({s.session for s in pl.shots if s.role == "query"}) == ["day1_am", "day1_pm", "day2_am", "day2_pm"]
+    assert {s.session for s in plan("long-tiny", 0, days=5).shots if s.role == "map"} == {f"day{d}_map" for d in range(5)}
+    with pytest.raises(ValueError, match="days"):
+        plan("tiny", 0, days=0)
+
+
+def test_long_events_nightly_restock_resets_and_moved_signs() -> None:
+    """Over 120 days of the long-tiny store: emptied shelf slots refill at 06:00, each shelf face
+    has its category reset (every item re-placed on one night, some moved to another slot), and
+    movable signs are relocated (a new placement moved_from the old, offset along its axis)."""
+    pl = plan("long-tiny", 0, days=120)
+    shelf = [p for p in pl.world.placements if p.context == "shelf_stock" and p.placed > 0]
+    # 06:00 is 20 h after 10:00: the night restock. The rest are items moved to another slot when
+    # they left (p_move), at that moment; moved_from is lost where the item never met an image time.
+    clock = np.array([((p.placed / HOUR) % 24.0) for p in shelf if p.moved_from is None])
+    assert len(clock) > 100 and np.mean(np.abs(clock - 20.0) < 1e-6) > 0.99
+    by_night: dict[float, int] = {}
+    for p in shelf:
+        by_night[round(p.placed / DAY, 3)] = by_night.get(round(p.placed / DAY, 3), 0) + 1
+    slots_per_face = {}
+    for s in pl.store.slots.values():
+        if s.kind == "shelf":
+            slots_per_face[s.face] = slots_per_face.get(s.face, 0) + 1
+    resets = [t for t, n in by_night.items() if n >= min(slots_per_face.values())]
+    assert len(resets) >= len(slots_per_face)  # >= one reset per face in 120 days (period 4-12 weeks)
+    night = max(by_night, key=by_night.get)
+    moved = [p for p in shelf if round(p.placed / DAY, 3) == night and p.moved_from is not None]
+    assert moved and any(pl.world.placements[p.moved_from].slot != p.slot for p in moved)
+    signs = [p for p in pl.world.placements if p.kind == "fixture" and p.moved_from is not None]
+    for p in signs:
+        old = pl.world.placements[p.moved_from]
+        assert old.removed == p.placed and old.appearance == p.appearance
+        assert 0.5 <= np.abs(p.pos - old.pos).max() <= 1.5 + 1e-9
+    assert all(p.appearance.startswith(("wall", "aisle")) for p in signs)
+
+
+# ----------------------------------------------------------------------------- extend
+
+
+def test_extend_keeps_old_points_adds_new_ones_with_evidence(long_store: tuple[Path, Path, Path], extended: Path) -> None:
+    ds, priors, day0 = long_store
+    old, new = PersistentMap.load(day0), PersistentMap.load(extended)
+    n = len(old)
+    np.testing.assert_array_equal(new.point_ids[:n], old.point_ids)  # old ids (and rows) never change
+    for name in ("xyz", "q25", "q75", "votes", "descriptors"):
+        np.testing.assert_array_equal(getattr(new, name)[:n], getattr(old, name), err_msg=name)
+    np.testing.assert_array_equal(new.bank.k[:n], old.bank.k)
+    x = new.meta["extensions"][-1]
+    assert x["session"] == "day1_map" and x["registered_by_features"] >= 6 and x["new_points"] == len(new) - n > 20
+    assert new.point_ids[n:].min() > old.point_ids.max()
+    assert new.meta["sessions"] == ["day0_map", "day1_map"]
+    # The session's detections and misses went into the old filters (and only there).
+    gained = np.asarray(new.bank.n_obs[:n]) - np.asarray(old.bank.n_obs)
+    assert gained.min() >= 0 and (gained > 0).sum() >= x["old_points_detected"] > 50
+    assert x["misses"] > 0 and np.all(np.asarray(new.bank.last_time[:n])[gained > 0] >= DAY)
+    # New points: priors from the session's masks (oracle priors differ from the background's).
+    assert x["new_points_with_prior"] > 0 and np.all(np.asarray(new.bank.t0[n:]) >= DAY)
+    # The COLMAP model holds the session's images and the old points' new observations.
+    rec = new.reconstruction
+    day1 = [im for im in rec.images.values() if im.name.startswith("day1_map/")]
+    assert len(day1) == x["registered_by_features"] + x["registered_by_odometry"]
+    assert sum(rec.points3D[int(p)].track.length() for p in old.point_ids) > sum(
+        old.reconstruction.points3D[int(p)].track.length() for p in old.point_ids)
+    # Poses agree with the dataset's through the map's Sim3 (ground truth: a measurement).
+    assert x["alignment"]["center_error_median"] < 0.1
+
+
+def test_extended_map_localizes_the_next_days_queries(long_store: tuple[Path, Path, Path], extended: Path) -> None:
+    from presist.reloc.localize import Localizer, select_queries
+
+    ds = D.load(long_store[0])
+    loc = Localizer(PersistentMap.load(extended), {"prune": {"threshold": 0.25}})
+    res = [loc.localize_one(ds, im) for im in select_queries(ds) if im.session == "day1_pm"]
+    assert sum(r.success for r in res) >= 2
+
+
+def test_mapdir_untouched_and_a_chain_of_extends(long_store: tuple[Path, Path, Path], extended: Path,
+                                                 tmp_path: Path) -> None:
+    ds, priors, day0 = long_store
+    before = _tree_hash(extended)
+    two = PersistentMap.load(extended).extend(ds, "day2_map", tmp_path / "day2", priors=priors, log=lambda s: None)
+    assert _tree_hash(extended) == before
+    assert two.meta["sessions"] == ["day0_map", "day1_map", "day2_map"]
+    m1 = PersistentMap.load(extended)
+    np.testing.assert_array_equal(two.point_ids[:len(m1)], m1.point_ids)
+
+
+def test_extend_refuses_bad_sessions(long_store: tuple[Path, Path, Path], extended: Path, tmp_path: Path) -> None:
+    ds, priors, day0 = long_store
+    m1 = PersistentMap.load(extended)
+    with pytest.raises(ExtendError, match="already in the map"):
+        m1.extend(ds, "day1_map", tmp_path / "x", log=lambda s: None)
+    with pytest.raises(ExtendError, match="already in the map"):
+        PersistentMap.load(day0).extend(ds, "day0_map", tmp_path / "x", log=lambda s: None)
+    two = m1.extend(ds, "day2_map", tmp_path / "d2", log=lambda s: None)
+    with pytest.raises(ExtendError, match="before the map's newest observation"):
+        # day1 into a map that holds day2: evidence would go back in time
+        PersistentMap.load(day0).extend(ds, "day2_map", tmp_path / "d02", log=lambda s: None).extend(
+            ds, "day1_map", tmp_path / "d021", log=lambda s: None)
+    with pytest.raises(ExtendError, match="no images in session"):
+        two.extend(ds, "day9_map", tmp_path / "x", log=lambda s: None)
+    with pytest.raises(ExtendError, match="no images with role 'map'"):
+        two.extend(ds, "day2_pm", tmp_path / "x", log=lambda s: None)
+    with pytest.raises(ExtendError, match="MAPDIR stays"):
+        two.extend(ds, "day2_map", two.root, log=lambda s: None)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "d021").exists()
+
+
+def test_extend_refuses_an_unknown_camera(long_store: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    ds0, priors, day0 = long_store
+    ds = tmp_path / "dataset"
+    shutil.copytree(ds0, ds, symlinks=True)
+    lines = [json.loads(x) for x in (ds / "images.jsonl").read_text().splitlines() if x.strip()]
+    bad = next(r for r in lines if r["session"] == "day1_map")
+    bad["camera"] = "phone"
+    (ds / "images.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    cams = json.loads((ds / "cameras.json").read_text())
+    cams["phone"] = {"model": "SIMPLE_RADIAL", "width": 320, "height": 240, "params": None}
+    (ds / "cameras.json").write_text(json.dumps(cams))
+    with pytest.raises(ExtendError, match=rf"{bad['name']}.*camera 'phone'.*unknown intrinsics"):
+        PersistentMap.load(day0).extend(ds, "day1_map", tmp_path / "x", log=lambda s: None)
+    from presist.reloc import cli
+
+    assert cli.main(["extend", str(day0), str(ds), "--session", "day1_map", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_extend_killed_resumes_to_the_same_map(long_store: tuple[Path, Path, Path], extended: Path,
+                                               tmp_path: Path) -> None:
+    """A real process SIGKILLed while extracting features leaves no NEWMAP; the rerun resumes from
+    the cached features and writes the map an uninterrupted run writes."""
+    ds, priors, day0 = long_store
+    out = tmp_path / "day1"
+    cmd = [sys.executable, "-m", "presist.mapping.extend_cli", str(day0), str(ds), "--session", "day1_map",
+           "--out", str(out), "--priors", str(priors)]
+    env = {**os.environ, "GLOG_minloglevel": "2"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    feats = tmp_path / "day1.work" / "features"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 300 and proc.poll() is None and len(list(feats.rglob("*.npz"))) < 2:
+        time.sleep(0.05)
+    assert proc.poll() is None, "extend finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "map.json").exists()
+    done = len(list(feats.rglob("*.npz")))
+    assert 2 <= done < 8
+    assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
+    a, b = np.load(out / "persistence.npz"), np.load(extended / "persistence.npz")
+    for k in b.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_array_equal(np.load(out / "descriptors.npy"), np.load(extended / "descriptors.npy"))
+
+
+# ----------------------------------------------------------------------------- compact
+
+
+def test_compact_archives_and_restores(long_store: tuple[Path, Path, Path], extended: Path, tmp_path: Path) -> None:
+    ds, priors, _ = long_store
+    m = PersistentMap.load(extended)
+    at = 3 * DAY
+    s = m.bank.predict_clamped(at)
+    below = float(np.quantile(s, 0.3))  # whatever the store's lifetimes: about a third retires
+    c = m.compact(tmp_path / "c", below=below, at=at, log=lambda x: None)
+    gone = m.point_ids[s < below]
+    assert len(gone) > 10 and len(c) == len(m) - len(gone)
+    assert not np.isin(gone, c.point_ids).any() and not any(c.reconstruction.exists_point3D(int(p)) for p in gone)
+    c2 = PersistentMap.load(tmp_path / "c")
+    assert c2.archive is not None and sorted(c2.archive.point_ids.tolist()) == sorted(gone.tolist())
+    assert c2.meta["compactions"][-1]["retired"] == len(gone)
+    # A wrong retirement undone: ids, positions, filters and tracks come back.
+    back = gone[:5]
+    r = c2.compact(tmp_path / "r", restore=back.tolist(), log=lambda x: None)
+    r2 = PersistentMap.load(tmp_path / "r")
+    rows_old, rows_new = m.rows_of(back), r2.rows_of(back)
+    np.testing.assert_array_equal(r2.xyz[rows_new], m.xyz[rows_old])
+    np.testing.assert_array_equal(np.asarray(r2.bank.log_ratio)[rows_new], np.asarray(m.bank.log_ratio)[rows_old])
+    for p in back.tolist():
+        assert r2.reconstruction.points3D[p].track.length() == m.reconstruction.points3D[p].track.length()
+    assert len(r2.archive) == len(gone) - 5 and len(r) == len(c) + 5
+    with pytest.raises(CompactError, match="already in the active map"):
+        r2.compact(tmp_path / "x", restore=back.tolist())
+    with pytest.raises(CompactError, match="not in the archive"):
+        r2.compact(tmp_path / "x", restore=[int(m.point_ids.max()) + 10_000])
+    # Extending a compacted map keeps its archive and never reuses an archived id.
+    e = c2.extend(ds, "day2_map", tmp_path / "e", priors=priors, log=lambda x: None)
+    e2 = PersistentMap.load(tmp_path / "e")
+    assert e2.archive is not None and len(e2.archive) == len(gone)
+    assert e.point_ids[len(c2):].min() > max(m.point_ids.max(), gone.max())
+
+
+def test_compact_cli(extended: Path, tmp_path: Path) -> None:
+    from presist.reloc import cli
+
+    out = tmp_path / "c"
+    assert cli.main(["compact", str(extended), "--out", str(out), "--below", "0.5", "--at", str(40 * DAY)]) == 0
+    c = PersistentMap.load(out)
+    assert c.archive is not None and len(c.archive) > 0
+    assert cli.main(["compact", str(extended), "--out", str(out)]) == 2  # exists: --force to replace
+    ids = ",".join(str(int(i)) for i in c.archive.point_ids[:3])
+    assert cli.main(["compact", str(out), "--out", str(tmp_path / "r"), "--restore", ids]) == 0
+    assert len(PersistentMap.load(tmp_path / "r")) == len(c) + 3
+    assert cli.main(["compact", str(out), "--out", str(tmp_path / "r2"), "--restore", "1,x"]) == 2
