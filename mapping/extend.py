@@ -115,6 +115,10 @@ class ExtendConfig(PriorConfig):
 
     p_miss_unseen: float = P_MISS_UNSEEN  # a session image that should have seen an old point and did not
     odometry: str = "auto"  # auto: use DATASET/odometry.jsonl when it covers the session; off: ignore it
+    # Keyframes: register every N-th map image of the session (in time order; 1: all). A daily walk
+    # sees each shelf from several frames a few decimetres apart; one or two of them keep the map
+    # current, and each image costs its SIFT (the largest share of an extend).
+    every: int = 1
     ratio: float = 0.8  # Lowe ratio, 2D-3D and 2D-2D matching
     prior_radius_px: float = 48.0  # with a prior pose: 2D-3D matches within this of the projection
     ransac_max_error_px: float = 6.0  # absolute-pose LO-RANSAC inlier threshold
@@ -130,7 +134,7 @@ class ExtendConfig(PriorConfig):
     spatial_max_angle_deg: float = 60.0
     epipolar_px: float = 2.0
     min_tri_angle_deg: float = 1.5
-    ba_iterations: int = 30
+    ba_iterations: int = 10
     seed: int = 0
     visibility: dict[str, Any] = field(default_factory=dict)  # mapping.visibility.VisibilityConfig overrides
 
@@ -145,6 +149,8 @@ class ExtendConfig(PriorConfig):
                      "max_error_px", "epipolar_px"):
             if not getattr(self, name) > 0:
                 raise ExtendError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if int(self.every) != self.every or self.every < 1:
+            raise ExtendError(f"every: a whole number >= 1 (every N-th image), got {self.every}")
         if self.min_inliers < 4:
             raise ExtendError(f"min_inliers: need at least 4 (a pose), got {self.min_inliers}")
 
@@ -294,23 +300,49 @@ def in_view(cam: pycolmap.Camera, uv: np.ndarray, z: np.ndarray, margin: float =
                 & (uv[:, 0] <= cam.width - 0.5 - margin) & (uv[:, 1] <= cam.height - 0.5 - margin))
 
 
+def _top2(sim: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(best index, best similarity, second best similarity) along ``axis`` of a similarity matrix
+    (two max passes; the matrix is restored)."""
+    s = sim if axis == 1 else sim.T
+    i1 = np.argmax(s, axis=1)
+    rows = np.arange(s.shape[0])
+    s1 = s[rows, i1].copy()
+    s[rows, i1] = -np.inf
+    s2 = np.max(s, axis=1)
+    s[rows, i1] = s1
+    return i1, s1, s2
+
+
+def _ratio_ok(s1: np.ndarray, s2: np.ndarray, ratio: float) -> np.ndarray:
+    """Lowe's test on unit-L2 rows: distance to the nearest < ratio x distance to the second."""
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    return d1 < ratio * d2
+
+
 def ratio_matches(q: np.ndarray, c: np.ndarray, ratio: float, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """(query rows, candidate rows) of nearest neighbours passing the ratio test (unit-L2 rows)."""
     if len(q) == 0 or len(c) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     qi, ci = [], []
     for s in range(0, len(q), chunk):
-        sim = q[s:s + chunk] @ c.T
-        top = np.argpartition(-sim, 1, axis=1)[:, :2]
-        s2 = np.take_along_axis(sim, top, axis=1)
-        order = np.argsort(-s2, axis=1)
-        top = np.take_along_axis(top, order, axis=1)
-        s2 = np.take_along_axis(s2, order, axis=1)
-        d = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
-        ok = d[:, 0] < ratio * d[:, 1]
+        i1, s1, s2 = _top2(q[s:s + chunk] @ c.T, 1)
+        ok = _ratio_ok(s1, s2, ratio)
         qi.append(np.flatnonzero(ok) + s)
-        ci.append(top[ok, 0])
+        ci.append(i1[ok])
     return np.concatenate(qi).astype(np.int64), np.concatenate(ci).astype(np.int64)
+
+
+def mutual_ratio_matches(a: np.ndarray, b: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows of a, rows of b) that are each other's nearest neighbour and pass the ratio test both ways."""
+    if len(a) < 2 or len(b) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    sim = a @ b.T
+    ia, sa1, sa2 = _top2(sim, 1)
+    ib, sb1, sb2 = _top2(sim, 0)
+    rows = np.arange(len(a))
+    ok = _ratio_ok(sa1, sa2, ratio) & (ib[ia] == rows) & _ratio_ok(sb1, sb2, ratio)[ia]
+    return rows[ok].astype(np.int64), ia[ok].astype(np.int64)
 
 
 def _rigid(P: np.ndarray) -> pycolmap.Rigid3d:
@@ -366,20 +398,15 @@ def observe_old(si: SessionImage, xyz: np.ndarray, map_unit: np.ndarray, cfg: Ex
     d = np.sqrt(np.maximum(2.0 - 2.0 * np.einsum("ij,ij->i", map_unit[r], si.unit[q]), 0.0))
     ok = d <= cfg.guided_max_distance
     r, q, d = r[ok], q[ok], d[ok]
-    # Greedy one-to-one: the closest descriptor pairs first; each point and each keypoint once.
+    # One-to-one: each point takes its closest keypoint, then each keypoint its closest point (a
+    # point whose keypoint went to a closer one is not observed here).
     order = np.lexsort((q, r, d))
-    seen_r: set[int] = set()
-    seen_q: set[int] = set()
-    keep = []
-    for i in order.tolist():
-        if int(r[i]) in seen_r or int(q[i]) in seen_q:
-            continue
-        seen_r.add(int(r[i]))
-        seen_q.add(int(q[i]))
-        keep.append(i)
-    keep_a = np.asarray(keep, dtype=np.int64)
-    o = np.argsort(q[keep_a], kind="stable")
-    si.old_kp, si.old_rows = q[keep_a][o].astype(np.int64), r[keep_a][o].astype(np.int64)
+    r, q = r[order], q[order]
+    _, first = np.unique(r, return_index=True)
+    first.sort()
+    r, q = r[first], q[first]
+    _, first = np.unique(q, return_index=True)  # keeps the first (closest) of each keypoint
+    si.old_kp, si.old_rows = q[first].astype(np.int64), r[first].astype(np.int64)
 
 
 def session_pairs(imgs: Sequence[SessionImage], cfg: ExtendConfig) -> list[tuple[int, int]]:
@@ -412,11 +439,7 @@ def match_pair(a: SessionImage, b: SessionImage, free_a: np.ndarray, free_b: np.
     """Keypoint indices (in a, in b) of epipolar-consistent mutual ratio-test matches among free keypoints."""
     if len(free_a) < 2 or len(free_b) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    ia, jb = ratio_matches(a.unit[free_a], b.unit[free_b], cfg.ratio)
-    ib, ja = ratio_matches(b.unit[free_b], a.unit[free_a], cfg.ratio)
-    back = dict(zip(ib.tolist(), ja.tolist()))
-    mutual = np.array([back.get(int(j), -1) == int(i) for i, j in zip(ia, jb)], dtype=bool)
-    ia, jb = ia[mutual], jb[mutual]
+    ia, jb = mutual_ratio_matches(a.unit[free_a], b.unit[free_b], cfg.ratio)
     if ia.size == 0:
         return ia, jb
     qa, qb = free_a[ia], free_b[jb]
@@ -651,9 +674,12 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     if pmap.root is not None and out.resolve() == Path(pmap.root).resolve():
         raise ExtendError(f"--out {out}: must be a new folder; MAPDIR stays as it is")
     work = Path(work) if work is not None else out.parent / f"{out.name}.work"
-    images = session_images(ds, session)
-    check_session(pmap, ds, session, images)
+    all_images = session_images(ds, session)
+    check_session(pmap, ds, session, all_images)
+    images = all_images[::int(cfg.every)]
     notes: list[str] = []
+    if len(images) < len(all_images):
+        notes.append(f"keyframes: every {cfg.every}th of the session's {len(all_images)} map images ({len(images)})")
     prior_table: dict[tuple[str, int], Any] = {}
     prior_info: dict[str, Any] = {"path": None, "lines": 0, "sources": {}}
     if priors is not None:
@@ -833,7 +859,7 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     n_reg = {h: sum(s.how == h for s in imgs) for h in ("features", "odometry", "failed")}
     align = session_alignment(imgs, pmap.sim3)
     info = {
-        "session": session, "dataset": str(ds.root.resolve()), "images": len(imgs),
+        "session": session, "dataset": str(ds.root.resolve()), "images": len(imgs), "session_images": len(all_images),
         "registered_by_features": n_reg["features"], "registered_by_odometry": n_reg["odometry"],
         "not_registered": n_reg["failed"], "inliers_median": float(np.median([s.inliers for s in imgs])),
         "old_points_detected": int(len(np.unique(d_rows))), "detections": int(d_rows.size),
@@ -847,7 +873,7 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     meta = dict(pmap.meta)
     meta["sessions"] = [*(meta.get("sessions") or _sessions_of(pmap, ds)), session]
     meta["extensions"] = [*meta.get("extensions", []), info]
-    meta["map_time"] = max(float(meta.get("map_time", -np.inf)), float(images[-1].time))
+    meta["map_time"] = max(float(meta.get("map_time", -np.inf)), float(all_images[-1].time))
     meta["next_point_id"] = int(next_pid + n_new)
     cams = dict(meta.get("cameras", {}))
     cams.update(cam_ids)

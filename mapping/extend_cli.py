@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", metavar="DIR", help="features cache (default NEWMAP.work); a rerun resumes from it")
     parser.add_argument("--odometry", choices=("auto", "off"), default="auto",
                         help="auto: start the cameras at DATASET/odometry.jsonl's poses when it covers the session")
+    parser.add_argument("--every", type=int, default=ExtendConfig.every, metavar="N",
+                        help="keyframes: register every N-th map image of the session (default 1: all)")
     parser.add_argument("--min-inliers", type=int, default=ExtendConfig.min_inliers,
                         help=f"2D-3D inliers to register an image by its features ({ExtendConfig.min_inliers})")
     parser.add_argument("--p-miss-unseen", type=float, default=ExtendConfig.p_miss_unseen,
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     quiet_colmap(bool(getattr(args, "verbose", False)))
     try:
         refuse_existing(args.out, args.force)
-        cfg = ExtendConfig(odometry=args.odometry, min_inliers=args.min_inliers, p_miss_unseen=args.p_miss_unseen,
+        cfg = ExtendConfig(odometry=args.odometry, every=args.every, min_inliers=args.min_inliers, p_miss_unseen=args.p_miss_unseen,
                            seed=args.seed)
         pmap = PersistentMap.load(args.map)
         new = pmap.extend(args.dataset, args.session, args.out, priors=args.priors, config=cfg, work=args.work,

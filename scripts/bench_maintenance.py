@@ -10,8 +10,9 @@ sessions through each day). Per day d, the day's queries are localized against
 * ``static+prune``: the same map, pruning at S(t) < 0.25 with the offline prior (``--prior``, default
   PreSIST-Vis, the best offline one in the demo), the evidence loop on (one log over all days);
 * ``maintained``: day 0's map, then every day the previous day's map with its evidence baked in
-  (``presist update``), extended with the day's walk (``presist extend``) and compacted every
-  ``--compact-every`` days (``presist compact``, survival < 0.05); pruning and evidence as above;
+  (``presist update``), extended with the day's walk (``presist extend``, keyframes: every
+  ``--extend-every``-th image, default 2) and compacted every ``--compact-every`` days
+  (``presist compact``, survival < 0.05); pruning and evidence as above;
 * ``remapped``: a fresh map of the day's walk alone (``presist map --session day{d}_map``), the
   reference a team would otherwise pay for; pruning and evidence (within the day) as above;
 * ``existence``: the day-0 map pruned by ground truth (the points whose object has left): the upper
@@ -111,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prior", choices=("vis", "table", "oracle"), default="vis",
                     help="the offline prior of the pruned strategies (default vis: PreSIST-Vis, shipped checkpoint)")
     ap.add_argument("--compact-every", type=int, default=7, help="maintained: compact every N days (7)")
+    ap.add_argument("--extend-every", type=int, default=2,
+                    help="maintained: extend with every N-th image of the day's walk (keyframes; 2)")
     ap.add_argument("--below", type=float, default=0.05, help="maintained: compact below this survival (0.05)")
     ap.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
     ap.add_argument("--seed", type=int, default=0)
@@ -138,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out
     out.mkdir(parents=True, exist_ok=True)
     state = State(out / "state.json", {"dataset": str(a.dataset.resolve()), "prior": a.prior, "seed": a.seed,
-                                       "compact_every": a.compact_every, "below": a.below})
+                                       "compact_every": a.compact_every, "below": a.below,
+                                       "extend_every": a.extend_every})
     cache = out / "query_features"
     map_conf = {"sfm": {"seed": a.seed, "poses": "sfm"}}  # no ground-truth poses into any map
 
@@ -239,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "records": len(read_log(prev_log).records)}]
                             compact = a.compact_every > 0 and d % a.compact_every == 0
                             target = mapdir.parent / f"{mapdir.name}.extended" if compact else mapdir
-                            new = pmap.extend(ds, walks[d], target, priors=priors, config={"seed": a.seed},
+                            new = pmap.extend(ds, walks[d], target, priors=priors, config={"seed": a.seed, "every": a.extend_every},
                                               work=mapdir.parent / f"{mapdir.name}.work", log=lambda s: None)
                             if compact:
                                 new.compact(mapdir, below=a.below, log=lambda s: None)
@@ -249,7 +253,9 @@ def main(argv: list[str] | None = None) -> int:
                             "prior_cost_s": prior_cpu_per_image * walk_images(d)}
                 row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
                 n_pts = len(PersistentMap.load(mapdir).point_ids)
-            row = {"day": d, "strategy": strategy, **row, "n_points": n_pts, **cost}
+            row = {"day": d, "strategy": strategy, **row, "n_points": n_pts, **cost,
+                   "map_rotation_error_deg": map_rotation_error(day0 if strategy in ("static", "static+prune", "existence")
+                                                                else mapdir)}
             state.set_unit(strategy, d, row)
             log_line.append(f"{strategy} ratio {row['inlier_ratio'] or float('nan'):.3f} "
                             f"loc {row['localized_share'] or 0:.2f} pts {n_pts}")
@@ -263,8 +269,9 @@ def main(argv: list[str] | None = None) -> int:
             r["map_cost_cumulative_s"] = acc
     doc = {"run": provenance.finish(run_meta), "dataset": ds.name, "days_in_store": len(walks),
            "prior": a.prior, "threshold": THRESHOLD, "compact_every": a.compact_every, "below": a.below,
+           "extend_every": a.extend_every,
            "localized": {"t_m": LOCALIZED_T_M, "r_deg": LOCALIZED_R_DEG},
-           "costs": state.doc["costs"], "days": rows, "goals": goals(rows)}
+           "costs": state.doc["costs"], "events": store_events(ds), "days": rows, "goals": goals(rows)}
     provenance.write_json(out / "maintenance.json", doc)
     if a.json is not None:
         provenance.write_json(a.json, doc)
@@ -272,6 +279,17 @@ def main(argv: list[str] | None = None) -> int:
     g = doc["goals"]
     print(json.dumps(g, indent=1))
     return 0
+
+
+def map_rotation_error(mapdir: Path) -> float | None:
+    """Median rotation error of the map's (or, extended, its day-0 images' and sessions') cameras
+    against the dataset's poses after its Sim3: the floor under the localized share (R < 1 deg)."""
+    meta = json.loads((mapdir / "map.json").read_text())
+    al = meta.get("alignment") or {}
+    ext = [x.get("alignment") or {} for x in meta.get("extensions", [])]
+    vals = [al.get("rotation_error_median_deg")] + [x.get("rotation_error_median_deg") for x in ext[-1:]]
+    vals = [v for v in vals if v is not None]
+    return float(vals[-1]) if vals else None
 
 
 def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -305,6 +323,79 @@ def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
         out["points_met"] = out["points_ratio_last_day"] is not None and out["points_ratio_last_day"] <= 2.0
         out["last_day"] = last
     return out
+
+
+def store_events(ds: Any) -> dict[str, Any]:
+    """What the long store's month held (from tracks.jsonl, ground truth): category resets (a night on
+    which most of a shelf face was re-placed), relocated fixtures, displays, nightly restocks."""
+    from collections import Counter
+
+    shelf = [t for t in ds.tracks.values() if t.context == "shelf_stock" and (t.extra.get("placed") or -1) > 0]
+    per = Counter((round(t.extra["placed"] / 86400.0, 3), str(t.extra.get("slot", "")).split(".")[0]) for t in shelf)
+    slots = Counter(str(t.extra.get("slot", "")).split(".")[0] for t in ds.tracks.values() if t.context == "shelf_stock")
+    faces = {f: len({t.extra.get("slot") for t in ds.tracks.values()
+                     if t.context == "shelf_stock" and str(t.extra.get("slot", "")).startswith(f + ".")}) for f in slots}
+    resets = sorted(night for (night, f), n in per.items() if n >= 0.5 * faces.get(f, 1e9))
+    moves = sorted(round(t.extra["placed"] / 86400.0, 2) for t in ds.tracks.values()
+                   if t.context == "fixture" and t.extra.get("moved_from"))
+    displays = sum(t.context == "display" for t in ds.tracks.values())
+    return {"category_resets_days": resets, "fixture_moves_days": moves, "displays": displays,
+            "shelf_restocks": len(shelf)}
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The docs' tables of a maintenance.json: the figures per day and strategy, the goals."""
+    rows = doc["days"]
+    strategies = list(dict.fromkeys(r["strategy"] for r in rows))
+    by = {(r["strategy"], r["day"]): r for r in rows}
+    days = sorted({r["day"] for r in rows})
+
+    def f(v: float | None, spec: str) -> str:
+        return "—" if v is None else format(v, spec)
+
+    out = ["Inlier ratio / localized share (t < 5 cm and R < 1°) / mean RANSAC iterations of each day's queries "
+           "(the last column: the median rotation error of the remapped map's own cameras against the truth, "
+           "the floor under its localized share; the day-0 map's is day 0's):", "",
+           "| day | " + " | ".join(strategies) + " | remapped map's R err |", "|---|" + "---|" * (len(strategies) + 1)]
+    for d in days:
+        cells = []
+        for s in strategies:
+            r = by.get((s, d))
+            cells.append("" if r is None else f"{f(r['inlier_ratio'], '.3f')} / {f(r['localized_share'], '.2f')} / "
+                                              f"{f(r['iterations_mean'], '.0f')}")
+        rm = by.get(("remapped", d)) or {}
+        cells.append(f(rm.get("map_rotation_error_deg"), ".2f") + ("°" if rm.get("map_rotation_error_deg") else ""))
+        out.append(f"| {d} | " + " | ".join(cells) + " |")
+    out += ["", "Map points and mapping CPU seconds per day (cumulative in brackets); the day's walk's priors "
+            "(the same for both) are not in them:", "",
+            "| day | maintained points | remapped points | maintained CPU s | remapped CPU s |", "|---|---|---|---|---|"]
+    for d in days:
+        m, r = by.get(("maintained", d)), by.get(("remapped", d))
+        if m is None or r is None:
+            continue
+        out.append(f"| {d} | {m['n_points']} | {r['n_points']} | {m['map_cost_s']:.1f} ({m['map_cost_cumulative_s']:.0f}) "
+                   f"| {r['map_cost_s']:.1f} ({r['map_cost_cumulative_s']:.0f}) |")
+    g = doc.get("goals") or {}
+
+    def met(key: str) -> str:
+        return "met" if g.get(key) else "**missed**"
+
+    if g.get("days_checked"):
+        out += ["", "Goals (maintained against remapped, days 7 and later):", "",
+                f"* inlier ratio within 95 %: {met('inlier_ratio_met')} (worst day {f(g.get('inlier_ratio_ratio_min'), '.1%')}"
+                f" of remapped; days below: {g.get('inlier_ratio_days_below_95pct') or 'none'})",
+                f"* localized share within 95 %: {met('localized_share_met')} (worst day "
+                f"{f(g.get('localized_share_ratio_min'), '.1%')}; days below: {g.get('localized_share_days_below_95pct') or 'none'})",
+                f"* cumulative mapping cost ≤ 25 % of remapped: {met('cost_met')} ({f(g.get('cost_ratio'), '.1%')}; "
+                f"{f(g.get('cost_ratio_with_priors'), '.1%')} with the walks' priors)",
+                f"* points ≤ 2× the day-0 map on day {g.get('last_day')}: {met('points_met')} "
+                f"({f(g.get('points_ratio_last_day'), '.2f')}×)"]
+    ev = doc.get("events")
+    if ev:
+        out += ["", f"The store's month (ground truth): category resets on days {ev['category_resets_days'] or 'none'}, "
+                f"signs moved on days {ev['fixture_moves_days'] or 'none'}, {ev['displays']} displays, "
+                f"{ev['shelf_restocks']} shelf restocks."]
+    return "\n".join(out) + "\n"
 
 
 def plot(rows: list[dict[str, Any]], path: Path) -> None:

@@ -534,6 +534,36 @@ def bench_query(ctx: Ctx, args: list[str]) -> str:
     return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+@block("maintenance", "DIR (default results/maintenance): scripts/bench_maintenance.py --json DIR/maintenance.json")
+def maintenance(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    path = d / "maintenance.json"
+    if not path.exists():
+        return missing(ctx, path, "presist synth /tmp/long --preset long && python scripts/bench_maintenance.py "
+                                  f"/tmp/long --out /tmp/bench_long --json {path.relative_to(ROOT)}")
+    doc = _load(path)
+    md = _script("bench_maintenance").markdown(doc)
+    fig = d / "maintenance.png"
+    figure = f"\n![the strategies day by day]({ctx.link(fig)})\n" if fig.exists() else ""
+    return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("maintenance-fox", "FILE (default results/maintenance/fox.json): scripts/check_extend_fox.py --out")
+def maintenance_fox(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/maintenance/fox.json", "python scripts/check_extend_fox.py --out {out}")
+    if doc is None:
+        return note or ""
+    al = doc.get("alignment") or {}
+    rows = [[f"{doc['model_images']} photos, {doc['model_points']} points", f"{doc['registered']}/{doc['session_images']}",
+             f"{doc['inliers_median']:.0f}", str(doc["old_points_seen"]), str(doc["new_points"]),
+             f"{_f(al.get('center_error_median'), '.3f')} / {_f(al.get('center_error_max'), '.3f')}",
+             f"{_f(al.get('rotation_error_median_deg'), '.2f', 1, '°')} / {_f(al.get('rotation_error_max_deg'), '.2f', 1, '°')}",
+             f"{doc['extend_cpu_s']:.1f} s"]]
+    head = ["attached model", "photos registered", "inliers (median)", "old points seen", "new points",
+            "centre err median / worst (transforms.json units)", "rotation err median / worst", "extend CPU"]
+    return _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
 # ----------------------------------------------------------------------------- code-derived blocks
 
 
