@@ -39,9 +39,12 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from presist.mapping.dataset import Dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -325,7 +328,7 @@ def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def store_events(ds: Any) -> dict[str, Any]:
+def store_events(ds: Dataset) -> dict[str, Any]:
     """What the long store's month held (from tracks.jsonl, ground truth): category resets (a night on
     which most of a shelf face was re-placed), relocated fixtures, displays, nightly restocks."""
     from collections import Counter
