@@ -393,6 +393,12 @@ def markdown(doc: dict[str, Any]) -> str:
                 f"{f(g.get('cost_ratio_with_priors'), '.1%')} with the walks' priors)",
                 f"* points ≤ 2× the day-0 map on day {g.get('last_day')}: {met('points_met')} "
                 f"({f(g.get('points_ratio_last_day'), '.2f')}×)"]
+    walls = {s_: sum(r.get("map_wall_s") or 0.0 for r in rows if r["strategy"] == s_) for s_ in ("maintained", "remapped")}
+    if any(walls.values()):
+        run = doc.get("run") or {}
+        out += ["", f"Mapping wall time over the {len(days)} days (the shared machine, load "
+                f"{(run.get('load_start') or ['?'])[0]} at the last start): maintained {walls['maintained'] / 3600:.2f} h, "
+                f"remapped {walls['remapped'] / 3600:.2f} h (day 0 in both)."]
     ev = doc.get("events")
     if ev:
         out += ["", f"The store's month (ground truth): category resets on days {ev['category_resets_days'] or 'none'}, "

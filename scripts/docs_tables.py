@@ -548,19 +548,42 @@ def maintenance(ctx: Ctx, args: list[str]) -> str:
     return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+@block("maintenance-summary", "DIR (default results/maintenance): every maintenance.json under it (one per store)")
+def maintenance_summary(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    paths = sorted(d.rglob("maintenance.json"))
+    if not paths:
+        return missing(ctx, d / "maintenance.json", "python scripts/bench_maintenance.py STORE --out DIR --json "
+                                                   f"{(d / 'maintenance.json').relative_to(ROOT)}")
+    rows, runs = [], []
+    for p in paths:
+        doc = _load(p)
+        runs.append(doc.get("run"))
+        g = doc.get("goals") or {}
+        days = sorted({r["day"] for r in doc["days"]})
+        rows.append([doc.get("dataset", p.parent.name), str(len(days)), _f(g.get("inlier_ratio_ratio_min"), ".1%"),
+                     _f(g.get("localized_share_ratio_min"), ".1%"), _f(g.get("cost_ratio"), ".1%"),
+                     _f(g.get("points_ratio_last_day"), ".2f", 1, "×")])
+    head = ["store", "days", "maintained / remapped inlier ratio, worst day ≥ 7", "localized share, worst day ≥ 7",
+            "cumulative mapping CPU", "points on the last day / day 0"]
+    return _table(head, rows) + "\n" + "".join(measured(ctx, run, [p]) + "\n" for run, p in zip(runs, paths))
+
+
 @block("maintenance-fox", "FILE (default results/maintenance/fox.json): scripts/check_extend_fox.py --out")
 def maintenance_fox(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _bench(ctx, args, "results/maintenance/fox.json", "python scripts/check_extend_fox.py --out {out}")
     if doc is None:
         return note or ""
-    al = doc.get("alignment") or {}
+    al, own = doc.get("alignment") or {}, doc.get("attached_alignment") or {}
     rows = [[f"{doc['model_images']} photos, {doc['model_points']} points", f"{doc['registered']}/{doc['session_images']}",
              f"{doc['inliers_median']:.0f}", str(doc["old_points_seen"]), str(doc["new_points"]),
              f"{_f(al.get('center_error_median'), '.3f')} / {_f(al.get('center_error_max'), '.3f')}",
              f"{_f(al.get('rotation_error_median_deg'), '.2f', 1, '°')} / {_f(al.get('rotation_error_max_deg'), '.2f', 1, '°')}",
+             f"{_f(own.get('center_error_median'), '.3f')} / {_f(own.get('rotation_error_median_deg'), '.2f', 1, '°')}",
              f"{doc['extend_cpu_s']:.1f} s"]]
     head = ["attached model", "photos registered", "inliers (median)", "old points seen", "new points",
-            "centre err median / worst (transforms.json units)", "rotation err median / worst", "extend CPU"]
+            "centre err median / worst (transforms.json units)", "rotation err median / worst",
+            "the model's own photos: centre / rotation err median", "extend CPU"]
     return _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path])
 
 
