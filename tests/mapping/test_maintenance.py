@@ -286,3 +286,19 @@ def test_compact_cli(extended: Path, tmp_path: Path) -> None:
     assert cli.main(["compact", str(out), "--out", str(tmp_path / "r"), "--restore", ids]) == 0
     assert len(PersistentMap.load(tmp_path / "r")) == len(c) + 3
     assert cli.main(["compact", str(out), "--out", str(tmp_path / "r2"), "--restore", "1,x"]) == 2
+
+
+def test_extended_and_compacted_maps_carry_a_current_search_index(long_store: tuple[Path, Path, Path], extended: Path,
+                                                                  tmp_path: Path) -> None:
+    """NEWMAP is written by PersistentMap.save, so it holds the matcher's HNSW graph of its own points:
+    opened from the file, not rebuilt (mapping.descriptor_index)."""
+    from presist.mapping import descriptor_index as di
+
+    m = PersistentMap.load(extended)
+    c = m.compact(tmp_path / "c", below=float(np.quantile(m.bank.predict_clamped(3 * DAY), 0.3)), at=3 * DAY,
+                  log=lambda x: None)
+    for root, pmap in ((extended, m), (tmp_path / "c", PersistentMap.load(tmp_path / "c"))):
+        assert (root / di.INDEX_FILE).is_file()
+        idx = pmap.descriptor_index(write_back=False, log=lambda s: None)
+        assert idx.source == "file" and idx.fingerprint == di.fingerprint(pmap.point_ids, pmap.descriptors)
+    assert len(c) < len(m)
