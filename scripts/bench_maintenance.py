@@ -304,13 +304,15 @@ def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
     late = [d for d in days if d >= 7 and ("maintained", d) in by and ("remapped", d) in by]
     out: dict[str, Any] = {"days_checked": late}
     for key in ("inlier_ratio", "localized_share"):
-        ratios = []
+        ratios, below = [], []
         for d in late:
             m, r = by[("maintained", d)][key], by[("remapped", d)][key]
-            ratios.append(None if m is None or not r else m / r)
+            ratios.append(None if m is None or not r else m / r)  # remapped at 0: no ratio, but met
+            if m is None or (r is not None and m < 0.95 * r):
+                below.append(d)
         vals = [v for v in ratios if v is not None]
         out[f"{key}_ratio_min"] = min(vals) if vals else None
-        out[f"{key}_days_below_95pct"] = [d for d, v in zip(late, ratios) if v is None or v < 0.95]
+        out[f"{key}_days_below_95pct"] = below
         out[f"{key}_met"] = bool(late) and not out[f"{key}_days_below_95pct"]
     last = max((d for d in days if ("maintained", d) in by and ("remapped", d) in by), default=None)
     if last is not None:
