@@ -49,6 +49,7 @@ nav:
       - PreSIST-Lang: lang.md
       - Evaluating priors: evaluation.md
   - The evidence loop: evidence.md
+  - SLAM back-end: slam.md
   - Seeing the map: show.md
   - Measured:
       - Query speed and scale: speed.md

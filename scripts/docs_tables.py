@@ -466,6 +466,36 @@ def bench_evidence(ctx: Ctx, args: list[str]) -> str:
             + "\n" + measured(ctx, doc.get("run"), [path]))
 
 
+@block("slam", "FILE (default results/slam/slam.json): scripts/slam_store.py --out")
+def slam_table(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-days", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, ATE per day")
+def slam_days(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_days(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-cost", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, time per frame")
+def slam_cost(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_cost(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
 @block("bench-map", "FILE (default results/bench/map.json): scripts/bench_map.py --json")
 def bench_map(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _bench(ctx, args, "results/bench/map.json",

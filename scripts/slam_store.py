@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 import provenance  # noqa: E402
 
-DEFAULT_VARIANTS = "all,prior,evidence,truth,prior-scale,evidence-scale"
+DEFAULT_VARIANTS = "all,prior,evidence,truth,prior-scale,evidence-scale,prior-freeze,evidence-freeze,truth-freeze"
 
 
 def _stats(values: list[float | None]) -> dict[str, float | None]:
@@ -82,71 +82,137 @@ def summarize(runs: dict[str, list[Any]], days: Any, sessions: list[str]) -> dic
             "per_seed": per_seed,
             "t_err_online_seed0_m": [None if not np.isfinite(x) else round(float(x), 6) for x in seed_runs[0].t_err_online],
         }
-    if "all" in out:
-        # Paired over seeds (the same odometry draw for every variant): the gain's own spread.
-        for name, row in out.items():
-            for key in ("ate_online_m", "ate_final_m"):
-                diffs = [None if b[key] is None or x[key] is None else b[key] - x[key]
-                         for b, x in zip(out["all"]["per_seed"], row["per_seed"])]
-                row.setdefault("gain_vs_all_m", {})[key] = _stats(diffs)
-    if "all" in out and "truth" in out:
+    return compare(out)
+
+
+def compare(rows: dict[str, Any]) -> dict[str, Any]:
+    """Each variant's gain over ``all`` (paired over seeds: the same odometry draw for every variant)
+    and its share of its bound's gain, from the per-seed ATEs (so a run file can be re-rendered).
+    A share is given only where the bound's gain is positive and above three times its spread over seeds."""
+    if "all" not in rows:
+        return rows
+    for row in rows.values():
+        row["gain_vs_all_m"] = {}
         for key in ("ate_online_m", "ate_final_m"):
-            base, bound = out["all"][key]["mean"], out["truth"][key]["mean"]
-            gain = None if base is None or bound is None else base - bound
-            for name, row in out.items():
-                x = row[key]["mean"]
-                row.setdefault("share_of_bound", {})[key] = (
-                    None if gain is None or x is None or gain <= 0 else (base - x) / gain)
-            out["truth"].setdefault("bound_gain_m", {})[key] = gain
-    return out
+            diffs = [None if b[key] is None or x[key] is None else b[key] - x[key]
+                     for b, x in zip(rows["all"]["per_seed"], row["per_seed"])]
+            row["gain_vs_all_m"][key] = _stats(diffs)
+        row["share_of_bound"] = {}
+    for name, row in rows.items():
+        if name in ("all", "truth", "truth-freeze"):
+            continue
+        bname = bound_of(row["gate"], rows)
+        if bname not in rows:
+            continue
+        for key in ("ate_online_m", "ate_final_m"):
+            b = rows[bname]["gain_vs_all_m"][key]
+            g = row["gain_vs_all_m"][key]["mean"]
+            clear = b["mean"] is not None and b["mean"] > 0 and b["mean"] > 3 * (b["std"] or 0.0)
+            row["share_of_bound"][key] = g / b["mean"] if clear and g is not None else None
+    return rows
+
+
+def bound_of(gate: str, rows: dict[str, Any]) -> str:
+    return "truth-freeze" if gate == "freeze" and "truth-freeze" in rows else "truth"
 
 
 def _cm(v: float | None, spec: str = ".2f") -> str:
     return "—" if v is None else format(100 * v, spec)
 
 
+def _gain_of(g: dict[str, Any]) -> str:
+    if g.get("mean") is None:
+        return "—"
+    return f"{100 * g['mean']:+.3f} ± {100 * (g.get('std') or 0):.3f}"
+
+
+def _gain(r: dict[str, Any], key: str) -> str:
+    return _gain_of((r.get("gain_vs_all_m") or {}).get(key) or {})
+
+
+def _pm(s: dict[str, Any], n_seeds: int) -> str:
+    return _cm(s["mean"], ".3f") + (f" ± {_cm(s['std'], '.3f')}" if n_seeds > 1 else "")
+
+
 def markdown(doc: dict[str, Any]) -> str:
-    """The results table (the docs' generated block renders this)."""
-    rows = doc["variants"]
-    seeds = doc["seeds"]
-    head = ["variant", "what gates the landmarks", "ATE online cm", "per-day ATE cm (min–max)", "ATE smoothed cm",
-            "share of the bound (online / smoothed)", "median error cm", "update ms / frame (mean, median)",
-            "evidence ms / frame"]
+    """The ATE table (the docs' generated block renders this)."""
+    rows = compare(doc["variants"])
+    n = len(doc["seeds"])
+    head = ["variant", "what gates the landmarks", "ATE online cm", "gain over `all` cm", "ATE smoothed cm",
+            "gain over `all` cm (smoothed)", "share of its bound (online / smoothed)", "median error cm"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
-        a, f, d = r["ate_online_m"], r["ate_final_m"], r["per_day_spread_online_m"]
-        spread = f" ± {_cm(a['std'], '.2f')}" if len(seeds) > 1 else ""
-        fspread = f" ± {_cm(f['std'], '.2f')}" if len(seeds) > 1 else ""
         sh = r.get("share_of_bound") or {}
 
         def pct(x: float | None) -> str:
             return "—" if x is None else f"{100 * x:.0f} %"
 
-        share = "bound" if name == "truth" else f"{pct(sh.get('ate_online_m'))} / {pct(sh.get('ate_final_m'))}"
-        ev = f"{r['evidence_ms']['mean']:.0f}" if r["survival"] == "evidence" else "—"
+        share = ("bound" if name in ("truth", "truth-freeze") else "—" if name == "all"
+                 else f"{pct(sh.get('ate_online_m'))} / {pct(sh.get('ate_final_m'))} of `{bound_of(r['gate'], rows)}`")
         lines.append("| " + " | ".join([
-            f"`{name}`", r["label"], _cm(a["mean"], ".3f") + spread, f"{_cm(d['min'])}–{_cm(d['max'])}",
-            _cm(f["mean"], ".3f") + fspread, share, _cm(r["median_online_m"]["mean"]),
-            f"{r['update_ms']['mean']:.0f}, {r['update_ms']['median']:.0f}", ev]) + " |")
-    b = (rows.get("truth") or {}).get("bound_gain_m") or {}
+            f"`{name}`", r["label"], _pm(r["ate_online_m"], n), _gain(r, "ate_online_m"), _pm(r["ate_final_m"], n),
+            _gain(r, "ate_final_m"), share, _cm(r["median_online_m"]["mean"])]) + " |")
+    bounds = {b: rows[b]["gain_vs_all_m"] for b in ("truth", "truth-freeze") if b in rows}
     fe = doc["frontend"]
     notes = [
         "",
-        f"{doc['n_frames']} frames in {len(doc['sessions'])} sessions over days {', '.join(doc['days'])} "
-        f"(one smoother over all of them); odometry: {doc['odometry']['from_file']} frames from odometry.jsonl, "
-        f"{doc['odometry']['derived']} derived; {len(seeds)} odometry seed(s) ({', '.join(map(str, seeds))}): "
-        "± is the standard deviation over seeds. Per-day ATE: the spread over days of the seed-mean ATE of each day. "
-        f"Landmark prior σ = {100 * doc['smoother']['landmark_sigma_m']:g} cm, pixel σ = "
-        f"{doc['smoother']['pixel_sigma']:g} px, Huber {doc['smoother']['huber_px']:g} px, threshold "
-        f"{doc['smoother']['threshold']:g}.",
+        f"{doc['n_frames']} frames in {len(doc['sessions'])} sessions over days {', '.join(doc['days'])}, one smoother "
+        f"over all of them; odometry: {doc['odometry']['from_file']} frames from odometry.jsonl, "
+        f"{doc['odometry']['derived']} derived; {n} odometry seed(s) ({', '.join(map(str, doc['seeds']))}): ± is the "
+        "standard deviation over seeds, the gains are paired (the same odometry draw for every variant). "
+        "Online: each frame's pose right after its own update (what the robot has then); smoothed: after the last "
+        f"frame. Landmark prior σ = {100 * doc['smoother']['landmark_sigma_m']:g} cm, pixel σ = "
+        f"{doc['smoother']['pixel_sigma']:g} px, Huber {doc['smoother']['huber_px']:g} px, survival threshold "
+        f"{doc['smoother']['threshold']:g}; the map's prior: {', '.join(doc['map']['prior']) or '?'}.",
         "",
-        f"Front-end: {fe['observations']} PnP-inlier observations, of which {fe['departed']} "
-        f"({_pct(fe['departed'], fe['observations'])}) on landmarks whose object had left by the frame's time "
-        f"(ground truth); front-end PnP alone: ATE {_cm(fe['pnp_ate_m'], '.3f')} cm. The bound's ATE improvement "
-        f"(all − truth): online {_cm(b.get('ate_online_m'), '+.3f')} cm, smoothed {_cm(b.get('ate_final_m'), '+.3f')} cm; "
-        "a share is given only where that improvement is positive.",
+        f"Front-end: {fe['observations']} PnP-inlier observations, {fe['departed']} "
+        f"({_pct(fe['departed'], fe['observations'])}) of them on landmarks whose object had left by the frame's time "
+        f"(ground truth); the front-end's PnP poses alone: ATE {_cm(fe['pnp_ate_m'], '.3f')} cm. The bounds' ATE "
+        "improvement over `all`: " + "; ".join(f"`{b}` online {_gain_of(g['ate_online_m'])} cm, smoothed "
+                                                f"{_gain_of(g['ate_final_m'])} cm" for b, g in bounds.items())
+        + " (a share of a bound is given only where the bound improves on `all` by more than three times its spread "
+        "over seeds).",
     ]
+    rp = fe.get("residual_px") or {}
+    if rp.get("present") and rp.get("departed"):
+        p, d = rp["present"], rp["departed"]
+        notes += ["", "Reprojection error of the observations at the frames' true poses (landmarks through the map's "
+                  f"Sim3, so the map's own error is in it): present landmarks median {p['median']:.2f} px, 90th "
+                  f"percentile {p['p90']:.2f} px, {100 * p['over_huber']:.0f} % beyond the Huber threshold; departed "
+                  f"landmarks {d['median']:.2f} / {d['p90']:.2f} px, {100 * d['over_huber']:.0f} %."]
     return "\n".join(lines + notes) + "\n"
+
+
+def markdown_days(doc: dict[str, Any]) -> str:
+    """ATE per day (online, mean over seeds) and its spread over the days."""
+    rows = doc["variants"]
+    days = doc["days"]
+    head = ["variant", *[f"day {d}" for d in days], "spread over days (sd, min–max)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in rows.items():
+        sp = r["per_day_spread_online_m"]
+        lines.append("| " + " | ".join([f"`{name}`", *[_cm(r["per_day_online_m"].get(d), ".2f") for d in days],
+                                         f"{_cm(sp['std'])}, {_cm(sp['min'])}–{_cm(sp['max'])}"]) + " |")
+    return "\n".join(lines) + "\n\nATE in cm of each day's frames, online, mean over the odometry seeds.\n"
+
+
+def markdown_cost(doc: dict[str, Any]) -> str:
+    """Update time per frame and what the gate did to the graph."""
+    rows = doc["variants"]
+    head = ["variant", "update ms / frame (mean, median)", "update CPU ms / frame (mean)", "evidence ms / frame",
+            "observations gated", "landmarks removed / re-added", "re-weighted", "landmarks in the graph at the end"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in rows.items():
+        c = r["counts_seed0"]
+        ev = f"{r['evidence_ms']['mean']:.0f}" if r["survival"] == "evidence" else "—"
+        lines.append("| " + " | ".join([
+            f"`{name}`", f"{r['update_ms']['mean']:.0f}, {r['update_ms']['median']:.0f}",
+            f"{r['update_cpu_ms']['mean']:.0f}", ev, f"{c['n_gated']} of {c['n_observations']}",
+            f"{c['n_removed']} / {c['n_readded']}", str(c["n_reweighted"]), str(c["n_active_end"])]) + " |")
+    fe = doc["frontend"]
+    return ("\n".join(lines) + f"\n\nUpdate: the gate, the factors, iSAM2's update and the frame's pose estimate (the "
+            f"front-end apart: {fe['ms_per_frame']:.0f} ms / frame); evidence: the evidence loop's search after the pose "
+            "and the filter update. Counts from odometry seed 0.\n")
 
 
 def _pct(a: int, b: int) -> str:
@@ -176,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     from presist.reloc.localize import map_time
     from presist.reloc.slam import (VARIANTS, SlamError, SmootherConfig, frame_odometry, observe_frames, run_walks,
                                     session_factors, walk_images)
-    from presist.reloc.slam.trajectory import ate, day_of, frame_errors
+    from presist.reloc.slam.trajectory import ate, day_of, frame_errors, truth_residuals
 
     names = [v.strip() for v in a.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
@@ -208,6 +274,21 @@ def main(argv: list[str] | None = None) -> int:
     n_obs = int(sum(fo.rows.size for fo in frames))
     n_dep = int(sum((~truth.present(float(fo.image.time))[fo.rows]).sum() for fo in frames)) if truth is not None else 0
     pnp_err, _ = frame_errors([fo.cam_from_map for fo in frames], [im.cam_from_world for im in images], pmap.sim3)
+    # How wrong the observations of departed landmarks are as constraints, next to the others'.
+    resid = {"present": [], "departed": []}
+    if truth is not None:
+        for fo in frames:
+            e = truth_residuals(fo.rows, fo.uv, pmap.xyz, fo.image.cam_from_world, fo.K, pmap.sim3)
+            gone = ~truth.present(float(fo.image.time))[fo.rows]
+            resid["present"].append(e[~gone])
+            resid["departed"].append(e[gone])
+    residual_px = {}
+    for key, parts in resid.items():
+        e = np.concatenate(parts) if parts else np.zeros(0)
+        e = e[np.isfinite(e)]
+        residual_px[key] = None if not e.size else {
+            "n": int(e.size), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
+            "over_huber": float(np.mean(e > sconf.huber_px))}
 
     model = DetectionModel.of_map(pmap)
     views = map_views(pmap.reconstruction, pmap.point_ids)
@@ -236,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         "sessions": list(dict.fromkeys(sessions)), "days": [str(d) for d in dict.fromkeys(days.tolist())],
         "n_frames": len(images), "seeds": seeds, "odometry": odo_counts,
         "smoother": sconf.to_dict(), "detection_model": model.source,
-        "frontend": {"observations": n_obs, "departed": n_dep, "pnp_ate_m": ate(pnp_err),
+        "frontend": {"observations": n_obs, "departed": n_dep, "pnp_ate_m": ate(pnp_err), "residual_px": residual_px,
                      "localized": int(sum(fo.localized for fo in frames)),
                      "ms_per_frame": float(1000 * np.mean([fo.time_s for fo in frames]))},
         "variants": summarize(runs, days, sessions),

@@ -34,7 +34,7 @@ from .smoother import (
     pose3,
     relative_pose,
 )
-from .trajectory import ate, ate_by_group, day_of, frame_errors
+from .trajectory import ate, ate_by_group, day_of, frame_errors, truth_residuals
 from .walks import VARIANTS, Variant, WalkRun, default_sessions, run_walks, walk_images
 
 __all__ = [
@@ -63,6 +63,7 @@ __all__ = [
     "relative_pose",
     "run_walks",
     "session_factors",
+    "truth_residuals",
     "undistort_pixels",
     "walk_images",
 ]

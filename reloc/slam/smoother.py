@@ -22,7 +22,9 @@ ground-truth ``reloc.evidence.ExistenceBank``) and, with ``gate="remove"``:
 probability ``S`` gets the information ``S / sigma^2`` (sigma / sqrt(S)); weights snap to the nearest
 power of 1 / ``weight_step`` so a landmark's projection factors are only removed and re-added (all of its stored
 observations, with the new sigma) when its level changes; below ``min_weight`` it is removed as with
-the gate. ``gate="none"`` keeps every factor forever (what a SLAM back-end does today).
+the gate. ``gate="freeze"`` removes nothing: a landmark below the threshold keeps the factors it has
+(they were right when they were made) and takes no new observation until its survival is back
+above the threshold. ``gate="none"`` keeps every factor forever (what a SLAM back-end does today).
 
 :meth:`GatedSmoother.observe` folds a frame's detections and misses into the filters (the evidence
 loop's detector, ``reloc.evidence.query_evidence``, run on the smoother's pose). Nothing reads
@@ -44,7 +46,7 @@ if TYPE_CHECKING:
 
     from presist.reloc.pruning import SurvivalModel
 
-GATES = ("remove", "scale", "none")
+GATES = ("remove", "scale", "freeze", "none")
 
 
 class SlamError(ValueError):
@@ -58,8 +60,11 @@ class SmootherConfig(DictConfig):
     _error: ClassVar[type[Exception]] = SlamError
     _what: ClassVar[str] = "smoother option"
 
-    gate: str = "remove"  # remove | scale | none (see the module doc)
-    threshold: float = 0.25  # remove: a landmark is active while S(t) >= threshold (the query path's 0.25)
+    # remove | scale | freeze | none (see the module doc). "scale" ships: on both measured stores it
+    # gave an ATE at least as low as "remove" for the same survival, online and smoothed
+    # (docs/slam.md); "remove" bounds the graph's growth for a little more ATE.
+    gate: str = "scale"
+    threshold: float = 0.25  # remove / freeze: a landmark takes observations while S(t) >= threshold (the query path's 0.25)
     min_weight: float = 0.05  # scale: below this survival the landmark is removed
     weight_step: float = 2.0  # scale: weights are the powers of 1/weight_step nearest to S
     pixel_sigma: float = 1.0  # projection noise (SIFT keypoints, pixels)
@@ -331,16 +336,17 @@ class GatedSmoother:
         touched = np.union1d(np.flatnonzero(lm.active), rows)
         s = self.survival_at(frame.time, touched)
         keep_level = np.zeros(touched.size, dtype=np.int64)
-        if conf.gate == "remove":
+        if conf.gate in ("remove", "freeze"):
             alive = s >= conf.threshold
         elif conf.gate == "scale":
             alive = s >= conf.min_weight
             keep_level = self._levels(s)
         else:
             alive = np.ones(touched.size, dtype=bool)
-        for r in touched[~alive & lm.active[touched]].tolist():
-            remove.extend(self._drop(r))
-            n_removed += 1
+        if conf.gate != "freeze":
+            for r in touched[~alive & lm.active[touched]].tolist():
+                remove.extend(self._drop(r))
+                n_removed += 1
         key_of_K, cal = self._calibration(frame.K)
         if conf.gate == "scale":
             # Landmarks whose weight level changed: their projection factors again, with the new sigma.

@@ -48,3 +48,20 @@ def day_of(times: np.ndarray, t_ref: float) -> np.ndarray:
 def ate_by_group(errors: np.ndarray, groups: np.ndarray) -> dict[int, float | None]:
     g = np.asarray(groups)
     return {int(k): ate(np.asarray(errors)[g == k]) for k in np.unique(g)}
+
+
+def truth_residuals(rows: np.ndarray, uv: np.ndarray, xyz: np.ndarray, cam_from_world_gt: np.ndarray | None,
+                    K: np.ndarray, sim3: Sim3 | None) -> np.ndarray:
+    """Pixels between each observation (``uv``, pinhole pixels of ``K``) and its landmark's map
+    position (``xyz[rows]``, through the map's Sim3) projected with the frame's true pose: how wrong
+    an observation is as a constraint, the map's own error included (NaN: no truth, no Sim3, behind)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    out = np.full(rows.size, np.nan)
+    if cam_from_world_gt is None or sim3 is None or rows.size == 0:
+        return out
+    P = np.asarray(cam_from_world_gt, dtype=np.float64)
+    Xc = sim3.apply(np.asarray(xyz, dtype=np.float64)[rows]) @ P[:3, :3].T + P[:3, 3]
+    front = Xc[:, 2] > 1e-9
+    h = Xc[front] @ np.asarray(K, dtype=np.float64).T
+    out[front] = np.linalg.norm(h[:, :2] / h[:, 2:3] - np.asarray(uv, dtype=np.float64)[front], axis=1)
+    return out

@@ -12,7 +12,8 @@ initial estimate. The variants differ only in the survival model the gate reads 
   update (``reloc.evidence.query_evidence``, the map's detection model, on the smoother's pose);
 * ``truth``: the ground-truth gate, a landmark leaves exactly when its object does (tracks.jsonl;
   labelled ground truth, the bound, never a method);
-* ``*-scale``: the same survival, noise scaling instead of removal (``SmootherConfig.gate``).
+* ``*-scale``: the same survival, noise scaling instead of removal (``SmootherConfig.gate``);
+* ``*-freeze``: the same survival, a gated landmark keeps its old factors and takes no new ones.
 
 Only ``truth`` reads ground truth; the errors (:mod:`.trajectory`) read it to measure.
 """
@@ -51,6 +52,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("truth", "truth", "remove", "ground-truth gate: removed when the object leaves (bound, not a method)"),
     Variant("prior-scale", "prior", "scale", "noise scaled by the prior survival"),
     Variant("evidence-scale", "evidence", "scale", "noise scaled by the survival with evidence"),
+    Variant("prior-freeze", "prior", "freeze", "prior gate, old factors kept (no new observations)"),
+    Variant("evidence-freeze", "evidence", "freeze", "evidence gate, old factors kept (no new observations)"),
+    Variant("truth-freeze", "truth", "freeze", "ground-truth gate, old factors kept (bound of freeze)"),
 )}
 
 

@@ -85,12 +85,17 @@ def test_moved_landmark_biases_the_pose_and_the_gate_removes_the_bias():
             sm.isam.update()
         return sm.poses()[0], u
 
+    from presist.mapping.sim3 import Sim3
+    from presist.reloc.slam import truth_residuals
+
+    res = truth_residuals(np.arange(len(X)), uv, X, P_true, K, Sim3.identity())
+    assert res[2:].max() < 1e-9 and res[moved].min() > 20  # the moved ones are tens of pixels off
+
     biased, u_all = solve("none", None)
     gated, u_gate = solve("remove", bank_alive(len(X), moved))
     assert u_all.n_gated == 0 and u_all.n_factors == len(X)
     assert u_gate.n_gated == len(moved) and u_gate.n_factors == len(X) - len(moved)
     err_all, err_gate = centre_error(biased, P_true), centre_error(gated, P_true)
-    print(err_all, err_gate)
     assert err_all > 0.01, err_all  # the departed landmarks pull the pose by over a centimetre
     assert err_gate < 1e-4, err_gate  # without them the pose is exact again
     # Noise scaling keeps them with the information S / sigma^2: S(1 day) = 0.1 -> weight 1/16.
@@ -135,10 +140,12 @@ def _walk(gate: str, n_frames: int = 6):
     return sm, updates, truth, short
 
 
-@pytest.mark.parametrize("gate", ["remove", "scale"])
+@pytest.mark.parametrize("gate", ["remove", "scale", "freeze"])
 def test_removal_and_readding_match_a_batch_solve(gate):
     sm, updates, truth, short = _walk(gate)
-    if gate == "remove":
+    if gate == "freeze":
+        assert [u.n_gated for u in updates] == [0, 0, 1, 0, 0, 0] and sum(u.n_removed for u in updates) == 0
+    elif gate == "remove":
         removed_at = [u.index for u in updates if u.n_removed]
         readded_at = [u.index for u in updates if u.n_readded]
         assert removed_at == [2] and updates[2].n_gated == 1  # S(1.4 d) = 0.247 < 0.25
@@ -154,7 +161,7 @@ def test_removal_and_readding_match_a_batch_solve(gate):
     n_prior = sum(isinstance(f, gtsam.PriorFactorPoint3) for f in mine)
     n_proj = len(mine) - n_prior
     assert n_prior == 1
-    assert n_proj == (len(updates) - 3 if gate == "remove" else len(updates))
+    assert n_proj == {"remove": len(updates) - 3, "scale": len(updates), "freeze": len(updates) - 1}[gate]
     # iSAM2 vs Levenberg-Marquardt on the same factors from a perturbed start.
     for _ in range(3):
         sm.isam.update()
@@ -312,7 +319,9 @@ def test_slam_store_script_writes_its_run_file(tiny, tmp_path):
     for name, row in doc["variants"].items():
         assert row["ate_online_m"]["mean"] < 0.5 and len(row["per_seed"]) == 2
         assert row["update_ms"]["mean"] > 0
-    assert doc["variants"]["truth"]["share_of_bound"]["ate_online_m"] in (None, 1.0)
+    all_gain = doc["variants"]["all"]["gain_vs_all_m"]["ate_online_m"]
+    assert all_gain["mean"] == 0.0 and all_gain["std"] == 0.0  # paired with itself
+    assert set(doc["variants"]["prior"]["share_of_bound"]) == {"ate_online_m", "ate_final_m"}
     assert "--variants all,prior,truth" in doc["run"]["command"]
     assert "| `truth` |" in slam_store.markdown(doc)
     with pytest.raises(SystemExit):
