@@ -19,6 +19,7 @@ On the demo's store: ``presist demo --out demo_out`` then
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -183,17 +184,37 @@ def markdown(doc: dict[str, Any]) -> str:
     return "\n".join(lines + notes) + "\n"
 
 
+def day_bins(days: list[str], max_columns: int = 10) -> list[list[str]]:
+    """The days as table columns: one each, or (more than ``max_columns`` days) runs of consecutive
+    days of about a week."""
+    if len(days) <= max_columns:
+        return [[d] for d in days]
+    n_bins = math.ceil(len(days) / 7)
+    size = math.ceil(len(days) / n_bins)
+    return [days[k:k + size] for k in range(0, len(days), size)]
+
+
 def markdown_days(doc: dict[str, Any]) -> str:
-    """ATE per day (online, mean over seeds) and its spread over the days."""
+    """ATE per day (online, mean over seeds) and its spread over the days; a long run's days in bins
+    of about a week (the RMS of the bin's per-day ATEs)."""
     rows = doc["variants"]
-    days = doc["days"]
-    head = ["variant", *[f"day {d}" for d in days], "spread over days (sd, min–max)"]
+    bins = day_bins(list(doc["days"]))
+    head = ["variant", *[f"day {b[0]}" if len(b) == 1 else f"days {b[0]}–{b[-1]}" for b in bins],
+            "spread over days (sd, min–max)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def rms(r: dict[str, Any], b: list[str]) -> float | None:
+        v = [r["per_day_online_m"].get(d) for d in b]
+        v = [x for x in v if x is not None]
+        return math.sqrt(sum(x * x for x in v) / len(v)) if v else None
+
     for name, r in rows.items():
         sp = r["per_day_spread_online_m"]
-        lines.append("| " + " | ".join([f"`{name}`", *[_cm(r["per_day_online_m"].get(d), ".2f") for d in days],
+        lines.append("| " + " | ".join([f"`{name}`", *[_cm(rms(r, b), ".2f") for b in bins],
                                          f"{_cm(sp['std'])}, {_cm(sp['min'])}–{_cm(sp['max'])}"]) + " |")
-    return "\n".join(lines) + "\n\nATE in cm of each day's frames, online, mean over the odometry seeds.\n"
+    what = ("ATE in cm of each day's frames" if all(len(b) == 1 for b in bins) else
+            "ATE in cm (the RMS of the per-day ATEs of the days in each column; the spread is over single days)")
+    return "\n".join(lines) + f"\n\n{what}, online, mean over the odometry seeds.\n"
 
 
 def markdown_cost(doc: dict[str, Any]) -> str:

@@ -327,3 +327,16 @@ def test_slam_store_script_writes_its_run_file(tiny, tmp_path):
     with pytest.raises(SystemExit):
         slam_store.main([str(ds_dir), str(map_dir), "--variants", "all,nope"])
     assert slam_store.main([str(ds_dir), str(map_dir), "--sessions", "day9_am"]) == 2
+
+
+def test_slam_store_days_table_bins_a_long_run_by_week():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import slam_store
+
+    assert slam_store.day_bins(["1", "2", "3"]) == [["1"], ["2"], ["3"]]
+    days = [str(d) for d in range(1, 30)]
+    bins = slam_store.day_bins(days)
+    assert [d for b in bins for d in b] == days and len(bins) == 5 and max(map(len, bins)) <= 7
+    row = {"per_day_online_m": {d: 0.01 for d in days}, "per_day_spread_online_m": {"std": 0.0, "min": 0.01, "max": 0.01}}
+    table = slam_store.markdown_days({"days": days, "variants": {"all": row}})
+    assert "| days 1–6 |" in table and "| `all` | 1.00 | 1.00 |" in table
