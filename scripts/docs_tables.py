@@ -555,6 +555,17 @@ def slam_cost(ctx: Ctx, args: list[str]) -> str:
     return _script("slam_store").markdown_cost(doc) + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+@block("slam-gates", "FILE... (default results/slam/slam.json): scripts/slam_store.py --out files, removal against scaling")
+def slam_gates(ctx: Ctx, args: list[str]) -> str:
+    paths = [DOCS / a for a in (args or ["results/slam/slam.json"])]
+    missing_ = [p for p in paths if not p.exists()]
+    if missing_:
+        return missing(ctx, missing_[0], "python scripts/slam_store.py DATASET MAPDIR --out "
+                       f"{missing_[0].relative_to(ROOT)}")
+    runs = [(p.stem, _load(p)) for p in paths]
+    return _script("slam_store").markdown_scale_vs_remove(runs) + "\n" + measured(ctx, None, paths)
+
+
 @block("bench-map", "FILE (default results/bench/map.json): scripts/bench_map.py --json")
 def bench_map(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _bench(ctx, args, "results/bench/map.json",

@@ -121,14 +121,14 @@ def _cm(v: float | None, spec: str = ".2f") -> str:
     return "—" if v is None else format(100 * v, spec)
 
 
-def _gain_of(g: dict[str, Any]) -> str:
+def _gain_of(g: dict[str, Any], n_seeds: int = 2) -> str:
     if g.get("mean") is None:
         return "—"
-    return f"{100 * g['mean']:+.3f} ± {100 * (g.get('std') or 0):.3f}"
+    return f"{100 * g['mean']:+.3f}" + (f" ± {100 * (g.get('std') or 0):.3f}" if n_seeds > 1 else "")
 
 
-def _gain(r: dict[str, Any], key: str) -> str:
-    return _gain_of((r.get("gain_vs_all_m") or {}).get(key) or {})
+def _gain(r: dict[str, Any], key: str, n_seeds: int = 2) -> str:
+    return _gain_of((r.get("gain_vs_all_m") or {}).get(key) or {}, n_seeds)
 
 
 def _pm(s: dict[str, Any], n_seeds: int) -> str:
@@ -151,16 +151,18 @@ def markdown(doc: dict[str, Any]) -> str:
         share = ("bound" if name in ("truth", "truth-freeze") else "—" if name == "all"
                  else f"{pct(sh.get('ate_online_m'))} / {pct(sh.get('ate_final_m'))} of `{bound_of(r['gate'], rows)}`")
         lines.append("| " + " | ".join([
-            f"`{name}`", r["label"], _pm(r["ate_online_m"], n), _gain(r, "ate_online_m"), _pm(r["ate_final_m"], n),
-            _gain(r, "ate_final_m"), share, _cm(r["median_online_m"]["mean"])]) + " |")
+            f"`{name}`", r["label"], _pm(r["ate_online_m"], n), _gain(r, "ate_online_m", n), _pm(r["ate_final_m"], n),
+            _gain(r, "ate_final_m", n), share, _cm(r["median_online_m"]["mean"])]) + " |")
     bounds = {b: rows[b]["gain_vs_all_m"] for b in ("truth", "truth-freeze") if b in rows}
     fe = doc["frontend"]
     notes = [
         "",
         f"{doc['n_frames']} frames in {len(doc['sessions'])} sessions over days {', '.join(doc['days'])}, one smoother "
         f"over all of them; odometry: {doc['odometry']['from_file']} frames from odometry.jsonl, "
-        f"{doc['odometry']['derived']} derived; {n} odometry seed(s) ({', '.join(map(str, doc['seeds']))}): ± is the "
-        "standard deviation over seeds, the gains are paired (the same odometry draw for every variant). "
+        f"{doc['odometry']['derived']} derived; "
+        + (f"{n} odometry seed(s) ({', '.join(map(str, doc['seeds']))}): ± is the standard deviation over seeds, the "
+           "gains are paired (the same odometry draw for every variant). " if n > 1 else
+           "one odometry draw: no spread over seeds. ") +
         "Online: each frame's pose right after its own update (what the robot has then); smoothed: after the last "
         f"frame. Landmark prior σ = {100 * doc['smoother']['landmark_sigma_m']:g} cm, pixel σ = "
         f"{doc['smoother']['pixel_sigma']:g} px, Huber {doc['smoother']['huber_px']:g} px, survival threshold "
@@ -169,10 +171,10 @@ def markdown(doc: dict[str, Any]) -> str:
         f"Front-end: {fe['observations']} PnP-inlier observations, {fe['departed']} "
         f"({_pct(fe['departed'], fe['observations'])}) of them on landmarks whose object had left by the frame's time "
         f"(ground truth); the front-end's PnP poses alone: ATE {_cm(fe['pnp_ate_m'], '.3f')} cm. The bounds' ATE "
-        "improvement over `all`: " + "; ".join(f"`{b}` online {_gain_of(g['ate_online_m'])} cm, smoothed "
-                                                f"{_gain_of(g['ate_final_m'])} cm" for b, g in bounds.items())
-        + " (a share of a bound is given only where the bound improves on `all` by more than three times its spread "
-        "over seeds).",
+        "improvement over `all`: " + "; ".join(f"`{b}` online {_gain_of(g['ate_online_m'], n)} cm, smoothed "
+                                                f"{_gain_of(g['ate_final_m'], n)} cm" for b, g in bounds.items())
+        + (" (a share of a bound is given only where the bound improves on `all` by more than three times its spread "
+           "over seeds)." if n > 1 else " (a share of a bound is given only where the bound improves on `all`)."),
     ]
     rp = fe.get("residual_px") or {}
     if rp.get("present") and rp.get("departed"):
@@ -182,6 +184,32 @@ def markdown(doc: dict[str, Any]) -> str:
                   f"percentile {p['p90']:.2f} px, {100 * p['over_huber']:.0f} % beyond the Huber threshold; departed "
                   f"landmarks {d['median']:.2f} / {d['p90']:.2f} px, {100 * d['over_huber']:.0f} %."]
     return "\n".join(lines + notes) + "\n"
+
+
+def markdown_scale_vs_remove(runs: list[tuple[str, dict[str, Any]]]) -> str:
+    """Removal against noise scaling with the same survival, per run file: the ATE of each and how
+    much lower scaling's is (positive: scaling better)."""
+    head = ["run", "survival", "ATE online cm (remove / scale)", "ATE smoothed cm (remove / scale)",
+            "scale better by, cm (online / smoothed)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    wins = total = 0
+    for name, doc in runs:
+        rows = doc["variants"]
+        for surv in ("prior", "evidence"):
+            rem, sca = rows.get(surv), rows.get(f"{surv}-scale")
+            if rem is None or sca is None:
+                continue
+            cells, better = [], []
+            for key in ("ate_online_m", "ate_final_m"):
+                a, b = rem[key]["mean"], sca[key]["mean"]
+                cells.append(f"{_cm(a, '.3f')} / {_cm(b, '.3f')}")
+                better.append(f"{100 * (a - b):+.3f}")
+                wins += int(b <= a)
+                total += 1
+            lines.append("| " + " | ".join([f"{name} (days {', '.join(doc['days'])})", f"`{surv}`", *cells,
+                                             " / ".join(better)]) + " |")
+    return ("\n".join(lines) + f"\n\nScaling's ATE is at most removal's in {wins} of {total} comparisons (mean over "
+            "the odometry seeds of each run).\n")
 
 
 def day_bins(days: list[str], max_columns: int = 10) -> list[list[str]]:

@@ -60,9 +60,9 @@ class SmootherConfig(DictConfig):
     _error: ClassVar[type[Exception]] = SlamError
     _what: ClassVar[str] = "smoother option"
 
-    # remove | scale | freeze | none (see the module doc). "scale" ships: on both measured stores it
-    # gave an ATE at least as low as "remove" for the same survival, online and smoothed
-    # (docs/slam.md); "remove" bounds the graph's growth for a little more ATE.
+    # remove | scale | freeze | none (see the module doc). "scale" ships: for the same survival it gave
+    # a lower ATE than "remove" in 13 of the 16 measured comparisons, and lost less where it lost
+    # (docs/slam.md, "Removal or noise scaling"); "remove" bounds the graph's growth.
     gate: str = "scale"
     threshold: float = 0.25  # remove / freeze: a landmark takes observations while S(t) >= threshold (the query path's 0.25)
     min_weight: float = 0.05  # scale: below this survival the landmark is removed

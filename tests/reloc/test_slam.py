@@ -340,3 +340,17 @@ def test_slam_store_days_table_bins_a_long_run_by_week():
     row = {"per_day_online_m": {d: 0.01 for d in days}, "per_day_spread_online_m": {"std": 0.0, "min": 0.01, "max": 0.01}}
     table = slam_store.markdown_days({"days": days, "variants": {"all": row}})
     assert "| days 1–6 |" in table and "| `all` | 1.00 | 1.00 |" in table
+
+
+def test_slam_store_scale_vs_remove_table():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import slam_store
+
+    def row(on, fin):
+        return {"ate_online_m": {"mean": on}, "ate_final_m": {"mean": fin}}
+
+    doc = {"days": ["1", "2"], "variants": {"prior": row(0.02, 0.02), "prior-scale": row(0.01, 0.03),
+                                            "evidence": row(0.02, 0.02)}}  # no evidence-scale: no row
+    table = slam_store.markdown_scale_vs_remove([("run", doc)])
+    assert "| run (days 1, 2) | `prior` | 2.000 / 1.000 | 2.000 / 3.000 | +1.000 / -1.000 |" in table
+    assert "`evidence`" not in table and "in 1 of 2 comparisons" in table
