@@ -49,7 +49,9 @@ nav:
       - PreSIST-Lang: lang.md
       - Evaluating priors: evaluation.md
   - The evidence loop: evidence.md
+  - Evidence over weeks: evidence-weeks.md
   - SLAM back-end: slam.md
+  - Ray clusters: ray.md
   - Seeing the map: show.md
   - Measured:
       - Query speed and scale: speed.md
