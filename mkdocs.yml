@@ -51,6 +51,7 @@ nav:
   - The evidence loop: evidence.md
   - Long-term maintenance: maintenance.md
   - Evidence over weeks: evidence-weeks.md
+  - SLAM back-end: slam.md
   - Ray clusters: ray.md
   - Seeing the map: show.md
   - Measured:
