@@ -8,6 +8,7 @@ MAPDIR/
                     FilterBank arrays (k, lam, t0, log_lik, log_ratio, last_time, n_obs)
   descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids; optional
                     for maps made by `presist attach` without --database/--hloc-features
+  archive.npz       (compacted maps) the retired points, to restore them (mapping.archive)
   descriptor_index.faiss + .json   the matcher's HNSW graph over the descriptors and its
                     fingerprint (mapping.descriptor_index): built by save, opened by
                     PersistentMap.descriptor_index (memory-mapped), rebuilt once when missing/stale
@@ -30,12 +31,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from presist.mapping.archive import FILENAME as ARCHIVE_FILE
+from presist.mapping.archive import PointArchive
 from presist.mapping.sim3 import Sim3
 from presist.persistence.filter import FilterBank
 
 if TYPE_CHECKING:
     import pycolmap
 
+    from presist.mapping.dataset import Dataset
     from presist.mapping.descriptor_index import DescriptorIndex, IndexConfig
 
 FORMAT = "presist-map"
@@ -62,6 +66,7 @@ class PersistentMap:
     descriptors: np.ndarray | None  # (N, 128) uint8, as mapping.features.extract_sift returns; None: none
     sim3: Sim3 | None = None  # gt_from_map
     meta: dict[str, Any] = field(default_factory=dict)
+    archive: PointArchive | None = None  # retired points of a compacted map (mapping.compact)
     # Seconds PersistentMap.load took to read the map (None: made in memory); the descriptor index
     # is opened lazily and reports its own time (DescriptorIndex.time_s).
     load_s: float | None = field(default=None, compare=False, repr=False)
@@ -196,6 +201,24 @@ class PersistentMap:
         c = Camera(str(camera_id), model, int(cam.width), int(cam.height), params)
         return c.K(), c.dist_coeffs()
 
+    # ------------------------------------------------------------------ maintenance
+    def extend(self, dataset: Dataset | str | os.PathLike, session: str, out: str | os.PathLike,
+               priors: str | os.PathLike | None = None, config: Any = None, **kw: Any) -> PersistentMap:
+        """A new map at ``out``: this one with the map images of ``session`` registered into it, new
+        points triangulated and the session's evidence about the old points in their filters
+        (:func:`mapping.extend.extend_map`; this map is not changed)."""
+        from presist.mapping.extend import extend_map
+
+        return extend_map(self, dataset, session, out, priors=priors, config=config, **kw)
+
+    def compact(self, out: str | os.PathLike, below: float = 0.05, at: float | None = None,
+                restore: list[int] | None = None, **kw: Any) -> PersistentMap:
+        """A new map at ``out`` without the points whose survival at ``at`` is below ``below`` (they go
+        to its archive), or with the archived ``restore`` ids back (:func:`mapping.compact.compact_map`)."""
+        from presist.mapping.compact import compact_map
+
+        return compact_map(self, out, below=below, at=at, restore=restore, **kw)
+
     def image_poses(self) -> dict[str, np.ndarray]:
         """cam_from_map 3x4 of every registered map image, by name."""
         out = {}
@@ -250,6 +273,8 @@ class PersistentMap:
                                                 "ef_construction": conf.ef_construction,
                                                 "build_s": idx.build_s, "reused": idx.source == "file",
                                                 "time_s": time.perf_counter() - t0}
+            if self.archive is not None:  # with the map, so that both are renamed into place together
+                self.archive.save(tmp / ARCHIVE_FILE)
             meta.update(format=FORMAT, version=VERSION, num_points=len(self))
             meta["sim3"] = None if self.sim3 is None else self.sim3.to_json()
             (tmp / "map.json").write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
@@ -308,6 +333,7 @@ class PersistentMap:
         rec = pycolmap.Reconstruction()
         rec.read(root / "sparse")
         sim3 = Sim3.from_json(meta["sim3"]) if meta.get("sim3") else None
+        archive = PointArchive.load(root / ARCHIVE_FILE) if (root / ARCHIVE_FILE).exists() else None
         pmap = cls(
             root=root,
             reconstruction=rec,
@@ -323,6 +349,7 @@ class PersistentMap:
             descriptors=desc,
             sim3=sim3,
             meta=meta,
+            archive=archive,
             load_s=time.perf_counter() - t_load,
         )
         object.__setattr__(pmap, "_on_disk", root)

@@ -686,6 +686,47 @@ def bench_evidence(ctx: Ctx, args: list[str]) -> str:
             + "\n" + measured(ctx, doc.get("run"), [path]))
 
 
+@block("slam", "FILE (default results/slam/slam.json): scripts/slam_store.py --out")
+def slam_table(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-days", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, ATE per day")
+def slam_days(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_days(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-cost", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, time per frame")
+def slam_cost(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_cost(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-gates", "FILE... (default results/slam/slam.json): scripts/slam_store.py --out files, removal against scaling")
+def slam_gates(ctx: Ctx, args: list[str]) -> str:
+    paths = [DOCS / a for a in (args or ["results/slam/slam.json"])]
+    missing_ = [p for p in paths if not p.exists()]
+    if missing_:
+        return missing(ctx, missing_[0], "python scripts/slam_store.py DATASET MAPDIR --out "
+                       f"{missing_[0].relative_to(ROOT)}")
+    runs = [(p.stem, _load(p)) for p in paths]
+    return _script("slam_store").markdown_scale_vs_remove(runs) + "\n" + measured(ctx, None, paths)
+
+
 @block("bench-map", "FILE (default results/bench/map.json): scripts/bench_map.py --json")
 def bench_map(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _bench(ctx, args, "results/bench/map.json",
@@ -752,6 +793,59 @@ def bench_query(ctx: Ctx, args: list[str]) -> str:
     fig = d / "cost_vs_map_size.png"
     figure = f"\n![query cost vs map size]({ctx.link(fig)})\n" if fig.exists() else ""
     return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("maintenance", "DIR (default results/maintenance): scripts/bench_maintenance.py --json DIR/maintenance.json")
+def maintenance(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    path = d / "maintenance.json"
+    if not path.exists():
+        return missing(ctx, path, "presist synth /tmp/long --preset long && python scripts/bench_maintenance.py "
+                                  f"/tmp/long --out /tmp/bench_long --json {path.relative_to(ROOT)}")
+    doc = _load(path)
+    md = _script("bench_maintenance").markdown(doc)
+    fig = d / "maintenance.png"
+    figure = f"\n![the strategies day by day]({ctx.link(fig)})\n" if fig.exists() else ""
+    return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("maintenance-summary", "DIR (default results/maintenance): every maintenance.json under it (one per store)")
+def maintenance_summary(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    paths = sorted(d.rglob("maintenance.json"))
+    if not paths:
+        return missing(ctx, d / "maintenance.json", "python scripts/bench_maintenance.py STORE --out DIR --json "
+                                                   f"{(d / 'maintenance.json').relative_to(ROOT)}")
+    rows, runs = [], []
+    for p in paths:
+        doc = _load(p)
+        runs.append(doc.get("run"))
+        g = doc.get("goals") or {}
+        days = sorted({r["day"] for r in doc["days"]})
+        rows.append([doc.get("dataset", p.parent.name), str(len(days)), _f(g.get("inlier_ratio_ratio_min"), ".1%"),
+                     _f(g.get("localized_share_ratio_min"), ".1%"), _f(g.get("cost_ratio"), ".1%"),
+                     _f(g.get("points_ratio_last_day"), ".2f", 1, "×")])
+    head = ["store", "days", "maintained / remapped inlier ratio, worst day ≥ 7", "localized share, worst day ≥ 7",
+            "cumulative mapping CPU", "points on the last day / day 0"]
+    return _table(head, rows) + "\n" + "".join(measured(ctx, run, [p]) + "\n" for run, p in zip(runs, paths))
+
+
+@block("maintenance-fox", "FILE (default results/maintenance/fox.json): scripts/check_extend_fox.py --out")
+def maintenance_fox(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/maintenance/fox.json", "python scripts/check_extend_fox.py --out {out}")
+    if doc is None:
+        return note or ""
+    al, own = doc.get("alignment") or {}, doc.get("attached_alignment") or {}
+    rows = [[f"{doc['model_images']} photos, {doc['model_points']} points", f"{doc['registered']}/{doc['session_images']}",
+             f"{doc['inliers_median']:.0f}", str(doc["old_points_seen"]), str(doc["new_points"]),
+             f"{_f(al.get('center_error_median'), '.3f')} / {_f(al.get('center_error_max'), '.3f')}",
+             f"{_f(al.get('rotation_error_median_deg'), '.2f', 1, '°')} / {_f(al.get('rotation_error_max_deg'), '.2f', 1, '°')}",
+             f"{_f(own.get('center_error_median'), '.3f')} / {_f(own.get('rotation_error_median_deg'), '.2f', 1, '°')}",
+             f"{doc['extend_cpu_s']:.1f} s"]]
+    head = ["attached model", "photos registered", "inliers (median)", "old points seen", "new points",
+            "centre err median / worst (transforms.json units)", "rotation err median / worst",
+            "the model's own photos: centre / rotation err median", "extend CPU"]
+    return _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path])
 
 
 # ----------------------------------------------------------------------------- Ray (docs/ray.md)
