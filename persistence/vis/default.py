@@ -15,7 +15,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_MODEL", "OFFLINE_TRAIN", "TRAIN_SEEDS"]
+__all__ = ["DEFAULT_CHECKPOINT", "OFFLINE_BALANCE_LABEL", "OFFLINE_FINETUNE", "OFFLINE_LABEL", "OFFLINE_MODEL", "OFFLINE_TRAIN", "OFFLINE_VAL_IMAGES",
+           "PRETRAIN_LABEL", "SHIPPED_STAGES", "TRAIN_SEEDS", "VAL_SEEDS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "vis_default.pt"
 
@@ -48,6 +49,10 @@ OFFLINE_TRAIN: dict[str, Any] = {
     # the same recipe); on the held-out store carts went 18x -> 3.5x -> 2.3x too long-lived.
     "epochs": 300,
     "patience": 200,  # no early stop: the cosine lr is small at the end and the best epoch is kept
+    # The kept epoch: the lowest balanced validation loss on a store never trained on (VAL_SEEDS).
+    # Not the plain median |log q25 error|: 86 % of a store's masks are shelf stock, so it is shelf
+    # stock's error, and the training mean (epoch 0) scores 0.15 on it while placing no other context.
+    "select": "loss",
     # Shelf stock is 86 % of the masks: unbalanced, the fit predicts its ~1.4 days for everything.
     # 1.0 (every bin the same) places the rare contexts a bit better but shelf stock 2.6x short and
     # the priors' MAE / Brier worse than `table` (measured: CHANGELOG.md, 0.1.0).
@@ -58,5 +63,45 @@ OFFLINE_TRAIN: dict[str, Any] = {
     "channel_shuffle": 0.5,
 }
 
+# 0.2.0's recipe has two stages. Stage 1 is the 0.1.0 model: OFFLINE_TRAIN on PRETRAIN_LABEL
+# labels, validated on random frames of the training stores (what 0.1.0 did; the shipped 0.1.0
+# checkpoint is its result, bit for bit reproducible with this code). Stage 2 fine-tunes it with
+# OFFLINE_FINETUNE on OFFLINE_LABEL labels of the same stores, validated on the VAL_SEEDS store.
+# Why two stages: a from-scratch 300-epoch training on the remaining-life labels took > 10 h of
+# this project's shared 2-core machine (measured: 2.5 s per step under load, 0.115 s alone), the
+# fine-tune 30 epochs. scripts/train_vis_default.py --from-scratch trains stage 2's labels from
+# random weights with OFFLINE_TRAIN (the comparison to run on a quiet machine).
+PRETRAIN_LABEL = "oracle-context"
+OFFLINE_FINETUNE: dict[str, Any] = {
+    **OFFLINE_TRAIN,
+    "lr": 3e-4,  # a third of the from-scratch peak: the features are there, the targets move
+    "warmup_steps": 50,
+    "epochs": 30,
+    "patience": 200,
+}
+
+# The labels: `presist priors oracle`, the true remaining life at each image's time (what the paper
+# predicts and `presist eval` scores); 0.1.0 trained on `oracle-context` (lifetimes from
+# placement), which overstates the life left of objects whose lifetimes age. Either way the model is
+# supervised on the synthetic generator's truth, and its card (checkpoint metadata) says so.
+OFFLINE_LABEL = "oracle"
+# The balance bins of stage 2: the oracle-context priors (each context's lifetime), so every context
+# weighs as in 0.1.0, not each mask by how rare its own remaining life is. Binned by the label
+# itself, the shelf items that happen to have little life left are upweighted and shelf stock as a
+# whole is predicted about half its remaining life on the held-out store (docs/vis.md).
+OFFLINE_BALANCE_LABEL = "oracle-context"
+
+# How many stages of the recipe the shipped checkpoint went through: 1, the 0.1.0 model on
+# `oracle-context` labels. Stage 2 (the remaining-life fine-tune) is measured against it on a
+# held-out store (docs/vis.md) and not shipped: it lowers the balanced loss but raises the median
+# |ln q25 error| of the validation store's masks, and its context-balanced variant has not been
+# trained and measured yet (CHANGELOG.md). `presist demo` trains this many stages when it must
+# train its own model, so that it stands in for the shipped one.
+SHIPPED_STAGES = 1
+
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
 TRAIN_SEEDS = (1, 2, 3)
+# The validation store (never trained on): early stopping on random frames of the training stores
+# sees near-duplicates of its training frames. OFFLINE_VAL_IMAGES of its images, evenly spaced.
+VAL_SEEDS = (4,)
+OFFLINE_VAL_IMAGES = 80

@@ -80,11 +80,21 @@ def test_training_lowers_the_loss_and_resumes_exactly(tiny, tmp_path) -> None:
 
 
 def test_priors_vis_writes_the_shared_format_and_resumes(tiny, tmp_path, capsys) -> None:
+    from presist.mapping.priors_vis import train_on_datasets
+
     root, ds, pr, images = tiny
     ckpt = tmp_path / "m.pt"
-    train(images, ckpt, MICRO, {**TRAIN, "epochs": 1}, device="cpu", progress=False, log=lambda s: None)
+    train_on_datasets([str(ds)], [str(pr)], ckpt, MICRO, {**TRAIN, "epochs": 1}, device="cpu", progress=False,
+                      log=lambda s: None)
     out = tmp_path / "vis.jsonl"
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    # Trained on this very store with its ground truth: refused unless asked for, then a warning.
+    capsys.readouterr()
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "trained on: synth-store-tiny-seed0 (train)" in err and "--allow-train-store" in err and not out.exists()
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(ckpt), "--out", str(out), "--allow-train-store"]) == 0
+    printed = capsys.readouterr().out
+    assert "warning" in printed and "supervised on the generator's truth" in printed
     recs = read_priors(out)
     assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
     assert all(r.source == "vis" and 0 < r.confidence < 1 and r.q75 > r.q25 > 0 for r in recs)
@@ -94,12 +104,13 @@ def test_priors_vis_writes_the_shared_format_and_resumes(tiny, tmp_path, capsys)
     last = json.loads(lines[-1])["image"]
     out.write_text("\n".join(l for l in lines if json.loads(l)["image"] != last) + "\n")
     capsys.readouterr()
-    info = predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None)
+    info = predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
     assert info["predicted_images"] == 1 and out.read_text() == first
     # The `presist vis train` CLI, and a clear error for a broken checkpoint.
     bad = tmp_path / "bad.pt"
     bad.write_bytes(ckpt.read_bytes()[:1000])
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(bad), "--out", str(tmp_path / "x.jsonl")]) == 2
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(bad), "--out", str(tmp_path / "x.jsonl"),
+                     "--allow-train-store"]) == 2
     assert "truncated" in capsys.readouterr().err
 
 
@@ -200,7 +211,8 @@ def test_context_crop_trains_through_the_cli_and_predicts(tiny, tmp_path, capsys
     init = VisModel(VisConfig.from_dict(doc["config"]))  # train() seeds torch the same way before building
     assert not torch.equal(init.crop_proj[1].weight, model.crop_proj[1].weight)
     priors = tmp_path / "crop.jsonl"
-    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(out), "--out", str(priors)]) == 0
+    assert cli.main(["priors", "vis", str(ds), "--checkpoint", str(out), "--out", str(priors),
+                     "--allow-train-store"]) == 0
     recs = read_priors(priors)
     assert {r.key for r in recs} == set(load(ds).mask_keys("map"))
     assert all(r.q75 > r.q25 > 0 and np.isfinite(r.q25) for r in recs)
@@ -236,7 +248,7 @@ def test_surround_and_colour_augmentation_train_through_the_cli(tiny, tmp_path, 
 
 
 def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
-    """A finished training from before `surround` / `color_jitter` / `channel_shuffle` existed is
+    """A finished training from before `surround` / `color_jitter` / `channel_shuffle` / `select` existed is
     still recognised (reused, not retrained): at their off values they are not hashed."""
     import hashlib
 
@@ -244,7 +256,7 @@ def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
 
     images = tiny[3][:3]
     mcfg, tcfg = VisConfig.from_dict(MICRO), TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine"})
-    later = ("surround", "color_jitter", "channel_shuffle")
+    later = ("surround", "color_jitter", "channel_shuffle", "select")
     h = hashlib.sha1()  # the fingerprint as it was computed before these options
     h.update(repr(sorted((k, v) for k, v in mcfg.to_dict().items() if k not in later)).encode())
     h.update(repr(sorted((k, v) for k, v in tcfg.to_dict().items() if k not in (*later, "patience"))).encode())
@@ -255,3 +267,81 @@ def test_options_added_later_leave_older_fingerprints_alone(tiny) -> None:
     assert _fingerprint(images, mcfg, tcfg) == h.hexdigest()
     on = TrainConfig.from_dict({**TRAIN, "lr_schedule": "cosine", "color_jitter": 0.1})
     assert _fingerprint(images, mcfg, on) != h.hexdigest()
+
+
+def test_card_records_backbone_weights_and_the_resume_key_follows_them(tiny, tmp_path) -> None:
+    """A pretrained backbone is not in the checkpoint: its weights file's SHA-1 is (the card), the
+    priors' resume key includes it, and another file under the same name is refused."""
+    import timm
+
+    from presist.mapping.priors_vis import checkpoint_id, train_on_datasets
+    from presist.persistence.vis.checkpoint import file_sha1
+
+    _, ds, pr, _ = tiny
+    kw = {"depth": 1, "embed_dim": 32, "num_heads": 2, "patch_size": 8, "img_size": (48, 64)}
+    torch.manual_seed(0)
+    weights = tmp_path / "backbone.pth"
+    torch.save(timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, **kw).state_dict(), weights)
+    cfg = {**MICRO, "pretrained": True, "weights": str(weights), "adapters": "lora", "lora_rank": 2,
+           "backbone_kwargs": {k: v for k, v in kw.items() if k != "img_size"}}
+    ckpt = tmp_path / "lora.pt"
+    train_on_datasets([str(ds)], [str(pr)], ckpt, cfg, {**TRAIN, "epochs": 1}, device="cpu", progress=False,
+                      log=lambda s: None)
+    sha = file_sha1(weights)
+    assert load_checkpoint(ckpt)["card"]["backbone_weights_sha1"] == sha
+    out = tmp_path / "p.jsonl"
+    predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
+    key = checkpoint_id(ckpt, sha)
+    assert key != checkpoint_id(ckpt) and {r.extra["checkpoint"] for r in read_priors(out)} == {key}
+    assert {r.extra["supervision"] for r in read_priors(out)} == {"generator truth"}
+    torch.manual_seed(1)  # same shapes, other weights, same file name
+    torch.save(timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0, **kw).state_dict(), weights)
+    with pytest.raises(VisError, match="trained with backbone weights of SHA-1"):
+        predict_dataset(ds, out, ckpt, progress=False, log=lambda s: None, allow_train_store=True)
+
+
+def test_seen_stores_match_by_hash_synthetic_seed_or_folder(tiny) -> None:
+    from presist.mapping.priors_vis import seen_stores, store_entry
+
+    _, ds, _, _ = tiny
+    me = store_entry(load(ds), "train")
+    assert me["preset"] == "tiny" and me["seed"] == 0 and len(me["sha1"]) == 16
+    def doc(*stores):
+        return {"card": {"supervision": "generator truth", "labels": {}, "stores": list(stores)}}
+    other = {"name": "x", "role": "train", "preset": "tiny", "seed": 1, "sha1": "0" * 16, "path": "/elsewhere"}
+    assert seen_stores(doc(other), load(ds)) == []
+    assert seen_stores(doc({**other, "sha1": me["sha1"]}), load(ds))  # the same files
+    assert seen_stores(doc({**other, "seed": 0}), load(ds))  # the same synthetic store, regenerated
+    assert seen_stores(doc({**other, "path": me["path"]}), load(ds))  # the same folder
+    assert seen_stores(doc({**other, "sha1": me["sha1"], "role": "adapt"}), load(ds)) == []  # adapted to it: its use
+
+
+def test_shipped_checkpoint_card_names_its_truth_labels_and_refuses_its_training_stores(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from presist.mapping.priors_vis import seen_stores
+    from presist.persistence.vis.card import card_of
+    from presist.persistence.vis.checkpoint import load_checkpoint
+    from presist.persistence.vis.default import DEFAULT_CHECKPOINT, PRETRAIN_LABEL, SHIPPED_STAGES, TRAIN_SEEDS
+
+    doc = load_checkpoint(DEFAULT_CHECKPOINT)
+    card = card_of(doc)
+    assert doc.get("card") and card["supervision"] == "generator truth" and card["zero_shot"] is False
+    assert SHIPPED_STAGES == 1 and list(card["labels"]) == [PRETRAIN_LABEL]
+    assert sorted((s["preset"], s["seed"], s["role"]) for s in card["stores"]) == [("default", s, "train") for s in TRAIN_SEEDS]
+    assert "not zero-shot" in card["summary"]
+
+    def store(seed):
+        return SimpleNamespace(meta={"generator": "presist synth", "preset": "default", "seed": seed}, name="s",
+                               root=tmp_path)
+    assert seen_stores(doc, store(TRAIN_SEEDS[0]))  # a training store, regenerated anywhere: refused
+    assert seen_stores(doc, store(0)) == []  # the demo's
+
+
+def test_train_offline_stage_one_takes_no_init(tmp_path) -> None:
+    from presist.mapping.priors_vis import train_offline
+
+    with pytest.raises(ValueError, match="stages=2"):
+        train_offline(tmp_path, tmp_path / "x.pt", init=tmp_path / "stage1.pt", stages=1, log=lambda s: None)
+    with pytest.raises(ValueError, match="1 or 2"):
+        train_offline(tmp_path, tmp_path / "x.pt", stages=3, log=lambda s: None)
