@@ -22,6 +22,11 @@ iterations is what survival pruning is supposed to cut.
 - Everything runs on the 3D points minus their centroid (the pose is moved back at the end): the
   batched scorer works in float32, which on georeferenced coordinates (~1e6 m) resolves only
   ~6 cm and would miscount inliers; centred, its error is far below the threshold.
+- ``sampler = "prosac"``: samples drawn in order of a per-correspondence quality (``quality``, e.g.
+  the survival S(t) of each match's point, or ExMaps' visibility score), with PROSAC's growth
+  function and its non-randomness + maximality stopping rule at the same confidence
+  (:mod:`reloc.prosac`, which states both). ``"uniform"`` (the default) draws as before, and its
+  random stream is untouched by the option.
 - Iteration floor ``min_iterations = 5``: the adaptive rule alone decides unless w > 0.88 (s = 4,
   p = 0.99), so the reported count shows the differences pruning makes (a floor of 50 held 57 of the
   80 demo queries at exactly 50; this floor holds 6 of them).
@@ -36,10 +41,13 @@ from typing import Any
 import numpy as np
 
 from presist.persistence.config import DictConfig
+from .prosac import PROSAC_BETA, PROSAC_MIN_N, ProsacState, quality_order
 from .refine import refine_gtsam, refine_lm, rodrigues_batch, rotation_to_rvec
 
 ESTIMATORS = ("ours", "pycolmap", "opencv")
 REFINERS = ("lm", "gtsam", "none")
+SAMPLERS = ("uniform", "prosac")
+PROSAC_STOPS = ("subset", "all")
 
 
 class RansacConfigError(ValueError):
@@ -67,6 +75,14 @@ class RansacConfig(DictConfig):
     huber_px: float = 2.0  # GTSAM Huber threshold
     min_inliers: int = 12  # success needs at least this many inliers
     seed: int = 0
+    # uniform: RANSAC's samples; prosac: drawn in order of a per-correspondence quality (reloc.prosac)
+    sampler: str = "uniform"
+    prosac_beta: float = PROSAC_BETA  # PROSAC's non-randomness: P(an outlier fits a wrong pose)
+    prosac_min_n: int = PROSAC_MIN_N  # PROSAC's termination length n* >= min(n / 2, this)
+    # subset: PROSAC's own stopping rule (non-randomness + maximality on the top n*, reloc.prosac);
+    # all: the uniform sampler's adaptive rule on all correspondences (the order only decides
+    # which samples come first: no stop on a pose that explains the top n* and little else)
+    prosac_stop: str = "subset"
 
     def __post_init__(self) -> None:
         if self.sample_size < 4:
@@ -83,6 +99,14 @@ class RansacConfig(DictConfig):
             raise RansacConfigError(f"refine: expected one of {REFINERS}, got {self.refine!r}")
         if self.batch_size < 1:
             raise RansacConfigError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.sampler not in SAMPLERS:
+            raise RansacConfigError(f"sampler: expected one of {SAMPLERS}, got {self.sampler!r}")
+        if not 0.0 < self.prosac_beta < 1.0:
+            raise RansacConfigError(f"prosac_beta: a probability in (0, 1), got {self.prosac_beta}")
+        if self.prosac_stop not in PROSAC_STOPS:
+            raise RansacConfigError(f"prosac_stop: expected one of {PROSAC_STOPS}, got {self.prosac_stop!r}")
+        if int(self.prosac_min_n) < 1:
+            raise RansacConfigError(f"prosac_min_n: a number of correspondences >= 1, got {self.prosac_min_n}")
 
 
 @dataclass
@@ -231,11 +255,14 @@ def epnp_ransac(
     conf: RansacConfig | dict[str, Any] | None = None,
     focal_px: float = 1.0,
     seed: int | None = None,
+    quality: np.ndarray | None = None,
 ) -> PoseResult:
     """EPnP RANSAC on normalized 2D points ``xn`` (n, 2) and 3D points ``X`` (n, 3).
 
     ``focal_px`` converts ``conf.max_error_px`` to normalized units (thr = max_error_px / f). Never
     raises on bad data: too few points or no consistent hypothesis give ``success=False``.
+    ``quality`` (n,): with ``conf.sampler == "prosac"``, higher is sampled first (None: the given
+    order is best first); the uniform sampler ignores it.
     """
     conf = RansacConfig.from_dict(conf)
     t_start = time.perf_counter()
@@ -250,11 +277,18 @@ def epnp_ransac(
         return PoseResult(False, None, empty, n, 0, time_s=time.perf_counter() - t_start,
                           extra={"reason": f"{n} correspondences < sample size {s}"})
     thr = conf.max_error_px / focal_px
+    rng = np.random.default_rng(conf.seed if seed is None else seed)
+    prosac: ProsacState | None = None
+    order: np.ndarray | None = None
+    if conf.sampler == "prosac":
+        # Work on the correspondences sorted best first; the inlier mask is put back at the end.
+        order = quality_order(quality, n, rng)
+        xn, X = xn[order], X[order]
+        prosac = ProsacState.start(n, s, conf.prosac_beta, min_n=conf.prosac_min_n)
     # Centred 3D points (see the module docstring); the pose is moved back before returning.
     centre = X.mean(axis=0)
     X = X - centre
     scorer = _Scorer(xn, X, thr)
-    rng = np.random.default_rng(conf.seed if seed is None else seed)
     # Pre-test: a hypothesis is scored on all n points only if its inlier count on a fixed random
     # subset of m points is within 3 sigma of what a hypothesis as good as the current best would
     # get there. Bad hypotheses (most of them) then cost m instead of n point projections; a
@@ -295,7 +329,7 @@ def epnp_ransac(
 
     while iterations == 0:
         B = max(1, min(conf.batch_size, stop_at - k0))
-        idx = _sample(rng, n, B, s)
+        idx = prosac.draw(rng, k0, B) if prosac is not None else _sample(rng, n, B, s)
         Xs = X[idx]  # (B, s, 3)
         xs = xn[idx]
         valid = np.ones(B, dtype=bool)
@@ -317,6 +351,7 @@ def epnp_ransac(
             counts[ok] = scorer.counts(Rs[ok], tvecs[ok])
         # Walk the batch in order, as the sequential loop would.
         i0 = 0
+        consumed = B
         while True:
             cand = np.flatnonzero(counts[i0:] > best_count)
             nxt = i0 + int(cand[0]) if cand.size else B
@@ -331,13 +366,22 @@ def epnp_ransac(
                 R, t, c = local_opt(R, t, c)
             best_R, best_t, best_count = R, t, c
             last_improvement = k0 + nxt + 1
-            stop_at = stop_after(best_count, n, conf)
+            if prosac is None or conf.prosac_stop == "all":
+                stop_at = stop_after(best_count, n, conf)
+            else:
+                k_star = prosac.update(scorer.mask(R, t), conf.confidence)
+                stop_at = conf.max_iterations if not math.isfinite(k_star) else \
+                    int(min(max(k_star, conf.min_iterations), conf.max_iterations))
             if k0 + nxt + 1 >= stop_at:
                 iterations = k0 + nxt + 1
                 break
             i0 = nxt + 1
+            if prosac is not None and conf.prosac_stop == "subset":
+                # The rest of the batch was drawn before n* changed: draw it again from here.
+                consumed = i0
+                break
         if iterations == 0:
-            k0 += B
+            k0 += consumed
             if k0 >= conf.max_iterations:
                 iterations = k0
 
@@ -360,6 +404,12 @@ def epnp_ransac(
     n_in = int(mask.sum())
     # Back from centred coordinates: R (X - c) + t = R X + (t - R c).
     pose = np.hstack([R, (t.reshape(3) - R @ centre).reshape(3, 1)])
+    extra: dict[str, Any] = {"local_optimizations": n_lo}
+    if prosac is not None and order is not None:
+        back = np.empty(n, dtype=bool)
+        back[order] = mask
+        mask = back
+        extra.update(sampler="prosac", n_star=prosac.n_star, n_grown=prosac.n_cur)
     return PoseResult(
         success=n_in >= conf.min_inliers,
         cam_from_world=pose,
@@ -370,7 +420,7 @@ def epnp_ransac(
         ransac_inliers=best_count,
         last_improvement=last_improvement,
         time_s=time.perf_counter() - t_start,
-        extra={"local_optimizations": n_lo},
+        extra=extra,
     )
 
 
@@ -476,11 +526,15 @@ def estimate_pose(
     estimator: str = "ours",
     image_size: tuple[int, int] | None = None,
     seed: int | None = None,
+    quality: np.ndarray | None = None,
 ) -> PoseResult:
-    """Absolute pose from OpenCV-pixel 2D points and 3D points with the chosen estimator."""
+    """Absolute pose from OpenCV-pixel 2D points and 3D points with the chosen estimator
+    (``quality``: per correspondence, for ``conf.sampler == "prosac"``; only ``ours`` has it)."""
     conf = RansacConfig.from_dict(conf)
     if estimator not in ESTIMATORS:
         raise RansacConfigError(f"estimator: expected one of {ESTIMATORS}, got {estimator!r}")
+    if conf.sampler != "uniform" and estimator != "ours":
+        raise RansacConfigError(f"sampler {conf.sampler!r}: only the estimator 'ours' has it (got {estimator!r})")
     points2d_px = np.asarray(points2d_px, dtype=np.float64).reshape(-1, 2)
     X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
     if estimator == "pycolmap":
@@ -489,7 +543,7 @@ def estimate_pose(
     xn = normalize_points(points2d_px, K, dist)
     t_norm = time.perf_counter() - t0
     f = focal_of(K)
-    res = opencv_ransac(xn, X, conf, f, seed) if estimator == "opencv" else epnp_ransac(xn, X, conf, f, seed)
+    res = opencv_ransac(xn, X, conf, f, seed) if estimator == "opencv" else epnp_ransac(xn, X, conf, f, seed, quality)
     res.time_s += t_norm
     return res
 
@@ -499,6 +553,7 @@ __all__ = [
     "PoseResult",
     "RansacConfig",
     "RansacConfigError",
+    "SAMPLERS",
     "epnp_ransac",
     "estimate_pose",
     "focal_of",
