@@ -17,6 +17,7 @@ map's filters the next query prunes with -- is passed to :func:`localize`.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -33,8 +34,9 @@ from presist.mapping.features import descriptors_to_float
 from presist.persistence.config import DictConfig
 
 from .evaluate import query_errors
+from .exmaps import ExMapsConfig, exmaps_observations
 from .matching import DescriptorMatcher, MapMatcher, MatchConfig
-from .pruning import PruneConfig, prune
+from .pruning import PruneConfig, prune, survival_at
 from .ransac import ESTIMATORS, PoseResult, RansacConfig, estimate_pose
 
 if TYPE_CHECKING:
@@ -42,6 +44,10 @@ if TYPE_CHECKING:
     from presist.mapping.persistent_map import PersistentMap
 
 DAY = 86400.0
+# What PROSAC (RansacConfig.sampler = "prosac") orders the correspondences by: the survival S(t) of
+# each match's point (the map's filters at the query time), ExMaps' visibility score (reloc.exmaps),
+# or both: their product, P(still there) times how often and how recently the map saw it.
+QUALITIES = ("survival", "exmaps", "both")
 
 
 class LocalizeError(ValueError):
@@ -64,25 +70,61 @@ class LocalizeConfig(DictConfig):
     # query's share of correspondences on objects gone by the query time to its line
     # (reloc.departed). A measurement, not a method: the query path itself does not read it.
     departed: bool = False
+    # PROSAC's per-correspondence quality (with ransac.sampler = "prosac"): QUALITIES
+    quality: str = "survival"
+    exmaps: ExMapsConfig = field(default_factory=ExMapsConfig)  # quality "exmaps": its half-life
+    # When pruned RANSAC runs into ransac.max_iterations or finds no pose: RANSAC again on every
+    # match (unpruned); the result with more inliers is kept, iterations and time are the sum.
+    retry_unpruned: bool = False
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
             raise LocalizeError(f"estimator: expected one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.quality not in QUALITIES:
+            raise LocalizeError(f"quality: expected one of {QUALITIES}, got {self.quality!r}")
         self.prune = PruneConfig.from_dict(self.prune)
         self.match = MatchConfig.from_dict(self.match)
         self.ransac = RansacConfig.from_dict(self.ransac)
+        self.exmaps = ExMapsConfig.from_dict(self.exmaps)
+        if (self.ransac.sampler != "uniform" or self.prune.min_kept) and self.estimator != "ours":
+            raise LocalizeError(f"estimator {self.estimator!r}: PROSAC (sampler prosac, prune min_kept) runs in "
+                                "our EPnP RANSAC only; use --estimator ours")
+
+    @property
+    def orders(self) -> bool:
+        """Whether PROSAC orders this method's samples (on every query)."""
+        return self.ransac.sampler == "prosac"
 
     @property
     def method(self) -> str:
         if self.name:
             return self.name
-        return f"prune@{self.prune.threshold:g}" if self.prune.enabled else "none"
+        base = f"prune@{self.prune.threshold:g}" if self.prune.enabled else "none"
+        if self.orders:
+            if self.quality == "exmaps":
+                return "exmaps" if base == "none" else f"{base}+exmaps"
+            return f"{base}+prosac" + ("[both]" if self.quality == "both" else "")
+        return base
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["name"] = self.method
-        if not d["departed"]:  # so that runs without it keep the config_id (resume) they had before it
+        # Options at their defaults are left out, so that runs without them keep the config_id
+        # (resume) they had before the options existed.
+        if not d["departed"]:
             del d["departed"]
+        if not self.orders:
+            for k in ("sampler", "prosac_beta", "prosac_min_n", "prosac_stop"):
+                if d["ransac"][k] == getattr(RansacConfig, k):
+                    del d["ransac"][k]
+            if not self.prune.min_kept:
+                del d["quality"], d["exmaps"]
+        if self.quality == "survival" and "exmaps" in d:
+            del d["exmaps"]
+        if not d["retry_unpruned"]:
+            del d["retry_unpruned"]
+        if not d["prune"]["min_kept"]:
+            del d["prune"]["min_kept"]
         return d
 
 
@@ -121,6 +163,9 @@ class QueryResult:
     given: bool = False  # correspondences given by another matcher (reloc.correspondences)
     time_features_s: float | None = None  # SIFT extraction (None: given correspondences or features)
     match_info: dict[str, Any] = field(default_factory=dict)  # candidates, retrieval, fallback, cache
+    # PROSAC (sampler, quality, n*) and the robustness rules that fired (prune_fallback, retry);
+    # empty for uniform RANSAC where no rule fired (the row then has no such field)
+    ransac_info: dict[str, Any] = field(default_factory=dict)
     # Row fields added by the hook that ran after the query (reloc.evidence: time_evidence_s).
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -204,6 +249,7 @@ class QueryResult:
             "threshold": self.threshold,
             "prune_before_matching": self.prune_before_matching,
             "match_info": {k: v for k, v in self.match_info.items() if k != "cache"},
+            **({"ransac_info": self.ransac_info} if self.ransac_info else {}),
             "cam_from_map": None if pose is None else np.round(pose, 9).tolist(),
             **(fields or {}),
             **self.extra,
@@ -316,6 +362,22 @@ class Localizer:
             self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap))
         return self._map_matcher
 
+    def prepare_quality(self, ds: Dataset) -> None:
+        """ExMaps' score needs the map's observation times, which the dataset holds (once per map)."""
+        if self.conf.quality in ("exmaps", "both") and (self.conf.orders or self.conf.prune.min_kept):
+            exmaps_observations(self.pmap).ensure_map(self.pmap, ds)
+
+    def quality(self, t: float, map_idx: np.ndarray) -> np.ndarray:
+        """PROSAC's quality of the correspondences on map rows ``map_idx`` at query time ``t``."""
+        if self.conf.quality == "survival":
+            return survival_at(self.pmap.bank, t, map_idx)
+        obs = exmaps_observations(self.pmap)
+        if not obs.has_map:
+            raise LocalizeError(f"quality {self.conf.quality}: the map's observation times are not known yet; localize "
+                                "through localize_one(dataset, image), or call prepare_quality(dataset) first")
+        score = obs.score(t, map_idx, self.conf.exmaps.t_half_days * DAY)
+        return score if self.conf.quality == "exmaps" else score * survival_at(self.pmap.bank, t, map_idx)
+
     def require_descriptors(self) -> None:
         """SIFT matching needs the map's 128-D descriptors; say what to do when it has none."""
         if self.desc is None or self.desc.shape[1] != 128:
@@ -349,6 +411,7 @@ class Localizer:
         t0 = time.perf_counter()
         kp, qdesc = self.features(ds, im.name)
         t_feat = time.perf_counter() - t0
+        self.prepare_quality(ds)
         K, dist, size = query_intrinsics(self.pmap, ds, im)
         res = self.localize_features(im, kp, qdesc, K, dist, size)
         res.time_features_s = t_feat
@@ -385,8 +448,41 @@ class Localizer:
             t_match, t_prune, info, matched = step.time_match_s, step.time_prune_s, step.info, step.matched
 
         rconf = conf.ransac
-        res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size,
-                            seed=query_seed(conf.seed, im.name))
+        rinfo: dict[str, Any] = {}
+        unpruned: tuple[np.ndarray, np.ndarray] | None = None
+        pruned = conf.prune.enabled
+        if pruned and conf.prune.min_kept and len(q_idx) < conf.prune.min_kept:
+            # Too few survivors: remove nothing, order every match by its quality instead.
+            unpruned, t_more = self._unpruned(im, qdesc, matched, given_rows is not None)
+            t_match += t_more
+            rinfo["prune_fallback"] = {"survivors": int(len(q_idx)), "n": int(len(unpruned[0]))}
+            q_idx, map_idx = unpruned
+            rconf = dataclasses.replace(rconf, sampler="prosac")
+            pruned = False
+        quality = self.quality(im.time, map_idx) if rconf.sampler == "prosac" else None
+        seed = query_seed(conf.seed, im.name)
+        res = estimate_pose(kp[q_idx], self.xyz[map_idx], K, dist, rconf, conf.estimator, size, seed=seed,
+                            quality=quality)
+        if rconf.sampler == "prosac":
+            rinfo.update(sampler="prosac", quality=conf.quality, n_star=res.extra.get("n_star"))
+        if (pruned and conf.retry_unpruned and conf.estimator == "ours"
+                and (not res.success or (res.iterations or 0) >= rconf.max_iterations)):
+            # Pruning may have left a hard query worse off: RANSAC again on every match.
+            if unpruned is None:
+                unpruned, t_more = self._unpruned(im, qdesc, matched, given_rows is not None)
+                t_match += t_more
+            q2, m2 = unpruned
+            q2_quality = self.quality(im.time, m2) if rconf.sampler == "prosac" else None
+            res2 = estimate_pose(kp[q2], self.xyz[m2], K, dist, rconf, conf.estimator, size, seed=seed,
+                                 quality=q2_quality)
+            took = res2.n_inliers > res.n_inliers
+            rinfo["retry"] = {"iterations": [res.iterations, res2.iterations], "inliers": [res.n_inliers, res2.n_inliers],
+                              "kept": "unpruned" if took else "pruned"}
+            total_it = (res.iterations or 0) + (res2.iterations or 0)
+            total_t = res.time_s + res2.time_s
+            if took:
+                res, q_idx, map_idx = res2, q2, m2
+            res = dataclasses.replace(res, iterations=total_it, time_s=total_t)
         t_err, r_err = (None, None)
         if res.success:
             t_err, r_err = query_errors(res.cam_from_world, im.cam_from_world, getattr(self.pmap, "sim3", None))
@@ -399,8 +495,19 @@ class Localizer:
             estimator=conf.estimator, refine=rconf.refine,
             threshold=conf.prune.threshold if conf.prune.enabled else None,
             prune_before_matching=bool(conf.prune.prunes_before(conf.match.method) and given_rows is None),
-            given=given_rows is not None, match_info=info,
+            given=given_rows is not None, match_info=info, ransac_info=rinfo,
         )
+
+    def _unpruned(self, im: ImageRecord, qdesc: np.ndarray | None, matched: tuple[np.ndarray, np.ndarray],
+                  given: bool) -> tuple[tuple[np.ndarray, np.ndarray], float]:
+        """Every match of the query without pruning, and the extra matching time it took: the
+        matches before pruning when pruning came after matching (or the correspondences were
+        given), else a match over the whole map."""
+        conf = self.conf
+        if given or not conf.prune.prunes_before(conf.match.method):
+            return matched, 0.0
+        step = self.map_matcher.match(qdesc, im.time, self.pmap.bank, PruneConfig(enabled=False))
+        return (step.query_idx, step.map_idx), step.time_match_s
 
 
 def select_queries(ds: Dataset, images: Iterable[str] | None = None) -> list[ImageRecord]:
@@ -448,6 +555,7 @@ def iter_localize(
     disable = None if progress is None else not progress
     if hook is not None:
         workers = 1  # the map changes after each query: serial, in time order
+    loc.prepare_quality(dataset)  # before forking, like the matcher
     if workers > 1 and len(queries) > 1:
         loc.map_matcher.prepare(loc.conf.prune.prunes_before(loc.conf.match.method))  # once, before forking
     # Lazy: each result is made after the previous one was handled (by the hook, when there is one).

@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .evidence.updater import add_localize_arguments
 
     add_localize_arguments(parser)
+    from . import sampler_cli
+
+    sampler_cli.add_arguments(parser)  # --sampler prosac, --quality survival|exmaps, --t-half, robustness
 
 
 def add_correspondence_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,6 +92,12 @@ def add_correspondence_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> LocalizeConfig:
+    from . import sampler_cli
+
+    return sampler_cli.apply(args, _base_config(args))
+
+
+def _base_config(args: argparse.Namespace) -> LocalizeConfig:
     return LocalizeConfig(
         name=args.name,
         estimator=args.estimator,
@@ -121,9 +130,11 @@ def run(args: argparse.Namespace) -> int:
         conf = config_from_args(args)
         if args.workers < 1:
             raise LocalizeError(f"--workers: must be >= 1, got {args.workers}")
+        from . import sampler_cli
         from .evidence.updater import updater_from_args
 
-        evidence = updater_from_args(args, conf)
+        # --quality exmaps --update: ExMaps' live model; otherwise --update is the filters' evidence loop.
+        evidence = sampler_cli.updater(args, conf) or updater_from_args(args, conf)
         if evidence is not None and (args.correspondences is not None or args.hloc is not None):
             raise LocalizeError("--update folds evidence from presist's own matching; it cannot be combined "
                                 "with --correspondences / --hloc")

@@ -43,6 +43,10 @@ class PruneConfig(DictConfig):
     # kept-mask makes the walk longer (slower than no pruning) and the ratio test over all points
     # keeps ~2 points more inliers (README "Query speed and scale").
     before_matching: bool | None = None
+    # Fewer survivors than this: remove nothing for that query, order all its matches by S(t)
+    # instead (PROSAC, reloc.prosac), so that pruning never leaves a query with a handful of
+    # correspondences. 0 (default): always remove.
+    min_kept: int = 0
 
     def prunes_before(self, match_method: str) -> bool:
         """Whether points are pruned before matching with the matcher ``match_method``."""
@@ -53,6 +57,8 @@ class PruneConfig(DictConfig):
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:
             raise PruneConfigError(f"threshold: a survival probability in [0, 1], got {self.threshold}")
+        if int(self.min_kept) < 0:
+            raise PruneConfigError(f"min_kept: a number of correspondences >= 0, got {self.min_kept}")
 
 
 @dataclass

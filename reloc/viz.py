@@ -189,6 +189,7 @@ def draw_extremes(
     pmap = as_map(map_dir)
     ds = as_dataset(dataset)
     loc = Localizer(pmap, conf, feature_cache)
+    loc.prepare_quality(ds)  # ExMaps' score: the map images' times (without a live model's updates)
     out.mkdir(parents=True, exist_ok=True)
     drawings = []
     for kind, rank, row in picks:

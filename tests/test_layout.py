@@ -23,8 +23,8 @@ FORBIDDEN = {"persistence": {"mapping", "reloc"}, "mapping": {"reloc"}}
 FORBIDDEN_TOP = {"persistence", "mapping", "reloc"}
 # reloc's query path: matching -> pruning -> RANSAC -> refinement -> localize (and the pure
 # correspondence filter, the process pool). Everything else in reloc builds on it.
-QUERY_PATH = ("__init__", "correspondences", "evaluate", "localize", "matching", "parallel", "pruning", "ransac",
-              "refine", "retrieval")
+QUERY_PATH = ("__init__", "correspondences", "evaluate", "exmaps", "localize", "matching", "parallel", "prosac",
+              "pruning", "ransac", "refine", "retrieval")
 # Parameter / attribute names that hold the map, the dataset, an image record or their kin.
 TYPED_NAMES = {
     "pmap", "persistent_map", "map_dir",  # PersistentMap (or a path to one)
