@@ -89,7 +89,10 @@ def _share(v: float | None, none: float | None, best: float | None) -> float | N
 
 
 def gain_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per day and overall: mean inlier ratio / iterations per method and their gain shares."""
+    """Per day and overall: mean inlier ratio / iterations per method and their gain shares, and the
+    iteration statistics a mean hides (geometric mean, queries with more / fewer than ``none``)."""
+    from .summary import iteration_stats
+
     groups: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
         day = r.get("days_since_map")
@@ -110,6 +113,8 @@ def gain_table(rows: list[dict[str, Any]]) -> dict[str, Any]:
                      "departed_kept": mean(rs, "departed", "kept"),
                      "departed_inliers": mean(rs, "departed", "inliers"),
                      "departed_n_kept": mean(rs, "departed", "n_kept")} for m, rs in by_m.items()}
+        for m, st in iteration_stats([r for rs in by_m.values() for r in rs]).items():
+            stats[m].update(st)
         none, best = stats.get("none"), stats.get("existence")
         for m, s in stats.items():
             s["share_inliers"] = _share(s["inlier_ratio"], none and none["inlier_ratio"], best and best["inlier_ratio"])
@@ -137,6 +142,8 @@ def gain_markdown(table: dict[str, Any]) -> str:
         cells = [f"{f(table[d][m]['iterations'], '.0f')} ({f(table[d][m]['share_iterations'], '.0%')})"
                  if m in table[d] else "" for m in methods]
         lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    if any(s.get("iterations_gmean") is not None for stats in table.values() for s in stats.values()):
+        lines += _gmean_lines(table, methods, days, head)  # (absent from gain.json files written before it)
     if any(s.get("departed_kept") is not None for stats in table.values() for s in stats.values()):
         lines += ["", "Correspondences on objects gone by the query time (ground truth), % of those given to "
                   "RANSAC / % of its inliers (mean count per query):", "", head, "|" + "---|" * (len(methods) + 1)]
@@ -145,6 +152,28 @@ def gain_markdown(table: dict[str, Any]) -> str:
                      f"({f(table[d][m]['departed_n_kept'], '.0f')})" if m in table[d] else "" for m in methods]
             lines.append(f"| {d} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _gmean_lines(table: dict[str, Any], methods: list[str], days: list[str], head: str) -> list[str]:
+    """The iteration statistics a mean hides: geometric mean (queries with more / fewer than none)."""
+    def f(v: float | None, spec: str) -> str:
+        return "—" if v is None else format(v, spec)
+
+    lines: list[str] = []
+    lines += ["", "RANSAC iterations, geometric mean (queries with more / fewer iterations than none on the same day):",
+              "", head, "|" + "---|" * (len(methods) + 1)]
+    for d in days:
+        cells = []
+        for m in methods:
+            s = table[d].get(m)
+            if s is None:
+                cells.append("")
+                continue
+            counts = ("" if s.get("iterations_more") is None or m == "none"
+                      else f" ({s['iterations_more']} / {s['iterations_fewer']})")
+            cells.append(f"{f(s.get('iterations_gmean'), '.1f')}{counts}")
+        lines.append(f"| {d} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_gain(results: list[Path], out_dir: Path) -> dict[str, Any]:

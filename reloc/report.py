@@ -28,6 +28,8 @@ from presist.persistence.atomic import atomic_write_bytes, atomic_write_text
 from .summary import (  # re-exported: presist.reloc.report keeps its public names
     COLUMNS,
     ResultsFileError,
+    anchor_markdown,
+    hard_queries_table,
     map_quality,
     markdown_table,
     read_results,
@@ -37,7 +39,7 @@ from .summary import (  # re-exported: presist.reloc.report keeps its public nam
     text_table,
 )
 
-__all__ = ["COLUMNS", "ResultsFileError", "map_quality", "markdown_table", "plot_vs_days", "read_results",
+__all__ = ["COLUMNS", "ResultsFileError", "anchor_markdown", "hard_queries_table", "map_quality", "markdown_table", "plot_vs_days", "read_results",
            "summarize", "table_rows", "text_table", "write_report"]
 
 def plot_vs_days(rows: list[dict[str, Any]], key: str, ylabel: str, path: Path, scale: float = 1.0) -> bool:
@@ -96,7 +98,17 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
         "units, and % of the extent of the map cameras) and rotation errors against the ground truth after "
         "the Sim3, median / max: the floor under t and R.",
         "",
+        "## Hard queries",
+        "",
+        "A few hard queries set the mean number of RANSAC iterations: the geometric mean, the maximum and, "
+        "against no pruning on the same queries, the count of queries that needed more / fewer iterations.",
+        "",
+        hard_queries_table(rep["methods"]),
+        "",
     ]
+    anchor = anchor_markdown(rep["methods"])
+    if anchor:  # an ExMaps row in the run: where presist's best row is ahead of it and where not
+        md += ["## Against the anchor (ExMaps)", "", anchor]
     md += [f"![{k}]({v})" for k, v in plots.items()]
     atomic_write_text(out / "report.md", "\n".join(md) + "\n")
     # report.html: everything above plus map quality, heat-maps (maps) and --viz drawings, self-contained.

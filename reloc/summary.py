@@ -5,9 +5,12 @@ Per method (the ``method`` field of each line, i.e. ``presist localize --name``)
 ``inlier_ratio`` and ``iterations`` are means over queries (queries without a value, e.g. no
 correspondence at all or an estimator that does not count iterations, are left out of that mean),
 ``t_err_m`` and ``r_err_deg`` are medians over the queries that were localized and have ground
-truth, ``localized`` is the fraction of queries with a pose, ``query_time_s`` the mean per-query
+truth (``t_err_max`` / ``r_err_max`` their worst), ``localized`` is the fraction of queries with a pose, ``query_time_s`` the mean per-query
 time (matching + pruning + RANSAC) and ``st_time_s`` the map's S_T aggregation time.
-``iterations_median`` is the median beside the mean (a few hard queries set the mean).
+``iterations_median`` is the median beside the mean (a few hard queries set the mean);
+``iterations_gmean`` the geometric mean and, per method against the ``none`` baseline on the same
+queries, ``iterations_more`` / ``iterations_fewer`` the number of queries that needed more / fewer
+iterations than without pruning (:func:`iteration_stats`, the "Hard queries" table).
 
 ``map`` is the quality of the map the method's queries were localized against (``map_quality``):
 how it was posed (sfm / known) and its camera-centre and rotation errors against the ground
@@ -69,6 +72,11 @@ def _mean(vals: list[float | None]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _max(vals: list[float | None]) -> float | None:
+    v = [x for x in vals if x is not None]
+    return float(max(v)) if v else None
+
+
 def _median(vals: list[float | None]) -> float | None:
     v = [x for x in vals if x is not None]
     return float(np.median(v)) if v else None
@@ -115,6 +123,9 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "iterations_median": _median([_num(r.get("iterations")) for r in rs]),
             "t_err_m": _median([_num(r.get("t_err")) for r in ok]),
             "r_err_deg": _median([_num(r.get("r_err_deg")) for r in ok]),
+            # The tail the medians hide: a PROSAC that stops on a wrong pose still counts as localized.
+            "t_err_max": _max([_num(r.get("t_err")) for r in ok]),
+            "r_err_max": _max([_num(r.get("r_err_deg")) for r in ok]),
             "localized": len(ok) / len(rs) if rs else 0.0,
             "n_queries": len(rs),
             "n_matches": _mean([_num(r.get("n_matches")) for r in rs]),
@@ -124,8 +135,130 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "time_ransac_s": _mean([_num(r.get("time_ransac_s")) for r in rs]),
             "map": _map_of(rs),
         }
+    for name, st in iteration_stats(rows).items():
+        methods[name].update(st)
     per_query = sorted(rows, key=lambda r: (str(r["method"]), _num(r.get("time")) or 0.0, str(r["image"])))
     return {"methods": methods, "per_query": per_query}
+
+
+BASELINE = "none"
+
+
+def _gmean(vals: list[float]) -> float | None:
+    v = np.asarray([x for x in vals if x is not None], dtype=np.float64)
+    return float(np.exp(np.log(np.maximum(v, 1.0)).mean())) if v.size else None
+
+
+def iteration_stats(rows: list[dict[str, Any]], baseline: str = BASELINE) -> dict[str, dict[str, Any]]:
+    """Per method: the geometric mean and maximum of RANSAC iterations, and -- on the queries the
+    ``baseline`` method also ran -- how many needed more / fewer / as many iterations as there."""
+    by_method: dict[str, dict[str, float]] = defaultdict(dict)
+    for r in rows:
+        it = _num(r.get("iterations"))
+        if it is not None:
+            by_method[str(r["method"])][str(r["image"])] = it
+    base = by_method.get(baseline, {})
+    out: dict[str, dict[str, Any]] = {}
+    for name in {str(r["method"]) for r in rows}:
+        its = by_method.get(name, {})
+        both = [k for k in its if k in base]
+        out[name] = {
+            "iterations_gmean": _gmean(list(its.values())),
+            "iterations_max": max(its.values()) if its else None,
+            "iterations_more": sum(its[k] > base[k] for k in both) if base else None,
+            "iterations_fewer": sum(its[k] < base[k] for k in both) if base else None,
+            "iterations_paired": len(both) if base else None,
+        }
+    return out
+
+
+ANCHOR = "exmaps"
+# Rows that read ground truth (a prior from the true lifetimes, the existence bound): never "presist's best".
+GROUND_TRUTH_PREFIXES = ("oracle", "existence")
+ANCHOR_MEASURES = (  # (key, label, higher is better, format, scale, unit)
+    ("inlier_ratio", "inliers %", True, ".2f", 100.0, ""),
+    ("iterations", "RANSAC iterations, mean", False, ".0f", 1.0, ""),
+    ("iterations_gmean", "RANSAC iterations, geometric mean", False, ".1f", 1.0, ""),
+    ("iterations_median", "RANSAC iterations, median", False, ".0f", 1.0, ""),
+    ("t_err_m", "t err, median", False, ".1f", 100.0, " cm"),
+    ("t_err_max", "t err, worst", False, ".1f", 100.0, " cm"),
+    ("r_err_deg", "R err, median", False, ".2f", 1.0, "°"),
+    ("localized", "localized", True, ".0f", 100.0, " %"),
+)
+
+
+def anchor_comparison(methods: dict[str, Any], anchor: str = ANCHOR, baseline: str = BASELINE) -> dict[str, Any] | None:
+    """presist's rows against the anchor (ExMaps) on each measure: the best presist row there (no
+    ground-truth row, not the unpruned baseline) and whether it is ahead; and the rows ahead of the
+    anchor on inlier ratio and mean iterations at equal or better median pose errors. None without
+    an anchor row."""
+    if anchor not in methods:
+        return None
+    ours = {n: m for n, m in methods.items()
+            if n not in (anchor, baseline) and not n.startswith(GROUND_TRUTH_PREFIXES)}
+    a = methods[anchor]
+    measures = []
+    for key, label, higher, spec, scale, _ in ANCHOR_MEASURES:
+        vals = {n: m.get(key) for n, m in ours.items() if m.get(key) is not None}
+        if a.get(key) is None or not vals:
+            continue
+        best = (max if higher else min)(vals, key=lambda n: vals[n])
+        diff = vals[best] - a[key]
+        # Equal at the precision shown is a tie (0.0191 vs 0.0193 m both read 1.9 cm).
+        tie = format(vals[best] * scale, spec) == format(a[key] * scale, spec)
+        measures.append({"key": key, "label": label, "anchor": a[key], "best": best, "value": vals[best],
+                         "ahead": not tie and ((diff > 0) if higher else (diff < 0)), "tie": tie})
+
+    def no_worse(m: dict[str, Any], key: str) -> bool:
+        return m.get(key) is not None and a.get(key) is not None and m[key] <= a[key]
+
+    ahead = [n for n, m in ours.items()
+             if (m.get("inlier_ratio") or 0) > (a.get("inlier_ratio") or 0)
+             and m.get("iterations") is not None and a.get("iterations") is not None and m["iterations"] < a["iterations"]
+             and no_worse(m, "t_err_m") and no_worse(m, "r_err_deg")]
+    return {"anchor": anchor, "measures": measures, "ahead_on_inliers_and_iterations": ahead}
+
+
+def anchor_markdown(methods: dict[str, Any], anchor: str = ANCHOR) -> str:
+    """The comparison above as text: where presist's best row is ahead of the anchor and where not."""
+    cmp_ = anchor_comparison(methods, anchor)
+    if cmp_ is None:
+        return ""
+    fmt = {k: (f, sc, u) for k, _, _, f, sc, u in ANCHOR_MEASURES}
+    lines = [f"| measure | `{anchor}` | best presist row there | presist |", "|---|---|---|---|"]
+    for m in cmp_["measures"]:
+        f, sc, u = fmt[m["key"]]
+        verdict = "tie" if m["tie"] else ("ahead" if m["ahead"] else f"**behind**: `{anchor}` wins")
+        lines.append(f"| {m['label']} | {format(m['anchor'] * sc, f)}{u} | `{m['best']}` {format(m['value'] * sc, f)}{u} "
+                     f"| {verdict} |")
+    rows = cmp_["ahead_on_inliers_and_iterations"]
+    lines += ["", ("Ahead of `" + anchor + "` on both inlier ratio and mean iterations at equal or better median "
+                   "pose errors: " + ", ".join(f"`{n}`" for n in rows) + ".") if rows else
+              (f"No presist row is ahead of `{anchor}` on both inlier ratio and mean RANSAC iterations at equal "
+               "or better median pose errors (ground-truth rows left out)."),
+              ""]
+    return "\n".join(lines)
+
+
+HARD_COLUMNS = ("Filtering", "Iter. mean", "Iter. gmean", "Iter. med.", "Iter. max", f"more than {BASELINE}",
+                f"fewer than {BASELINE}")
+
+
+def hard_queries_table(methods: dict[str, Any]) -> str:
+    """Markdown: the iteration statistics that the mean hides (a few hard queries set it)."""
+    lines = ["| " + " | ".join(HARD_COLUMNS) + " |", "|" + "---|" * len(HARD_COLUMNS)]
+    for name, m in methods.items():
+        paired = m.get("iterations_paired")
+
+        def count(k: str) -> str:
+            v = m.get(k)
+            return "—" if v is None or not paired else f"{v} / {paired}"
+
+        lines.append("| " + " | ".join([
+            name, _fmt(m.get("iterations"), ".0f"), _fmt(m.get("iterations_gmean"), ".1f"),
+            _fmt(m.get("iterations_median"), ".0f"), _fmt(m.get("iterations_max"), ".0f"),
+            count("iterations_more"), count("iterations_fewer")]) + " |")
+    return "\n".join(lines)
 
 
 def _fmt(v: float | None, spec: str, scale: float = 1.0) -> str:
