@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("presist.reloc.evidence.calibration", "calibrate the evidence detection model (P_M, P_F) on ground truth"),
     "update": ("presist.reloc.update", "bake an evidence log from localize --update into a new map"),
     "eval-map": ("presist.reloc.eval_map", "map beliefs S(t) vs ground-truth existence, prior vs with evidence"),
+    "sweep": ("presist.reloc.sweep", "localize at several survival thresholds -> sweep.json, sweep.md, sweep.png"),
     "report": ("presist.reloc.report", "summarize results.jsonl files into report.json/.md and plots"),
     "demo": ("presist.reloc.demo", "synth -> priors -> maps -> localize -> report, end to end"),
 }
