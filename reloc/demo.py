@@ -20,6 +20,10 @@ Methods: ``none`` = no survival pruning (table map, --no-prune; the map's points
 both maps), ``table`` = pruning with the class table prior, ``oracle`` = pruning with the true
 remaining-life prior (`priors oracle`), ``vis`` = pruning with PreSIST-Vis priors (the offline
 random-init model, trained on other seeds).
+Anchor rows (reloc.anchor): ``exmaps`` (ExMaps' visibility score ordering PROSAC, with its live model;
+log in ``evidence/exmaps.jsonl``), ``vis-prosac`` (nothing pruned, PROSAC ordered by PreSIST-Vis' S(t)),
+``vis+prosac`` (pruned at 0.25, the rest ordered by S(t)) and ``vis+exmaps`` (pruned at 0.25, the
+rest ordered by S(t) times ExMaps' score).
 Every results line carries the ground-truth ``departed`` shares (reloc.departed; the store is
 synthetic), and ``report/gain.md`` their means per day.
 """
@@ -168,6 +172,10 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
 
     # Evidence rows (+ the ground-truth existence upper bound) and eval-map, on the same maps/features.
     results.update(run_evidence_rows(out, ds_dir, maps, seed, lambda n, o, f: _stage(state, n, o, f, log), log))
+    from presist.reloc.anchor import run_anchor_rows
+
+    # The anchor (ExMaps) and PROSAC ordering by S(t), on the same maps/features.
+    results.update(run_anchor_rows(out, ds_dir, maps, seed, lambda n, o, f: _stage(state, n, o, f, log)))
     rep_dir = out / "report"
     rep = write_report(list(results.values()), rep_dir, maps=[maps["table"], maps["oracle"]])
     gain = write_gain(list(results.values()), rep_dir)

@@ -25,10 +25,20 @@ def test_demo_writes_report_for_three_methods(demo):
     out, rep, logs = demo
     n_queries = len(load(out / "dataset").by_role("query"))
     on_disk = json.loads((out / "report" / "report.json").read_text())
-    assert set(on_disk["methods"]) == {"none", "table", "oracle", "vis", "table+evidence", "oracle+evidence", "existence"}
+    anchor = {"exmaps", "vis-prosac", "vis+prosac", "vis+exmaps"}
+    assert set(on_disk["methods"]) == {"none", "table", "oracle", "vis", "table+evidence", "oracle+evidence",
+                                       "existence"} | anchor
     for name, m in on_disk["methods"].items():
         assert m["n_queries"] == n_queries, name
-    assert len(on_disk["per_query"]) == 7 * n_queries
+    assert len(on_disk["per_query"]) == 11 * n_queries
+    # The anchor rows: PROSAC ordered (ExMaps with its live model: one log record per query), the
+    # hard-query statistics beside the mean, in the report and in gain.md.
+    assert all(r["ransac_info"]["sampler"] == "prosac" for r in on_disk["per_query"] if r["method"] in anchor)
+    assert len((out / "evidence" / "exmaps.jsonl").read_text().splitlines()) == 1 + n_queries
+    assert on_disk["methods"]["vis+prosac"]["n_kept"] == on_disk["methods"]["vis"]["n_kept"]  # same pruning
+    assert on_disk["methods"]["exmaps"]["n_kept"] == on_disk["methods"]["none"]["n_kept"]  # nothing pruned
+    assert all(m["iterations_paired"] == n_queries for m in on_disk["methods"].values())
+    assert "## Hard queries" in (out / "report" / "report.md").read_text()
     # Evidence rows: one log record per query, eval-map and the gain table beside the report.
     for src in ("table", "oracle"):
         assert len((out / "evidence" / f"{src}.jsonl").read_text().splitlines()) == 1 + n_queries
@@ -45,6 +55,7 @@ def test_demo_writes_report_for_three_methods(demo):
     assert dep["none"] > 0 and dep["oracle"] <= dep["none"]
     assert gain["all"]["none"]["departed_kept"] > 0 == gain["all"]["existence"]["departed_kept"]
     assert "gone by the query time" in (out / "report" / "gain.md").read_text()
+    assert "geometric mean" in (out / "report" / "gain.md").read_text()
     for f in ("report.md", "inlier_ratio_vs_days.png", "iterations_vs_days.png"):
         assert (out / "report" / f).stat().st_size > 0
     assert any("Inl. %" in line for line in logs)
@@ -68,7 +79,7 @@ def test_demo_rerun_reuses_every_stage(demo):
     logs: list[str] = []
     rep2 = run_demo(out, preset="tiny", seed=0, log=logs.append)
     reused = [line for line in logs if "reused" in line]
-    assert len(reused) == 17  # synth, 3 priors, 3 maps, query features, 7 localizations, 2 eval-maps
+    assert len(reused) == 21  # synth, 3 priors, 3 maps, query features, 11 localizations, 2 eval-maps
     after = {m: (out / "results" / f"{m}.jsonl").read_text() for m in before}
     assert after == before
     assert rep2["methods"] == rep["methods"]
