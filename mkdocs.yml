@@ -54,5 +54,6 @@ nav:
       - Query speed and scale: speed.md
       - Benchmarks: benchmarks.md
       - Map quality: map-quality.md
+      - "The anchor: ExMaps, PROSAC, the threshold": anchor.md
   - The synthetic store: synthetic-store.md
   - Changelog: changelog.md

@@ -144,6 +144,10 @@ METHOD_TEXT = {
     "oracle+evidence": "true prior + the evidence loop",
     "vis+evidence": "PreSIST-Vis + the evidence loop",
     "existence": "upper bound: prunes exactly what has left (ground truth, not a method)",
+    "exmaps": "nothing; PROSAC ordered by ExMaps' visibility score, with its live model (the anchor)",
+    "vis-prosac": "nothing; PROSAC ordered by PreSIST-Vis' S(t)",
+    "vis+prosac": "PreSIST-Vis at 0.25; the rest ordered by S(t) (PROSAC)",
+    "vis+exmaps": "PreSIST-Vis at 0.25; the rest ordered by S(t) × ExMaps' score (PROSAC)",
 }
 
 
@@ -532,6 +536,101 @@ def bench_query(ctx: Ctx, args: list[str]) -> str:
     fig = d / "cost_vs_map_size.png"
     figure = f"\n![query cost vs map size]({ctx.link(fig)})\n" if fig.exists() else ""
     return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+# ----------------------------------------------------------------------------- the anchor (ExMaps, PROSAC, threshold)
+
+ANCHOR_ROWS = ("none", "vis", "oracle+evidence", "exmaps", "vis-prosac", "vis+prosac", "vis+exmaps", "existence")
+
+
+@block("anchor-table", "DIR/report.json (default results/anchor/demo): the anchor rows beside presist's, hard queries")
+def anchor_table(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/anchor/demo")
+    run = _load(d / "run.json") if (d / "run.json").exists() else None
+    path = d / "report.json"
+    if not path.exists():
+        return missing(ctx, path, f"{DEMO_COMMAND} && python scripts/docs_tables.py import-demo demo_out "
+                                  f"--to {d.relative_to(DOCS).as_posix()} --image ''")
+    methods = _load(path)["methods"]
+    names = [n for n in ANCHOR_ROWS if n in methods] or list(methods)
+    rows = []
+    for name in names:
+        m = methods[name]
+        paired = m.get("iterations_paired")
+        counts = "—" if name == "none" or not paired or m.get("iterations_more") is None else \
+            f"{m['iterations_more']} / {m['iterations_fewer']}"
+        rows.append([f"`{name}`", _method_text(name), _f(m.get("inlier_ratio"), ".2f", 100),
+                     f"{_f(m.get('iterations'), '.0f')} / {_f(m.get('iterations_median'), '.0f')} / "
+                     f"{_f(m.get('iterations_gmean'), '.1f')}", counts, _f(m.get("t_err_m"), ".1f", 100, " cm"),
+                     _f(m.get("r_err_deg"), ".2f", 1, "°"), _f(m.get("localized"), ".0f", 100, " %"),
+                     _f(m.get("query_time_s"), ".0f", 1e3, " ms")])
+    head = ["method", "what prunes / orders", "inliers %", "iterations mean / median / gmean",
+            "queries with more / fewer iterations than `none`", "t err", "R err", "localized", "query time"]
+    n = methods[names[0]]["n_queries"]
+    return (_table(head, rows) + f"\n{n} queries; inliers and iterations are over the queries (gmean: geometric "
+            "mean), t and R errors medians over the localized ones; query time = matching + pruning + RANSAC.\n\n"
+            + measured(ctx, run, [path]))
+
+
+@block("anchor-verdict", "DIR/report.json (default results/anchor/demo): presist's best row against ExMaps, per measure")
+def anchor_verdict(ctx: Ctx, args: list[str]) -> str:
+    from presist.reloc.summary import anchor_markdown
+
+    d = _run_dir(args, "results/anchor/demo")
+    run = _load(d / "run.json") if (d / "run.json").exists() else None
+    path = d / "report.json"
+    if not path.exists():
+        return missing(ctx, path, f"{DEMO_COMMAND} && python scripts/docs_tables.py import-demo demo_out "
+                                  f"--to {d.relative_to(DOCS).as_posix()} --image ''")
+    text = anchor_markdown(_load(path)["methods"])
+    return (text or "*The run has no `exmaps` row.*\n") + "\n" + measured(ctx, run, [path])
+
+
+@block("bench-robust", "FILE (default results/anchor/robust.json): scripts/bench_robust.py --out")
+def bench_robust(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/anchor/robust.json",
+                             "python scripts/bench_robust.py demo_out --out {out}")
+    if doc is None:
+        return note or ""
+    return (f"{doc['n_queries']} queries; `fired`: queries where the rule changed what RANSAC got; `S` / `SxE`: the "
+            "fallback's PROSAC order (S(t), or S(t) × ExMaps' score):\n\n" + _script("bench_robust").markdown(doc)
+            + "\n\n" + measured(ctx, doc.get("run"), [path]))
+
+
+@block("sweep", "DIR/sweep.json (default results/sweep/demo): `presist sweep`'s table and plot")
+def sweep_table(ctx: Ctx, args: list[str]) -> str:
+    from presist.reloc.sweep import markdown as sweep_markdown
+
+    d = _run_dir(args, "results/sweep/demo")
+    path = d / "sweep.json"
+    if not path.exists():
+        return missing(ctx, path, f"presist sweep demo_out/map_vis demo_out/dataset --out {d.name}_sweep && "
+                                  f"cp {d.name}_sweep/sweep.json {d.name}_sweep/sweep.png {d.relative_to(ROOT)}/")
+    run = _load(d / "run.json") if (d / "run.json").exists() else None
+    fig = d / "sweep.png"
+    figure = f"\n![sweep]({ctx.link(fig)})\n" if fig.exists() else ""
+    return sweep_markdown(_load(path)) + "\n" + figure + "\n" + measured(ctx, run, [path])
+
+
+@block("bench-prosac", "FILE (default results/anchor/prosac.json): scripts/bench_prosac.py --out")
+def bench_prosac(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/anchor/prosac.json",
+                             "python scripts/bench_prosac.py demo_out --out {out}")
+    if doc is None:
+        return note or ""
+    return (f"{doc['n_queries']} queries, {doc['n_correspondences_mean']:.0f} correspondences per query (map "
+            f"`{doc['map']}`, nothing pruned):\n\n" + _script("bench_prosac").markdown(doc) + "\n\n"
+            + measured(ctx, doc.get("run"), [path]))
+
+
+@block("bench-exmaps", "FILE (default results/anchor/exmaps_t_half.json): scripts/bench_exmaps.py --out")
+def bench_exmaps(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/anchor/exmaps_t_half.json",
+                             "python scripts/bench_exmaps.py demo_out --out {out}")
+    if doc is None:
+        return note or ""
+    return (f"{doc['n_queries']} queries, matched once without pruning:\n\n" + _script("bench_exmaps").markdown(doc)
+            + "\n\n" + measured(ctx, doc.get("run"), [path]))
 
 
 # ----------------------------------------------------------------------------- code-derived blocks
