@@ -27,9 +27,12 @@ from presist.persistence.atomic import atomic_write_bytes, atomic_write_text
 
 from .summary import (  # re-exported: presist.reloc.report keeps its public names
     COLUMNS,
+    LATENCY_NOTE,
     ResultsFileError,
     anchor_markdown,
     hard_queries_table,
+    latency_markdown_table,
+    latency_text_table,
     map_quality,
     markdown_table,
     read_results,
@@ -106,6 +109,7 @@ def write_report(results: list[str | os.PathLike], out_dir: str | os.PathLike,
         hard_queries_table(rep["methods"]),
         "",
     ]
+    md += ["## Query latency", "", latency_markdown_table(rep["methods"]), "", LATENCY_NOTE, ""]
     anchor = anchor_markdown(rep["methods"])
     if anchor:  # an ExMaps row in the run: where presist's best row is ahead of it and where not
         md += ["## Against the anchor (ExMaps)", "", anchor]
@@ -134,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"presist report: {e}", file=sys.stderr)
         return 2
     print(text_table(rep["methods"]))
+    print(latency_text_table(rep["methods"]))
     print(f"report: {Path(args.out) / 'report.html'}, report.md ({len(rep['per_query'])} query lines, "
           f"{len(rep['methods'])} method(s), plots: {', '.join(rep['plots'].values()) or 'none'})")
     return 0
