@@ -4,8 +4,8 @@ Every query of a ``presist demo`` directory is matched once against its table ma
 (as ``bench_prosac.py`` does); then, in time order, PROSAC ordered by ExMaps' score
 (``reloc.exmaps``) with each half-life, with the live model (each localized query's inliers become
 observations before the next query, ``reloc.exmaps_update``'s rule) and without it (the map's own
-observations only: one mapping session, so the decay is one factor for all points and the order
-cannot depend on ``t_half``; the map-only rows show that). ``uniform`` is plain RANSAC on the same
+observations only: one mapping session, so the decay is nearly one factor for all points and the
+order barely depends on ``t_half``; the map-only rows show that). ``uniform`` is plain RANSAC on the same
 matches.
 
     python scripts/bench_exmaps.py DEMO_DIR [--t-half 0.25,0.5,1,2,4] [--out docs/results/anchor/exmaps_t_half.json]
