@@ -49,6 +49,10 @@ nav:
       - PreSIST-Lang: lang.md
       - Evaluating priors: evaluation.md
   - The evidence loop: evidence.md
+  - Long-term maintenance: maintenance.md
+  - Evidence over weeks: evidence-weeks.md
+  - SLAM back-end: slam.md
+  - Ray clusters: ray.md
   - Seeing the map: show.md
   - Measured:
       - Query speed and scale: speed.md

@@ -387,6 +387,125 @@ def incontext(ctx: Ctx, args: list[str]) -> str:
     return md.rstrip() + "\n" + figure + "\n" + measured(ctx, doc.get("run"), [path])
 
 
+# ----------------------------------------------------------------------------- evidence over weeks
+
+EVIDENCE_STORES = (("cal", "default preset, seed 1 (the shipped model's calibration store)"),
+                   ("s2", "default preset, seed 2"), ("busy", "busy preset, seed 0"))
+
+
+def _evidence_dir(args: list[str]) -> Path:
+    return _run_dir(args, "results/evidence")
+
+
+@block("evidence-occlusion", "DIR/occlusion_{cal,s2,busy}.json (default results/evidence): why misses are recorded")
+def evidence_occlusion(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    cats = ("gone", "occluded_unmapped", "occluded_mapped", "in_view")
+    rows, files, run = [], [], None
+    for key, label in EVIDENCE_STORES:
+        path = d / f"occlusion_{key}.json"
+        if not path.exists():
+            continue
+        doc = _load(path)
+        files.append(path)
+        run = run or doc.get("run")
+        for what, sh, rec in (("every miss (no support test)", doc["misses_all"], None),
+                              ("supported misses", (doc.get("model_rule") or {}).get("misses_kept"),
+                               (doc.get("model_rule") or {}).get("recall"))):
+            if sh is None:
+                continue
+            rows.append([label, what, str(sh["n"])] + [_f(sh[c], ".1f", 100, " %") for c in cats]
+                        + [_f((rec or {}).get("gone", 1.0), ".0f", 100, " %")])
+    if not rows:
+        return missing(ctx, d / "occlusion_cal.json", "python scripts/evidence_occlusion.py MAPDIR DATASET --out "
+                                                      "docs/results/evidence/occlusion_cal.json")
+    head = ["store", "misses", "n", "object gone", "present, hidden by something unmapped",
+            "present, hidden by a mapped object", "present and in view", "misses on gone points kept"]
+    return _table(head, rows) + "\n" + measured(ctx, run, files)
+
+
+@block("evidence-repeats", "DIR/occlusion_{cal,s2,busy}.json: how often a point is missed again within a session")
+def evidence_repeats(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    rows, files = [], []
+    for key, label in EVIDENCE_STORES:
+        path = d / f"occlusion_{key}.json"
+        if not path.exists():
+            continue
+        r = _load(path)["repeats"]
+        files.append(path)
+        b = r["by_category"]
+        rows.append([label, _f(r["looks_per_point_session"], ".2f"), _f(r["p_miss"], ".2f"),
+                     _f(r["p_miss_after_detection"], ".2f"), _f(r["p_miss_after_miss"], ".2f"),
+                     _f(b.get("gone"), ".2f"), _f(b.get("occluded_unmapped"), ".2f"), _f(b.get("in_view"), ".2f")])
+    if not rows:
+        return missing(ctx, d / "occlusion_cal.json", "python scripts/evidence_occlusion.py MAPDIR DATASET --out ...")
+    head = ["store", "looks per point and session", "P(miss)", "P(miss), the session's last look detected it",
+            "P(miss), the last look missed it", "… point gone", "… hidden by something unmapped", "… present in view"]
+    return _table(head, rows) + "\n" + measured(ctx, _load(files[0]).get("run"), files)
+
+
+@block("evidence-support-grid", "FILE (default results/evidence/occlusion_grid_cal.json): the support rules measured")
+def evidence_support_grid(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/evidence/occlusion_grid_cal.json")
+    if not path.exists():
+        return missing(ctx, path, "python scripts/evidence_occlusion.py MAPDIR DATASET --out " + str(path.relative_to(ROOT)))
+    doc = _load(path)
+    rows = []
+    for r in doc["depth_rules"]:
+        rule = r["rule"]
+        rows.append([f"nearer map point within {rule['radius_px']:g} px, nearer by > {100 * rule['depth_tol']:.0f} %",
+                     _f(r["kept_share"], ".0f", 100, " %"), _f(r["recall"]["gone"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_unmapped"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_mapped"], ".0f", 100, " %"), _f(r["misses_kept"]["gone"], ".1f", 100, " %")])
+    for r in doc["share_rules"]:
+        rule = r["rule"]
+        rows.append([f"≥ {100 * rule['min_share']:.0f} % of ≥ {rule['min_points']} neighbours within "
+                     f"{rule['radius_px']:g} px re-found" + (f" (3D gap > {rule['exclude_rel']:g} × depth)" if rule["exclude_rel"] else ""),
+                     _f(r["kept_share"], ".0f", 100, " %"), _f(r["recall"]["gone"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_unmapped"], ".0f", 100, " %"),
+                     _f(r["recall"]["occluded_mapped"], ".0f", 100, " %"), _f(r["misses_kept"]["gone"], ".1f", 100, " %")])
+    head = ["a miss is kept when", "misses kept", "… of those on gone points", "… on points hidden by something unmapped",
+            "… hidden by a mapped object", "gone share of the kept misses"]
+    base = doc["misses_all"]
+    return (f"Every miss: {base['n']} on {_load(path)['meta']['localized']} queries, {100 * base['gone']:.1f} % on gone "
+            "points.\n\n" + _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path]))
+
+
+@block("evidence-calibration", "DIR/calibration_{s2,busy}.json (default results/evidence): models vs ground truth")
+def evidence_calibration(ctx: Ctx, args: list[str]) -> str:
+    d = _evidence_dir(args)
+    out, files = [], []
+    for key, label in EVIDENCE_STORES:
+        path = d / f"calibration_{key}.json"
+        if not path.exists():
+            continue
+        doc = _load(path)
+        files.append(path)
+        md = _script("evidence_calibration").markdown(doc)
+        png = path.with_suffix(".png")
+        fig = f"\n![reliability, {label}]({ctx.link(png)})\n" if png.exists() else ""
+        em = (doc["models"].get("self") or {}).get("em") or {}
+        note = (f"EM: {em.get('looks')} looks at {em.get('points')} points, {em.get('iterations')} iterations; "
+                f"{_f(em.get('points_departed'), '.0f')} points gone by their last look (its posterior).") if em else ""
+        out.append(f"**{label}** ({doc['eval_map']['prior']['n']} point-query pairs, "
+                   f"{doc['eval_map']['prior']['n_departed']} on gone points). {note}\n\n" + md + fig
+                   + "\n" + measured(ctx, doc.get("run"), [path]))
+    if not out:
+        return missing(ctx, d / "calibration_s2.json", "python scripts/evidence_calibration.py STORE MAPDIR --work DIR "
+                                                       "--out docs/results/evidence/calibration_s2.json")
+    return "\n".join(out)
+
+
+@block("evidence-static", "FILE (default results/evidence/static_fox.json): the models on a static real scene")
+def evidence_static(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/evidence/static_fox.json")
+    if not path.exists():
+        return missing(ctx, path, f"python scripts/evidence_static_scene.py --work /tmp/fox --out {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("evidence_static_scene").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
 # ----------------------------------------------------------------------------- hloc
 
 
@@ -527,6 +646,47 @@ def bench_evidence(ctx: Ctx, args: list[str]) -> str:
     return (f"Map of {doc['points']} points; best of {doc['repeat']} per query.\n\n"
             + _table(["detector", "queries", "CPU ms min", "CPU ms median", "CPU ms max", "wall ms median"], rows)
             + "\n" + measured(ctx, doc.get("run"), [path]))
+
+
+@block("slam", "FILE (default results/slam/slam.json): scripts/slam_store.py --out")
+def slam_table(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-days", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, ATE per day")
+def slam_days(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_days(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-cost", "FILE (default results/slam/slam.json): scripts/slam_store.py --out, time per frame")
+def slam_cost(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/slam/slam.json",
+                             "python scripts/slam_store.py demo_out/dataset demo_out/map_vis "
+                             "--feature-cache demo_out/query_features --seeds 0 1 2 --out {out}")
+    if doc is None:
+        return note or ""
+    return _script("slam_store").markdown_cost(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("slam-gates", "FILE... (default results/slam/slam.json): scripts/slam_store.py --out files, removal against scaling")
+def slam_gates(ctx: Ctx, args: list[str]) -> str:
+    paths = [DOCS / a for a in (args or ["results/slam/slam.json"])]
+    missing_ = [p for p in paths if not p.exists()]
+    if missing_:
+        return missing(ctx, missing_[0], "python scripts/slam_store.py DATASET MAPDIR --out "
+                       f"{missing_[0].relative_to(ROOT)}")
+    runs = [(p.stem, _load(p)) for p in paths]
+    return _script("slam_store").markdown_scale_vs_remove(runs) + "\n" + measured(ctx, None, paths)
 
 
 @block("bench-map", "FILE (default results/bench/map.json): scripts/bench_map.py --json")
@@ -690,6 +850,172 @@ def bench_exmaps(ctx: Ctx, args: list[str]) -> str:
         return note or ""
     return (f"{doc['n_queries']} queries, matched once without pruning:\n\n" + _script("bench_exmaps").markdown(doc)
             + "\n\n" + measured(ctx, doc.get("run"), [path]))
+
+
+@block("maintenance", "DIR (default results/maintenance): scripts/bench_maintenance.py --json DIR/maintenance.json")
+def maintenance(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    path = d / "maintenance.json"
+    if not path.exists():
+        return missing(ctx, path, "presist synth /tmp/long --preset long && python scripts/bench_maintenance.py "
+                                  f"/tmp/long --out /tmp/bench_long --json {path.relative_to(ROOT)}")
+    doc = _load(path)
+    md = _script("bench_maintenance").markdown(doc)
+    fig = d / "maintenance.png"
+    figure = f"\n![the strategies day by day]({ctx.link(fig)})\n" if fig.exists() else ""
+    return md + figure + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+@block("maintenance-summary", "DIR (default results/maintenance): every maintenance.json under it (one per store)")
+def maintenance_summary(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance")
+    paths = sorted(d.rglob("maintenance.json"))
+    if not paths:
+        return missing(ctx, d / "maintenance.json", "python scripts/bench_maintenance.py STORE --out DIR --json "
+                                                   f"{(d / 'maintenance.json').relative_to(ROOT)}")
+    rows, runs = [], []
+    for p in paths:
+        doc = _load(p)
+        runs.append(doc.get("run"))
+        g = doc.get("goals") or {}
+        days = sorted({r["day"] for r in doc["days"]})
+        rows.append([doc.get("dataset", p.parent.name), str(len(days)), _f(g.get("inlier_ratio_ratio_min"), ".1%"),
+                     _f(g.get("localized_share_ratio_min"), ".1%"), _f(g.get("cost_ratio"), ".1%"),
+                     _f(g.get("points_ratio_last_day"), ".2f", 1, "×")])
+    head = ["store", "days", "maintained / remapped inlier ratio, worst day ≥ 7", "localized share, worst day ≥ 7",
+            "cumulative mapping CPU", "points on the last day / day 0"]
+    return _table(head, rows) + "\n" + "".join(measured(ctx, run, [p]) + "\n" for run, p in zip(runs, paths))
+
+
+@block("maintenance-fox", "FILE (default results/maintenance/fox.json): scripts/check_extend_fox.py --out")
+def maintenance_fox(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/maintenance/fox.json", "python scripts/check_extend_fox.py --out {out}")
+    if doc is None:
+        return note or ""
+    al, own = doc.get("alignment") or {}, doc.get("attached_alignment") or {}
+    rows = [[f"{doc['model_images']} photos, {doc['model_points']} points", f"{doc['registered']}/{doc['session_images']}",
+             f"{doc['inliers_median']:.0f}", str(doc["old_points_seen"]), str(doc["new_points"]),
+             f"{_f(al.get('center_error_median'), '.3f')} / {_f(al.get('center_error_max'), '.3f')}",
+             f"{_f(al.get('rotation_error_median_deg'), '.2f', 1, '°')} / {_f(al.get('rotation_error_max_deg'), '.2f', 1, '°')}",
+             f"{_f(own.get('center_error_median'), '.3f')} / {_f(own.get('rotation_error_median_deg'), '.2f', 1, '°')}",
+             f"{doc['extend_cpu_s']:.1f} s"]]
+    head = ["attached model", "photos registered", "inliers (median)", "old points seen", "new points",
+            "centre err median / worst (transforms.json units)", "rotation err median / worst",
+            "the model's own photos: centre / rotation err median", "extend CPU"]
+    return _table(head, rows) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
+# ----------------------------------------------------------------------------- Ray (docs/ray.md)
+
+# Inputs of the model on paper that this machine cannot measure (no GPU, no cluster, no VLM server):
+# each is shown as an assumption beside the measured figures it is combined with.
+RAY_ASSUMED = {
+    "vis_gpu_s_per_image": (0.05, "PreSIST-Vis (DINOv2 ViT-L, 476×644) per image on one GPU, seconds"),
+    "lang_h_per_map": (2.3, "PreSIST-Lang per map on one VLM server, hours (the paper's figure)"),
+    "images_per_store": (100, "map images per store (the demo store)"),
+    "queries_per_store": (80, "queries per store and day (the demo store)"),
+    "points_per_store": (1_000_000, "points per store map"),
+    "gpus_per_machine": (8, "GPUs per machine"),
+    "cores_per_machine": (64, "CPU cores per machine"),
+    "servers_per_machine": (1, "VLM servers per machine (one per 8 GPUs)"),
+    "network_gb_s": (1.25, "network between machines, GB/s (10 Gbit/s)"),
+}
+
+
+def _ray_bench(ctx: Ctx, args: list[str]) -> tuple[dict[str, Any] | None, Path, str | None]:
+    return _bench(ctx, args, "results/ray/bench.json",
+                  "python scripts/bench_ray.py --repeat 3 --out {out}")
+
+
+@block("bench-ray", "FILE (default results/ray/bench.json): scripts/bench_ray.py --out")
+def bench_ray(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _ray_bench(ctx, args)
+    if doc is None:
+        return note or ""
+    tpath = RESULTS / "ray" / "transfer.json"  # the map transfer measured with a demo map as template
+    tdoc = _load(tpath) if tpath.exists() else None
+    return (f"A local cluster ({doc['cluster']}; Ray {doc['ray']}); medians with (min–max, number of runs):\n\n"
+            + _script("bench_ray").markdown(doc, None if tdoc is None else tdoc["transfer"]) + "\n"
+            + measured(ctx, doc.get("run"), [path])
+            + ("" if tdoc is None else "\nThe map transfer: " + measured(ctx, tdoc.get("run"), [tpath])))
+
+
+def _hours(s: float) -> str:
+    if s >= 2 * 86400:
+        return f"{s / 86400:,.0f} days"
+    return f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
+
+
+@block("ray-model", "FILE (default results/ray/bench.json): the model on paper from bench_ray.py's figures")
+def ray_model(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _ray_bench(ctx, args)
+    if doc is None:
+        return note or ""
+    a = {k: v for k, (v, _) in RAY_ASSUMED.items()}
+    ov, loc, tr = doc["overheads"], doc["localize"], doc["transfer"]
+    tpath = RESULTS / "ray" / "transfer.json"
+    if tpath.exists():
+        tr = _load(tpath)["transfer"]
+    task = ov["task_s_pipelined"]
+    # Per query at the model's map size: bench_query's fastest search on its largest synthetic map
+    # (measured, this machine), else this run's tiny map (a lower bound).
+    q_s, q_from = loc["serial_s_per_query"]["median"], f"the tiny map's {loc['points']:,} points"
+    bq = RESULTS / "bench_query" / "bench_query.json"
+    files = [path] + ([tpath] if tpath.exists() else [])
+    if bq.exists():
+        big = max(_load(bq).get("synthetic") or [{}], key=lambda r: r.get("points", 0))
+        if big.get("rows"):
+            q_s = min(v["median_ms"] for v in big["rows"].values()) / 1e3
+            q_from = f"{big['points']:,} points, bench_query's fastest search"
+            files.append(bq)
+    map_bytes = tr["bytes"] * a["points_per_store"] / tr["points"]
+    rows = []
+    for stores in (1_000, 100_000):
+        for n in (1, 10, 100):
+            gpus, cores, servers = n * a["gpus_per_machine"], n * a["cores_per_machine"], n * a["servers_per_machine"]
+            imgs = stores * a["images_per_store"]
+            vis = imgs * (a["vis_gpu_s_per_image"] + task) / gpus
+            lang = stores * a["lang_h_per_map"] * 3600 / servers
+            queries = stores * a["queries_per_store"]
+            loc_s = queries * (q_s + task) / cores
+            ship = stores * map_bytes / (n * a["network_gb_s"] * 1e9)  # each map once to one machine
+            rows.append([f"{stores:,}", str(n), _hours(vis), _hours(lang), _hours(loc_s + ship), _hours(ship)])
+    assumed = "\n".join(f"- {text}: **{v:,}** (assumed)" for v, text in RAY_ASSUMED.values())
+    return ("Measured on this machine (2 shared cores, under load: see the lines below): Ray's per-task overhead "
+            f"{1e3 * task:.1f} ms; localization {1e3 * q_s:.0f} ms per query on one core ({q_from}); "
+            f"a {a['points_per_store']:,}-point map {map_bytes / 1e6:.0f} MB. Not measurable here, so assumed:\n\n"
+            + assumed + "\n\n"
+            + _table(["stores", "machines", "vis priors", "lang priors", "localize (a day's queries)",
+                      "of which map transfer"], rows)
+            + "\n" + "".join(measured(ctx, _load(f).get("run"), [f]) for f in files))
+
+
+@block("ray-update", "FILE (default results/ray/update.json): scripts/bench_ray_update.py --out")
+def ray_update(ctx: Ctx, args: list[str]) -> str:
+    doc, path, note = _bench(ctx, args, "results/ray/update.json",
+                             "python scripts/bench_ray_update.py demo_out --out {out}")
+    if doc is None:
+        return note or ""
+    rows = [[r["run"], f"{r['localized']}/{r['queries']}", _f(r["inlier_ratio"], ".1f", 100, " %"),
+             "—" if r["inlier_ratio_vs_serial"] is None or r["window_s"] == 0.0
+             else f"{100 * r['inlier_ratio_vs_serial']:+.2f} pt",
+             _f(r["iterations"], ".1f"), _f(r["t_err_median"], ".3f"), "—" if r["records"] is None else str(r["records"]),
+             f"{r['wall_s']:.0f} s"] for r in doc["rows"]]
+    gap = doc.get("query_gap_s") or {}
+    by = {r["window_s"]: r for r in doc["rows"]}
+    kept = ""
+    if None in by and 0.0 in by and by[0.0]["inlier_ratio"] != by[None]["inlier_ratio"]:
+        gain = by[0.0]["inlier_ratio"] - by[None]["inlier_ratio"]
+        shares = [f"{100 * (r['inlier_ratio'] - by[None]['inlier_ratio']) / gain:.0f} % with {w:g} s windows"
+                  for w, r in sorted((w, r) for w, r in by.items() if w)]
+        kept = ("\nOf the serial loop's inlier-ratio gain over no evidence, the windows keep " + ", ".join(shares)
+                + ". The accuracy columns are deterministic (no spread over reruns); the walls are single runs on "
+                "a loaded machine, and the first row's includes building the map's search graph once.\n")
+    return (f"The demo's store ({doc['rows'][0]['queries']} queries; {doc['workers']} Ray workers; queries "
+            f"{gap.get('min', 0):g} s apart within a session, sessions up to {gap.get('max', 0):g} s apart):\n\n"
+            + _table(["run", "localized", "inlier ratio", "vs serial loop", "iterations", "t err median",
+                      "records", "wall"], rows)
+            + kept + "\n" + measured(ctx, doc.get("run"), [path]))
 
 
 # ----------------------------------------------------------------------------- code-derived blocks
