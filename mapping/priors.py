@@ -95,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         # source is the one used, which then parses the rest with the module's own options.
         p = sub.add_parser(source, help=f"see `presist priors {source} --help` ({module}, imported when used)",
                            add_help=False, prefix_chars="\0")
-        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.add_argument("rest", nargs=argparse.REMAINDER, help=f"the options of `presist priors {source}`")
         p.set_defaults(source=source)
 
 

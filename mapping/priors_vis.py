@@ -489,7 +489,7 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
     m.add_argument("--image-size", type=_size, metavar="H,W", help="model input size, multiples of the patch")
     m.add_argument("--adapters", choices=("lora", "none", "full"),
                    help="lora (default) | none = frozen backbone, no adapters (ablation) | full fine-tuning")
-    m.add_argument("--lora-rank", type=int)
+    m.add_argument("--lora-rank", type=int, help="rank of the LoRA adapters on the backbone's attention (--adapters lora)")
     m.add_argument("--masked-only", action="store_true", help="ablation: the backbone sees only the masked region")
     m.add_argument("--dense", action="store_true", help="ablation: per-patch head, pooled under the mask")
     m.add_argument("--mask-geometry", action=argparse.BooleanOptionalAction, default=None,
@@ -503,11 +503,11 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
                         "object query (0 = off, the default; --offline: 1)")
     o = t.add_argument_group(f"optimisation (CPU-sized defaults; --paper: {PAPER})")
     o.add_argument("--paper", action="store_true", help="the paper's lr, batch, instances/epoch, epochs, patience")
-    o.add_argument("--lr", type=float)
+    o.add_argument("--lr", type=float, help="AdamW learning rate")
     o.add_argument("--batch-size", type=int, help="masks per step")
-    o.add_argument("--masks-per-image", type=int)
-    o.add_argument("--instances-per-epoch", type=int)
-    o.add_argument("--epochs", type=int)
+    o.add_argument("--masks-per-image", type=int, help="masks drawn from each training image per step")
+    o.add_argument("--instances-per-epoch", type=int, help="masks seen per epoch")
+    o.add_argument("--epochs", type=int, help="maximum number of epochs (--patience may stop earlier)")
     o.add_argument("--patience", type=int, help="epochs without validation gain before stopping")
     o.add_argument("--val-fraction", type=float, help="share of images held out at random when no --val is given "
                                                        "(default 0.15)")
@@ -524,8 +524,8 @@ def _add_train_arguments(t: argparse.ArgumentParser) -> None:
                         "of sigma S (0 = off, the default; --offline: 0.3)")
     o.add_argument("--channel-shuffle", type=float, metavar="P",
                    help="permute a training image's colour channels with probability P (0 = off, the default; --offline: 0.5)")
-    o.add_argument("--seed", type=int)
-    o.add_argument("--no-progress", action="store_true")
+    o.add_argument("--seed", type=int, help="seed of the initialisation, sampling and augmentation (a run is repeatable)")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
 
 
 def add_arguments(parser: argparse.ArgumentParser, source: str | None = None) -> Any:

@@ -192,7 +192,7 @@ def run_demo(out: str | Path, preset: str = "default", seed: int = 0, verbose: b
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="demo_out", help="demo directory (default demo_out); a rerun resumes")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic store (0: the README's table)")
     parser.add_argument("--preset", choices=("default", "tiny", "busy"), default="default",
                         help="synthetic store (tiny: a quick smoke run; busy: opening hours, see presist synth)")
     parser.add_argument("--poses", choices=("auto", "sfm", "known"), default="auto",

@@ -218,7 +218,7 @@ def plot_reliability(doc: dict[str, Any], path: Path, title: str = "") -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("map", metavar="MAPDIR")
+    parser.add_argument("map", metavar="MAPDIR", help="map directory from presist map / attach (its priors and filters)")
     parser.add_argument("dataset", metavar="DATASET", help="dataset with ground truth (tracks.jsonl, query poses)")
     parser.add_argument("--evidence", metavar="LOG", help="evidence log from presist localize --update")
     parser.add_argument("--out", required=True, metavar="DIR", help="writes eval_map.json and eval_map.md here")

@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--estimator", choices=ESTIMATORS, default="ours",
                         help="ours: EPnP RANSAC with iteration count; pycolmap: COLMAP LO-RANSAC; opencv: solvePnPRansac")
     parser.add_argument("--refine", choices=REFINERS, default="lm", help="refinement of our RANSAC's pose (lm)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of RANSAC's samples (0; a run is repeatable)")
     parser.add_argument("--images", nargs="+", help="only these query images (names as in images.jsonl)")
     parser.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio for 2D-3D matching (0.8)")
     parser.add_argument("--matcher", choices=("hnsw", "brute", "flann", "auto"), default="hnsw",
@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--confidence", type=float, default=0.99, help="RANSAC confidence p (0.99)")
     parser.add_argument("--min-iterations", type=int, default=RansacConfig.min_iterations,
                         help=f"RANSAC iteration floor ({RansacConfig.min_iterations})")
-    parser.add_argument("--max-iterations", type=int, default=RansacConfig.max_iterations)
+    parser.add_argument("--max-iterations", type=int, default=RansacConfig.max_iterations,
+                        help=f"RANSAC iteration cap ({RansacConfig.max_iterations})")
     parser.add_argument("--sample-size", type=int, default=RansacConfig.sample_size,
                         help=f"EPnP minimal sample size ({RansacConfig.sample_size})")
     parser.add_argument("--feature-cache", metavar="DIR", help="cache query SIFT here (reused across runs)")

@@ -41,7 +41,7 @@ class PruneConfig(DictConfig):
     # False: prune the matches (ratio test over all points, the paper's order). None (default):
     # before for exact search, where it shrinks the search; after for the HNSW graph, where a
     # kept-mask makes the walk longer (slower than no pruning) and the ratio test over all points
-    # keeps ~2 points more inliers (README "Query speed and scale").
+    # keeps ~2 points more inliers (docs/speed.md, "Query speed and scale").
     before_matching: bool | None = None
     # Fewer survivors than this: remove nothing for that query, order all its matches by S(t)
     # instead (PROSAC, reloc.prosac), so that pruning never leaves a query with a handful of

@@ -59,7 +59,7 @@ class RansacConfig(DictConfig):
     _error = RansacConfigError
     _what = "RANSAC option"
 
-    sample_size: int = 4  # EPnP needs >= 4 points; 4 vs 5 measured in README (scripts/bench_ransac.py)
+    sample_size: int = 4  # EPnP needs >= 4 points; 4 vs 5 measured in docs/benchmarks.md (scripts/bench_ransac.py)
     max_error_px: float = 8.0  # inlier threshold on the reprojection error (OpenCV's default)
     confidence: float = 0.99
     # A small floor: at p = 0.99, s = 4 the adaptive bound N(w) is below 5 only for w > 0.88, so

@@ -155,7 +155,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="sweep directory: results/, sweep.json, sweep.md, sweep.png")
     parser.add_argument("--no-baseline", action="store_true", help="skip the unpruned baseline run ('none')")
     parser.add_argument("--feature-cache", metavar="DIR", help="query SIFT cache (default OUT/query_features)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of RANSAC's samples (0), the same for every threshold")
     parser.add_argument("--workers", type=int, default=1, help="localize in N processes (results identical to serial)")
     parser.add_argument("--departed", action="store_true",
                         help="synthetic stores: add the ground-truth share of correspondences on departed objects")

@@ -232,10 +232,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     o.add_argument("--patience", type=int, help=f"default {d.patience}")
     o.add_argument("--val-fraction", type=float, help=f"images held out, in contiguous blocks (default {d.val_fraction:g})")
     o.add_argument("--select", choices=("loss", "last"), help="the epoch kept (default loss: the lowest validation loss)")
-    o.add_argument("--seed", type=int)
+    o.add_argument("--seed", type=int, help="seed of the sampling (a run is repeatable)")
     a.add_argument("--device", help="torch device (default: cuda when present, else cpu)")
     a.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (1: fastest on a busy machine)")
-    a.add_argument("--no-progress", action="store_true")
+    a.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
     return a
 
 

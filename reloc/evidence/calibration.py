@@ -183,7 +183,7 @@ def write_model_to_map(map_dir: str | os.PathLike, model: DetectionModel) -> Non
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("map", metavar="MAPDIR")
+    parser.add_argument("map", metavar="MAPDIR", help="map directory from presist map, built on a store with ground truth (or, with --self, any map)")
     parser.add_argument("dataset", metavar="DATASET", nargs="?",
                         help="a dataset with ground truth (tracks.jsonl, query poses); not with --self")
     parser.add_argument("--self", dest="self_cal", action="store_true",
@@ -202,7 +202,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-count", type=int, default=50, help="bins with fewer samples take the overall rate (50)")
     parser.add_argument("--detector", choices=DETECTORS, default="graded",
                         help="graded (default): likelihoods per outcome of the search near the projection; guided: "
-                             "inlier or re-found within --max-distance; inlier: inliers only (the old detector)")
+                             "inlier or re-found within --max-distance; inlier: an inlier of the final pose only (presist 0.1.0's detector)")
     parser.add_argument("--max-distance", type=float, metavar="D",
                         help="guided: descriptor distance threshold (default: calibrated, best Youden J)")
     parser.add_argument("--radius-px", type=float, metavar="PX",

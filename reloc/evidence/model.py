@@ -48,7 +48,7 @@ def _shipped(key: str) -> Any:
     return copy.deepcopy(doc[key])  # a fresh copy: a model's tables are its own
 
 
-# The calibration of the old detector (detection = inlier of the final pose only): `presist
+# The calibration of the inlier detector (detection = inlier of the final pose only): `presist
 # calibrate --detector inlier` on the default synthetic store, seed 1 (a store the demo, seed 0,
 # does not use), known-pose map with the table prior, 80 queries: 70k / 38k present / departed
 # expected-visible point-query pairs. Rows: 0-10, 10-20, 20-30 deg; columns: ratio 1-1.25-1.6-2.
@@ -91,7 +91,7 @@ class DetectionModel(DictConfig):
     _what: ClassVar[str] = "detection model field"
 
     # Defaults: the shipped calibration, DEFAULT_MODEL_PATH (`presist calibrate --detector graded`
-    # on the default synthetic store, seed 1, a store the demo (seed 0) does not use; see README
+    # on the default synthetic store, seed 1, a store the demo (seed 0) does not use; see docs/evidence.md
     # "The evidence loop"). Bins: 0-10-20-30 deg x distance ratio 1-1.25-1.6-2.
     angle_edges: list[float] = field(default_factory=lambda: _shipped("angle_edges"))
     scale_edges: list[float] = field(default_factory=lambda: _shipped("scale_edges"))
@@ -151,7 +151,7 @@ class DetectionModel(DictConfig):
 
     @classmethod
     def inlier_default(cls) -> DetectionModel:
-        """The built-in calibration of the old detector (detection = inlier only)."""
+        """The built-in calibration of the inlier detector (detection = inlier only)."""
         return cls(p_miss=[list(r) for r in INLIER_P_MISS], p_false=INLIER_P_FALSE, detector="inlier", p_outcome=None,
                    offset_edges=[], support=None, session_rho=None,
                    source="built-in: presist calibrate --detector inlier on the default synthetic store, seed 1")
