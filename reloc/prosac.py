@@ -8,25 +8,38 @@ keypoint order); then
 * **growth function** (the paper's eq. 3-5): with ``T_n = T_N * C(n, m) / C(N, m)`` the expected
   number of the ``T_N`` uniform samples drawn from the top ``n`` only, ``T'_m = 1`` and
   ``T'_{n+1} = T'_n + ceil(T_{n+1} - T_n)``, the ``t``-th sample is drawn from the top
-  ``n(t) = min(n*, smallest n with T'_n >= t)`` correspondences; while ``t <= T'_{n(t)}`` it is the
-  ``n(t)``-th correspondence plus ``m - 1`` drawn from the ``n(t) - 1`` above it, after that (the
-  growth stopped at ``n*``) ``m`` drawn from the top ``n(t)``. ``T_N = 200000`` as in the paper:
-  PROSAC draws like RANSAC from all ``N`` only after ``T_N`` samples, far beyond the iteration cap,
-  so an uninformative order costs nothing (its top ``n`` has the inlier ratio of the whole set)
-  and an adverse one costs.
+  ``n(t) = min(N, smallest n with T'_n >= t)`` correspondences; while ``t <= T'_{n(t)}`` it is the
+  ``n(t)``-th correspondence plus ``m - 1`` drawn from the ``n(t) - 1`` above it, after that (past
+  ``T'_N``) ``m`` drawn from all ``N``. ``T_N``: the paper used 200000;
+  :func:`reloc.ransac.epnp_ransac` passes its iteration cap (10000 by default), so by the cap every
+  correspondence has been in the sampled subset and PROSAC has drawn from all ``N`` like RANSAC: an
+  adverse order costs iterations, but cannot hide the inliers RANSAC would find within its cap.
 * **stopping rule** (the paper's section 2.2, non-randomness + maximality): after each new best
-  hypothesis (after local optimization), with ``I_n`` its inliers among the top ``n``:
-  non-random when ``I_n >= I_min(n)``, the smallest ``j`` with
-  ``P(Binomial(n - m, beta) >= j - m) < psi`` (``beta``: the chance that a wrong pose still
+  hypothesis (after local optimization), and again whenever the sampled subset has grown, with
+  ``I_n`` its inliers among the top ``n``: non-random when ``I_n >= I_min(n)``, the smallest ``j``
+  with ``P(Binomial(n - m, beta) >= j - m) < psi`` (``beta``: the chance that a wrong pose still
   reprojects a correspondence inside the threshold, ``psi = 0.05``), computed exactly from the
   binomial; maximal once ``k_n = log(eta) / log(1 - (I_n / n)**m)`` samples were drawn, with
   ``eta = 1 - confidence`` (the paper used ``eta = 0.05``; ``1 - confidence`` keeps the same
-  confidence as the uniform sampler's adaptive rule, 0.99). ``n*`` is the non-random ``n``
-  with the smallest ``k_n`` (ties: the largest ``n``) among ``n >= min(N / 2, 100)``; the loop
-  stops after ``clip(k_{n*}, min_iterations, max_iterations)`` iterations and the sampler stops
-  growing past ``n*``. With ``n* = N`` this is the uniform sampler's rule on all
-  correspondences, so PROSAC never needs more iterations than that rule would on the same best
-  hypothesis; a ``n*`` below ``N`` is where the order pays.
+  confidence as the uniform sampler's adaptive rule, 0.99). The termination length ``n*`` is the
+  subset the sampler has reached, ``n_cur``, if it is at least ``min(N / 2, 100)`` and the best is
+  non-random there, or ``N`` (the uniform sampler's rule on all correspondences, always a
+  candidate, as in OpenCV's USAC), whichever asks for fewer samples; the loop stops after
+  ``clip(k_{n*}, min_iterations, max_iterations)`` iterations. So PROSAC never needs more
+  iterations than the uniform rule would on the same best hypothesis; ``n* = n_cur < N`` is where
+  the order pays. The subset keeps growing until the loop stops.
+* **why ``n* = n_cur``** (the paper takes the ``n`` with the smallest ``k_n`` over all ``n``, and
+  stops growing past it): ``k_n`` counts samples drawn from the top ``n``; samples drawn from the
+  top ``n_cur < n`` never held a correspondence ranked ``n_cur + 1 .. n``, and a pose maximal in a
+  prefix shorter than ``n_cur`` says nothing of the better one the sampled subset may hold. The rule
+  as first written here (smallest ``k_n`` over ``n >= min(N / 2, 100)``, growth capped there,
+  ``T_N = 200000``) on the demo store (S(t) order) stopped after 8 samples from the top 35 with
+  ``n* = 100``, on a pose 1.1 m off that explained 82 of the top 100 (the true pose: 85) and no
+  other correspondence (the true pose: 569 of 656); another query stopped 3.1 m off on a pose
+  maximal in the top 104 (41 vs 33) while the top 150 already favoured the true one (78 vs 43).
+* **what it cannot do**: a self-consistent set of wrong matches that fills the top ``n_cur`` when
+  the rule first applies (``n_cur = 100``) is, by the order, the best explanation there, and PROSAC
+  stops on it; only ``prosac_stop = "all"`` rules that out.
 * ``RansacConfig.prosac_stop = "all"`` replaces this rule by the uniform sampler's adaptive rule on
   all ``N`` correspondences: the order then only decides which samples come first, and a pose that
   explains the top ``n*`` and little else cannot end the search.
@@ -95,7 +108,8 @@ def min_inliers_table(N: int, m: int, beta: float = PROSAC_BETA, psi: float = PR
 
 @dataclass
 class ProsacState:
-    """The sampler's growth (``n_cur``, capped at ``n_star``) and the stopping count."""
+    """The sampler's growth (``n_cur``), the termination length of the last rule (``n_star``: ``n_cur``
+    or ``N``) and the stopping count."""
 
     N: int
     m: int
@@ -105,6 +119,8 @@ class ProsacState:
     n_star: int
     min_n: int  # the smallest termination length n* may take
     k_star: float = math.inf  # iterations the stopping rule asks for (inf: no non-random solution yet)
+    _n_before: int = 0  # n_cur and t0 before the last draw (keep() rewinds to them)
+    _t0: int = 0
 
     @classmethod
     def start(cls, N: int, m: int, beta: float = PROSAC_BETA, psi: float = PROSAC_PSI,
@@ -115,8 +131,7 @@ class ProsacState:
     def sizes(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per 1-based iteration ``t``: the subset size n(t) and whether the n(t)-th is in the sample."""
         grow = self.m + np.searchsorted(self.schedule, t, side="left")  # smallest n with T'_n >= t
-        cap = max(self.n_cur, self.n_star)
-        n_t = np.clip(grow, self.n_cur, cap).astype(np.int64)
+        n_t = np.clip(grow, self.n_cur, self.N).astype(np.int64)
         include = self.schedule[np.minimum(n_t - self.m, len(self.schedule) - 1)] >= t
         return n_t, include
 
@@ -124,6 +139,7 @@ class ProsacState:
         """B samples (rows of ``m`` distinct indices into the sorted order) for iterations
         t0 + 1 .. t0 + B; advances the growth."""
         t = np.arange(t0 + 1, t0 + B + 1)
+        self._n_before, self._t0 = self.n_cur, t0
         n_t, include = self.sizes(t)
         m = self.m
         # m - 1 from the top n - 1 (the n-th is added) or m from the top n.
@@ -145,13 +161,33 @@ class ProsacState:
         self.n_cur = int(max(self.n_cur, n_t[-1]))
         return idx
 
+    def keep(self, k: int) -> None:
+        """Only the first ``k`` samples of the last :meth:`draw` were used (the rest are drawn again):
+        the growth goes back to where the ``k``-th sample left it."""
+        if k <= 0:
+            self.n_cur = self._n_before
+            return
+        t = np.array([self._t0 + k])
+        n_cur, self.n_cur = self.n_cur, self._n_before
+        self.n_cur = min(n_cur, int(self.sizes(t)[0][0]))
+
     def update(self, inliers_sorted: np.ndarray, confidence: float) -> float:
         """Maximality + non-randomness for a new best hypothesis (its inlier mask over the sorted
-        correspondences): sets ``n_star`` and returns ``k_{n*}`` (inf: no non-random subset)."""
+        correspondences): sets ``n_star`` and returns ``k_{n*}``, ``n*`` the subset the sampler has
+        reached (``n_cur``) or ``N``; call it again when ``n_cur`` has grown."""
         N, m = self.N, self.m
         I = np.cumsum(np.asarray(inliers_sorted, dtype=np.int64))  # I[n - 1]: inliers among the top n
         n = np.arange(1, N + 1)
-        ok = (n >= self.min_n) & (I >= self.imin[1:])
+        # The termination length is the subset the sampler has reached (n_cur): every sample so far
+        # was drawn from it, none held a correspondence below it, so k_n counts them for n = n_cur
+        # and for no longer n; taking the n with the smallest k_n below n_cur instead stops on a
+        # pose that is maximal in a short prefix while the sampled subset holds a better one.
+        # n = N is the uniform sampler's rule on all correspondences, always a candidate (as in
+        # OpenCV's USAC): PROSAC then never runs longer than that rule on the same hypothesis.
+        nc = self.n_cur
+        ok = (n == N)
+        if nc >= self.min_n and I[nc - 1] >= self.imin[nc]:
+            ok = ok | (n == nc)
         if not ok.any():
             self.k_star = math.inf
             return self.k_star

@@ -284,7 +284,9 @@ def epnp_ransac(
         # Work on the correspondences sorted best first; the inlier mask is put back at the end.
         order = quality_order(quality, n, rng)
         xn, X = xn[order], X[order]
-        prosac = ProsacState.start(n, s, conf.prosac_beta, min_n=conf.prosac_min_n)
+        # T_N = the iteration cap (the paper: 200000): by the cap every correspondence has been in
+        # the sampled subset, so no order can hide the inliers RANSAC would find within its cap.
+        prosac = ProsacState.start(n, s, conf.prosac_beta, min_n=conf.prosac_min_n, T_N=conf.max_iterations)
     # Centred 3D points (see the module docstring); the pose is moved back before returning.
     centre = X.mean(axis=0)
     X = X - centre
@@ -304,6 +306,8 @@ def epnp_ransac(
     best_count = 0
     best_R: np.ndarray | None = None
     best_t: np.ndarray | None = None
+    best_sorted: np.ndarray | None = None  # PROSAC: the best's inlier mask, re-read as the subset grows
+    grown_at_update = 0
     last_improvement = 0
     stop_at = conf.max_iterations
     k0 = 0  # iterations consumed before the current batch
@@ -369,7 +373,9 @@ def epnp_ransac(
             if prosac is None or conf.prosac_stop == "all":
                 stop_at = stop_after(best_count, n, conf)
             else:
-                k_star = prosac.update(scorer.mask(R, t), conf.confidence)
+                best_sorted = scorer.mask(R, t)
+                grown_at_update = prosac.n_cur
+                k_star = prosac.update(best_sorted, conf.confidence)
                 stop_at = conf.max_iterations if not math.isfinite(k_star) else \
                     int(min(max(k_star, conf.min_iterations), conf.max_iterations))
             if k0 + nxt + 1 >= stop_at:
@@ -379,11 +385,21 @@ def epnp_ransac(
             if prosac is not None and conf.prosac_stop == "subset":
                 # The rest of the batch was drawn before n* changed: draw it again from here.
                 consumed = i0
+                prosac.keep(consumed)
                 break
         if iterations == 0:
             k0 += consumed
             if k0 >= conf.max_iterations:
                 iterations = k0
+            elif best_sorted is not None and prosac is not None and prosac.n_cur > grown_at_update:
+                # The subset grew past where the best was last judged: longer termination lengths
+                # are now sampled and may end the loop on the same hypothesis.
+                grown_at_update = prosac.n_cur
+                k_star = prosac.update(best_sorted, conf.confidence)
+                if math.isfinite(k_star):
+                    stop_at = int(min(max(k_star, conf.min_iterations), conf.max_iterations))
+                    if k0 >= stop_at:
+                        iterations = k0
 
     if best_R is None:
         return PoseResult(False, None, empty, n, iterations, time_s=time.perf_counter() - t_start,

@@ -83,13 +83,51 @@ def test_an_order_that_marks_the_inliers_cuts_iterations():
     it_m = np.mean([r.iterations for r in marked])
     it_r = np.mean([r.iterations for r in random])
     assert it_u > 500  # 25 % inliers, s = 4, p = 0.99: ~1177 by the adaptive rule
-    assert it_m < 50  # the order pays: inliers first
+    # The order pays: inliers first. Not below ~100: the subset rule may stop only on termination
+    # lengths n* >= 100 that the sampler has reached, one new correspondence per iteration at best.
+    assert it_m < 0.25 * it_u
     assert it_r > 0.5 * it_u  # an order that knows nothing does not (fails if the order were ignored
-    assert it_m < 0.1 * it_r  # ... or if every order were read the same way)
+    assert it_m < 0.25 * it_r  # ... or if every order were read the same way)
     for r in marked + uniform:
         # The inlier mask is over the correspondences as given (not the sorted order).
         assert r.success and (r.inlier_mask & inl).sum() >= 0.95 * inl.sum() and (r.inlier_mask & ~inl).sum() < 5
         assert r.n_inliers >= 0.95 * inl.sum()
+
+
+def far_first(seed: int = 0, shift: float = 2.0):
+    """A scene whose best-ranked correspondences are ambiguous: 45 distant points (250-400 m: a 2 m
+    shift moves them < 4 px) and 15 near matches that agree with a camera ``shift`` m to the side
+    rank first, 40 true near inliers next, then 360 true inliers and 140 outliers in random order.
+    The shifted pose explains the top 60 only; the true one (the identity) the top 100 but 15 and 445
+    of all 600. Static distant structure ranked first by S(t) is the demo store's case."""
+    rng = np.random.default_rng(seed)
+
+    def near(k: int) -> np.ndarray:
+        return rng.uniform(-2, 2, (k, 3)) + [0, 0, 6]
+
+    z = rng.uniform(250, 400, 45)
+    far = np.c_[rng.uniform(-0.3, 0.3, (45, 2)) * z[:, None], z]
+    wrong, true, out = near(15), near(400), near(140)
+    X = np.vstack([far, wrong, true, out])
+    x = np.vstack([far[:, :2] / far[:, 2:], (wrong[:, :2] + [shift, 0]) / wrong[:, 2:], true[:, :2] / true[:, 2:],
+                   rng.uniform(-0.35, 0.35, (140, 2))]) + rng.normal(0, 0.5 / F, (600, 2))
+    quality = np.r_[np.full(60, 3.0), np.full(40, 2.0), rng.random(500)]
+    return x, X, quality
+
+
+def test_prosac_reaches_ransacs_pose_when_the_top_of_the_order_misleads():
+    # The defect this guards: PROSAC took a termination length n* = 100 after ~34 samples drawn from
+    # the top 37 only, so k_{n*} counted samples none of which could hold a correspondence ranked
+    # 38..100, and it stopped 2 m off with 60 inliers where RANSAC finds 445.
+    for seed in range(3):
+        x, X, quality = far_first(seed)
+        uniform = _run(x, X, None, "uniform", seed)
+        prosac = _run(x, X, quality, seed=seed)
+        for r in (uniform, prosac):
+            centre = -r.cam_from_world[:, :3].T @ r.cam_from_world[:, 3]
+            assert r.success and np.linalg.norm(centre) < 0.05, (seed, r.extra, centre)
+        assert abs(prosac.n_inliers - uniform.n_inliers) <= 3 and uniform.n_inliers > 400
+        assert prosac.extra["n_star"] <= prosac.extra["n_grown"] or prosac.extra["n_star"] == len(X)
 
 
 def test_an_adverse_order_costs():
@@ -126,7 +164,7 @@ def test_stop_all_keeps_the_order_but_not_the_subset_rule():
     full = epnp_ransac(x, X, RansacConfig(sampler="prosac", prosac_stop="all"), F, seed=0, quality=inl.astype(float))
     uniform = _run(x, X, None, "uniform")
     # The order still finds the pose at once, but the loop runs to RANSAC's bound on all 300.
-    assert full.last_improvement <= 20 and full.iterations > 10 * subset.iterations
+    assert full.last_improvement <= 20 and full.iterations > 3 * subset.iterations
     assert abs(full.iterations - uniform.iterations) < 0.2 * uniform.iterations
     with pytest.raises(RansacConfigError, match="prosac_stop"):
         RansacConfig(prosac_stop="never")
