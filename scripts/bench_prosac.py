@@ -216,9 +216,11 @@ def main() -> None:
     ap.add_argument("--map", default="vis", help="which of its maps: map_<MAP> (vis: the best offline prior)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N queries (time order)")
     ap.add_argument("--out", type=Path, help="write the numbers (and per-query rows) to this JSON file")
+    ap.add_argument("--matches", type=Path, default=None,
+                    help="a pickle of the matched queries: reused when it exists, written otherwise (matching is the slow part)")
     a = ap.parse_args()
     run = provenance.run_info()
-    queries = prepare(a.demo, a.map, a.limit)
+    queries = prepare(a.demo, a.map, a.limit, a.matches)
     n_corr = [len(q["X"]) for q in queries]
     variants: dict[str, Any] = {}
     per_query: dict[str, list[dict[str, Any]]] = {}
