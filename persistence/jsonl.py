@@ -34,3 +34,30 @@ def read_jsonl_objects(path: str | os.PathLike[str], where: str, problems: list[
                 continue
             rows.append((lineno, obj))
     return rows
+
+
+def read_append_log(path: str | os.PathLike[str], error: type[Exception]) -> tuple[list[tuple[int, Any]], int | None]:
+    """(line number, JSON value) of every complete, non-blank line of an append-only log, and the
+    byte offset of a torn last line (no newline: its writer was killed inside it), else None.
+
+    The logs that use it (evidence, ExMaps' live model) write each record with one write ending in
+    a newline, so a kill leaves only the last line incomplete; a complete line that is not JSON is
+    corruption, not an interrupted run, and raises ``error`` naming the line."""
+    data = open(path, "rb").read()
+    lines = data.split(b"\n")
+    out: list[tuple[int, Any]] = []
+    torn_at, offset = None, 0
+    for i, raw in enumerate(lines):
+        start, offset = offset, offset + len(raw) + 1
+        if i == len(lines) - 1:
+            if raw.strip():
+                torn_at = start
+            break
+        if not raw.strip():
+            continue
+        try:
+            out.append((i + 1, json.loads(raw)))
+        except json.JSONDecodeError as e:
+            raise error(f"{path}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt (delete the line and "
+                        "everything after it to redo those queries)") from None
+    return out, torn_at

@@ -45,23 +45,14 @@ LOG_VERSION = 1
 
 def read_live_log(path: str | os.PathLike) -> tuple[dict[str, Any] | None, list[dict[str, Any]], int | None]:
     """(header, records, byte offset of a torn last line or None)."""
+    from presist.persistence.jsonl import read_append_log
+
     p = Path(path)
-    data = p.read_bytes()
-    header, records, torn, offset = None, [], None, 0
-    lines = data.split(b"\n")
-    for i, raw in enumerate(lines):
-        start, offset = offset, offset + len(raw) + 1
-        if i == len(lines) - 1:
-            if raw.strip():
-                torn = start  # no newline: the writer was killed inside this record
-            break
-        if not raw.strip():
-            continue
-        try:
-            doc = json.loads(raw)
-        except json.JSONDecodeError as e:
-            raise ExMapsError(f"{p}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt (delete the line and "
-                              "everything after it to redo those queries)") from None
+    lines, torn = read_append_log(p, ExMapsError)
+    header: dict[str, Any] | None = None
+    records: list[dict[str, Any]] = []
+    for lineno, doc in lines:
+        i = lineno - 1
         if header is None:
             if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
                 raise ExMapsError(f"{p}:1: not a presist ExMaps live-model log (no header with format {LOG_FORMAT!r}); "

@@ -50,28 +50,14 @@ class LogContents:
 
 def read_log(path: str | os.PathLike) -> LogContents:
     """Header and records of an evidence log; a torn last line is reported, not returned."""
+    from presist.persistence.jsonl import read_append_log
+
     p = Path(path)
-    data = p.read_bytes()
-    lines = data.split(b"\n")
-    header, records, torn_at = None, [], None
-    offset = 0
-    for i, raw in enumerate(lines):
-        last = i == len(lines) - 1
-        start = offset
-        offset += len(raw) + 1
-        if last:
-            if raw.strip():
-                torn_at = start  # no newline: the writer was killed mid-record
-            break
-        if not raw.strip():
-            continue
-        try:
-            doc = json.loads(raw)
-        except json.JSONDecodeError as e:
-            # A complete (newline-ended) line that is not JSON cannot come from a kill of our
-            # writer (one write per record): corruption, not an interrupted run.
-            raise EvidenceError(f"{p}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt "
-                                "(delete the line and everything after it to redo those queries)") from None
+    lines, torn_at = read_append_log(p, EvidenceError)
+    header: dict[str, Any] | None = None
+    records: list[dict[str, Any]] = []
+    for lineno, doc in lines:
+        i = lineno - 1
         if header is None:
             if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
                 raise EvidenceError(f"{p}:1: not a presist evidence log (no header with format {LOG_FORMAT!r})")
