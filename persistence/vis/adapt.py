@@ -41,7 +41,7 @@ from presist.persistence.config import DictConfig
 from presist.persistence.vis.checkpoint import load_checkpoint, load_model, model_state, save_checkpoint
 from presist.persistence.vis.data import VisImage
 from presist.persistence.vis.model import VisError, VisModel
-from presist.persistence.vis.train import TrainConfig, color_params, recolor, state_path
+from presist.persistence.vis.train import TrainConfig, color_params, recolor, resume_progress, state_path
 from presist.persistence.weibull import A25, A75
 
 __all__ = ["AdaptConfig", "AdaptResult", "Bounds", "adapt", "censored_nll", "weibull_log_terms"]
@@ -316,18 +316,11 @@ def adapt(
     steps = max(1, math.ceil(len(tr) / acfg.images_per_step))
 
     sp = state_path(out)
-    start_epoch, best_val, best_epoch, bad, history = 0, math.inf, 0, 0, []
-    best_state = model_state(model)
-    if sp.exists():
-        st = load_checkpoint(sp)
-        if st.get("fingerprint") != fp:
-            raise VisError(f"{sp} holds an adaptation state for another base, other evidence or another config; "
-                           "delete it to start over, or rerun with the same inputs to resume")
-        model.load_state_dict(st["model"], strict=False)
-        opt.load_state_dict(st["optimizer"])
-        start_epoch, best_val, best_epoch, bad = st["epoch"], st["best_val"], st["best_epoch"], st["bad_epochs"]
-        history, best_state = list(st["history"]), st["best_model"]
-        log(f"vis adapt: resuming after epoch {start_epoch} from {sp}")
+    pr = resume_progress(out, fp, model, opt, "an adaptation state for another base, other evidence or another "
+                         "config; delete it to start over, or rerun with the same inputs to resume", "vis adapt", log,
+                         best_epoch=0)
+    start_epoch, best_val, best_epoch, bad = pr.start_epoch, pr.best_val, pr.best_epoch, pr.bad_epochs
+    history, best_state = pr.history, pr.best_state
     resumed_from = start_epoch
 
     def evaluate() -> dict[str, float]:

@@ -139,6 +139,38 @@ def state_path(out: str | os.PathLike[str]) -> Path:
     return out.with_name(out.name + ".train-state")
 
 
+@dataclass
+class Progress:
+    """Where an interrupted training (or adaptation) goes on from: the epoch reached, the
+    stopping rule's state and the best weights so far."""
+
+    start_epoch: int
+    best_val: float
+    best_epoch: int
+    bad_epochs: int
+    history: list[dict[str, Any]]
+    best_state: dict[str, Any]
+
+
+def resume_progress(out: str | os.PathLike[str], fingerprint: str, model: VisModel, opt: torch.optim.Optimizer,
+                    mismatch: str, stage: str, log: Callable[[str], None], best_epoch: int = -1) -> Progress:
+    """The progress saved beside ``out`` (model and optimizer restored in place) if its fingerprint
+    is ``fingerprint``, else a fresh start; a state of other inputs is refused with ``mismatch``
+    (what differs, and how to start over)."""
+    sp = state_path(out)
+    fresh = Progress(0, math.inf, best_epoch, 0, [], model_state(model))
+    if not sp.exists():
+        return fresh
+    st = load_checkpoint(sp)
+    if st.get("fingerprint") != fingerprint:
+        raise VisError(f"{sp} holds {mismatch}")
+    model.load_state_dict(st["model"], strict=False)
+    opt.load_state_dict(st["optimizer"])
+    log(f"{stage}: resuming after epoch {st['epoch']} from {sp}")
+    return Progress(st["epoch"], st["best_val"], st["best_epoch"], st["bad_epochs"], list(st["history"]),
+                    st["best_model"])
+
+
 # Options added after checkpoints were shipped: at these values they change nothing, and leaving
 # them out of the fingerprint keeps older finished trainings recognised.
 _LATER_DEFAULTS: dict[str, Any] = {"surround": 0, "color_jitter": 0.0, "channel_shuffle": 0.0, "select": "loss"}
@@ -420,18 +452,10 @@ def train(
 
     metric = SELECT[tcfg.select]
     sp = state_path(out)
-    start_epoch, best_val, best_epoch, bad, history = 0, math.inf, -1, 0, []
-    best_state = model_state(model)
-    if sp.exists():
-        st = load_checkpoint(sp)
-        if st.get("fingerprint") != fp:
-            raise VisError(f"{sp} holds a training state for other data or another config; delete it to start over, "
-                           "or rerun with the same datasets, priors and options to resume")
-        model.load_state_dict(st["model"], strict=False)
-        opt.load_state_dict(st["optimizer"])
-        start_epoch, best_val, best_epoch, bad = st["epoch"], st["best_val"], st["best_epoch"], st["bad_epochs"]
-        history, best_state = list(st["history"]), st["best_model"]
-        log(f"vis train: resuming after epoch {start_epoch} from {sp}")
+    pr = resume_progress(out, fp, model, opt, "a training state for other data or another config; delete it to "
+                         "start over, or rerun with the same datasets, priors and options to resume", "vis train", log)
+    start_epoch, best_val, best_epoch, bad = pr.start_epoch, pr.best_val, pr.best_epoch, pr.bad_epochs
+    history, best_state = pr.history, pr.best_state
     resumed_from = start_epoch
 
     img_per_step = max(1, math.ceil(tcfg.batch_size / tcfg.masks_per_image))
