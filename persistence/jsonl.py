@@ -43,7 +43,8 @@ def read_append_log(path: str | os.PathLike[str], error: type[Exception]) -> tup
     The logs that use it (evidence, ExMaps' live model) write each record with one write ending in
     a newline, so a kill leaves only the last line incomplete; a complete line that is not JSON is
     corruption, not an interrupted run, and raises ``error`` naming the line."""
-    data = open(path, "rb").read()
+    with open(path, "rb") as f:
+        data = f.read()
     lines = data.split(b"\n")
     out: list[tuple[int, Any]] = []
     torn_at, offset = None, 0
