@@ -770,7 +770,8 @@ def map_quality(ctx: Ctx, args: list[str]) -> str:
         doc = _load(p)
         runs.append(doc.get("run"))
         for r in doc["sfm"]:
-            chk, c, tm = r.get("sfm_check") or {}, r["counts"], r.get("timings") or {}
+            # the --poses auto check's errors, else (a --poses sfm run: no check) the map's alignment to the truth
+            chk, c, tm = r.get("sfm_check") or r.get("alignment") or {}, r["counts"], r.get("timings") or {}
             ext = chk.get("gt_extent")
             if chk.get("center_error_median") is None or not ext:
                 continue
@@ -778,7 +779,8 @@ def map_quality(ctx: Ctx, args: list[str]) -> str:
                          f"{100 * chk['center_error_median'] / ext:.2f} % / {100 * chk['center_error_max'] / ext:.2f} % "
                          f"({100 * chk['center_error_median']:.1f} / {100 * chk['center_error_max']:.1f} cm)",
                          f"{chk['rotation_error_median_deg']:.2f}° / {chk['rotation_error_max_deg']:.2f}°",
-                         "kept" if not chk.get("fallback_reason") else f"fell back: {chk['fallback_reason']}",
+                         ("not run (--poses sfm)" if not r.get("sfm_check") else
+                          "kept" if not chk.get("fallback_reason") else f"fell back: {chk['fallback_reason']}"),
                          " / ".join(_f(tm.get(k), ".0f", 1, " s") for k in ("sift_s", "matching_s", "mapping_s"))])
     head = ["store", "registered", "centre err median / worst (of the extent)", "rotation err median / worst",
             "`--poses auto`", "SIFT / matching / mapping"]
