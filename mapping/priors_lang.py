@@ -170,7 +170,7 @@ def lang_priors_ray(ds_root: str | Path, names: list[str], out: Path, address: s
     import ray
 
     from presist.mapping.priors_ray import Collector
-    from presist.mapping.ray_cluster import connect
+    from presist.mapping.ray_cluster import connect, run_on_actors
     from presist.persistence.priors_file import PriorsFileError, read_priors
 
     t0 = time.perf_counter()
@@ -207,37 +207,24 @@ def lang_priors_ray(ds_root: str | Path, names: list[str], out: Path, address: s
     batches = [todo[i:i + max(1, batch_images)] for i in range(0, len(todo), max(1, batch_images))]
     failures: list[dict[str, Any]] = []
     stats: dict[str, float] = {}
-    busy: dict[Any, int] = {}  # object ref -> actor index
-    load_of = [0] * len(actors)
-    it = iter(batches)
+
+    def take(got: dict[str, Any]) -> None:
+        per: dict[str, list[PriorRecord]] = {n: [] for n in got["names"]}
+        for r in got["records"]:
+            per[r.image].append(r)
+        failed = {f["image"] for f in got["failures"]}
+        for n, recs in per.items():
+            if n not in failed and recs:
+                col.add(n, recs)
+            elif recs:  # an image with some failed masks: keep its priors, redo it on a rerun
+                col.by_image.setdefault(n, recs)
+        failures.extend(got["failures"])
+        for k, v in got["stats"].items():
+            if isinstance(v, (int, float)):
+                stats[k] = stats.get(k, 0) + v
+
     try:
-        while True:
-            while len(busy) < 2 * len(actors):  # at most two batches queued per actor
-                b = next(it, None)
-                if b is None:
-                    break
-                a = min(range(len(actors)), key=lambda i: load_of[i])
-                busy[actors[a].predict.remote(b)] = a
-                load_of[a] += 1
-            if not busy:
-                break
-            ready, _ = ray.wait(list(busy), num_returns=1)
-            for ref in ready:
-                load_of[busy.pop(ref)] -= 1
-                got = ray.get(ref)
-                per: dict[str, list[PriorRecord]] = {n: [] for n in got["names"]}
-                for r in got["records"]:
-                    per[r.image].append(r)
-                failed = {f["image"] for f in got["failures"]}
-                for n, recs in per.items():
-                    if n not in failed and recs:
-                        col.add(n, recs)
-                    elif recs:  # an image with some failed masks: keep its priors, redo it on a rerun
-                        col.by_image.setdefault(n, recs)
-                failures += got["failures"]
-                for k, v in got["stats"].items():
-                    if isinstance(v, (int, float)):
-                        stats[k] = stats.get(k, 0) + v
+        run_on_actors(actors, batches, "predict", take)  # at most two batches queued per actor
     finally:
         col.flush()
         for a in actors:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -127,3 +127,28 @@ def unpack_dir(blob: bytes, prefix: str = "presist-") -> str:
     with tarfile.open(fileobj=io.BytesIO(blob), mode="r") as tar:
         tar.extractall(out, filter="data")
     return out
+
+
+def run_on_actors(actors: list[Any], items: Iterable[Any], method: str, on_result: Callable[[Any], None],
+                  per_actor: int = 2) -> None:
+    """``actor.<method>.remote(item)`` for each item, on the least busy actor (at most ``per_actor``
+    in flight each, so a slow actor is not handed a long queue); ``on_result`` with each result as
+    it comes back (completion order). Returns when every item is done."""
+    ray = _import_ray()
+    busy: dict[Any, int] = {}  # object ref -> actor index
+    load = [0] * len(actors)
+    it = iter(items)
+    while True:
+        while len(busy) < per_actor * len(actors):
+            item = next(it, None)
+            if item is None:
+                break
+            a = min(range(len(actors)), key=lambda k: load[k])
+            busy[getattr(actors[a], method).remote(item)] = a
+            load[a] += 1
+        if not busy:
+            return
+        ready, _ = ray.wait(list(busy), num_returns=1)
+        for ref in ready:
+            load[busy.pop(ref)] -= 1
+            on_result(ray.get(ref))

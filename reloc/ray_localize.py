@@ -100,25 +100,9 @@ def start_actors(blob_ref: Any, dataset: Dataset, conf: LocalizeConfig, n: int, 
 def run_shards(actors: list[Any], shards: list[list[tuple[int, str]]],
                on_rows: Callable[[list[dict[str, Any]]], None]) -> None:
     """Each shard to the least busy actor (two in flight per actor); ``on_rows`` as each comes back."""
-    import ray
+    from presist.mapping.ray_cluster import run_on_actors
 
-    busy: dict[Any, int] = {}
-    load = [0] * len(actors)
-    it = iter(shards)
-    while True:
-        while len(busy) < 2 * len(actors):
-            s = next(it, None)
-            if s is None:
-                break
-            a = min(range(len(actors)), key=lambda k: load[k])
-            busy[actors[a].localize.remote(s)] = a
-            load[a] += 1
-        if not busy:
-            return
-        ready, _ = ray.wait(list(busy), num_returns=1)
-        for ref in ready:
-            load[busy.pop(ref)] -= 1
-            on_rows(ray.get(ref))
+    run_on_actors(actors, shards, "localize", on_rows)
 
 
 def localize_to_file_ray(
