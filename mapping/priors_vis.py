@@ -146,6 +146,15 @@ def seen_stores(doc: dict[str, Any], ds: Dataset) -> list[dict[str, Any]]:
     return hits
 
 
+def store_masks(dataset: str | Path, role: str) -> tuple[Dataset, list[tuple[str, int]], list[str]]:
+    """(the dataset, its (image, mask id) keys of the images with ``role``, those images in order)."""
+    ds = load(dataset)
+    keys = ds.mask_keys(None if role == "all" else role)
+    if not keys:
+        raise ValueError(f"no instance masks in the {role} images of {ds.root} (masks/<image>.png + masks/<image>.json)")
+    return ds, keys, list(dict.fromkeys(k[0] for k in keys))
+
+
 def resume_records(out: Path, keys: list[tuple[str, int]], cid: str,
                    log: Callable[[str], None] = print) -> list[PriorRecord]:
     """What ``out`` already holds from checkpoint ``cid`` for these masks (a resumed run keeps it)."""
@@ -160,6 +169,17 @@ def resume_records(out: Path, keys: list[tuple[str, int]], cid: str,
     if old:
         log(f"vis: {out} holds priors of another source or checkpoint; predicting all images again")
     return []
+
+
+def resume_plan(out: Path, keys: list[tuple[str, int]], names: list[str], cid: str,
+                log: Callable[[str], None] = print) -> tuple[list[PriorRecord], list[str]]:
+    """(the records ``out`` keeps, the images still to predict), for the serial and the Ray path alike."""
+    records = resume_records(out, keys, cid, log)
+    done = {r.image for r in records}
+    todo = [n for n in names if n not in done]
+    if done:
+        log(f"vis: {len(done)} images already in {out}, {len(todo)} to go")
+    return records, todo
 
 
 def check_store_and_key(doc: dict[str, Any], ds: Dataset, ckpt: Path, weights_sha1: str | None,
@@ -208,20 +228,12 @@ def predict_dataset(dataset: str | Path, out: str | Path, checkpoint: str | Path
 
     ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
     t0 = time.perf_counter()
-    ds = load(dataset)
-    keys = ds.mask_keys(None if role == "all" else role)
-    if not keys:
-        raise ValueError(f"no instance masks in the {role} images of {ds.root} (masks/<image>.png + masks/<image>.json)")
-    names = list(dict.fromkeys(k[0] for k in keys))
+    ds, keys, names = store_masks(dataset, role)
     pred = VisPredictor(ckpt, weights=weights, device=device)
     card, seen, extra = check_store_and_key(pred.doc, ds, ckpt, pred.weights_sha1, allow_train_store, log)
     cid = extra["checkpoint"]
     out = Path(out)
-    records = resume_records(out, keys, cid, log)
-    done = {r.image for r in records}
-    todo = [n for n in names if n not in done]
-    if done:
-        log(f"vis: {len(done)} images already in {out}, {len(todo)} to go")
+    records, todo = resume_plan(out, keys, names, cid, log)
     t_model = 0.0
     last_flush = time.perf_counter()
     for i, name in enumerate(tqdm(todo, desc="vis priors", unit="img", disable=not progress)):
@@ -367,11 +379,7 @@ def vis_priors_ray(dataset: str | Path, out: str | Path, address: str, checkpoin
 
     t0 = time.perf_counter()
     ckpt = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
-    ds = load(dataset)
-    keys = ds.mask_keys(None if role == "all" else role)
-    if not keys:
-        raise ValueError(f"no instance masks in the {role} images of {ds.root} (masks/<image>.png + masks/<image>.json)")
-    names = list(dict.fromkeys(k[0] for k in keys))
+    ds, keys, names = store_masks(dataset, role)
     from presist.persistence.vis.checkpoint import file_sha1, load_checkpoint
 
     doc = load_checkpoint(ckpt)
@@ -381,11 +389,7 @@ def vis_priors_ray(dataset: str | Path, out: str | Path, address: str, checkpoin
     _, _, extra = check_store_and_key(doc, ds, ckpt, wsha, allow_train_store, log)
     cid = extra["checkpoint"]
     out = Path(out)
-    records = resume_records(out, keys, cid, log)
-    done = {r.image for r in records}
-    todo = [n for n in names if n not in done]
-    if done:
-        log(f"vis: {len(done)} images already in {out}, {len(todo)} to go")
+    records, todo = resume_plan(out, keys, names, cid, log)
     order = {k: j for j, k in enumerate(keys)}
     col = Collector(out, records, order, flush_every_s)
     info = connect(address, log=log if progress else None)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 
@@ -62,3 +63,33 @@ def read_append_log(path: str | os.PathLike[str], error: type[Exception]) -> tup
             raise error(f"{path}:{i + 1}: not valid JSON ({e.msg}); the log is corrupt (delete the line and "
                         "everything after it to redo those queries)") from None
     return out, torn_at
+
+
+def read_headed_log(path: str | os.PathLike[str], error: type[Exception], *, fmt: str, versions: tuple[int, ...],
+                    kind: str, required: tuple[str, ...], what: str, record: str,
+                    hint: str = "") -> tuple[dict[str, Any] | None, list[tuple[int, dict[str, Any]]], int | None]:
+    """(header, (line number, record) of every record, torn offset) of a log whose first line is
+    ``{"format": fmt, "version": V}`` (V in ``versions``) and whose other lines are
+    ``{"kind": kind, ...}`` records holding every field in ``required``; anything else raises
+    ``error`` naming the file and line. ``what`` names the log and ``record`` its records in those
+    messages (e.g. "evidence log", "a query record"); ``hint`` follows a wrong header."""
+    p = Path(path)
+    lines, torn_at = read_append_log(p, error)
+    header: dict[str, Any] | None = None
+    records: list[tuple[int, dict[str, Any]]] = []
+    for lineno, doc in lines:
+        if header is None:
+            if not (isinstance(doc, dict) and doc.get("format") == fmt):
+                raise error(f"{p}:1: not a presist {what} (no header with format {fmt!r}){hint}")
+            if doc.get("version") not in versions:
+                raise error(f"{p}:1: {what} version {doc.get('version')!r}, this code reads "
+                            f"{versions if len(versions) > 1 else versions[0]}")
+            header = doc
+            continue
+        if not (isinstance(doc, dict) and doc.get("kind") == kind):
+            raise error(f"{p}:{lineno}: expected {record} ({{\"kind\": \"{kind}\", ...}})")
+        for key in required:
+            if key not in doc:
+                raise error(f"{p}:{lineno}: {record.split(' ', 1)[1]} without field {key!r}")
+        records.append((lineno, doc))
+    return header, records, torn_at

@@ -45,28 +45,13 @@ LOG_VERSION = 1
 
 def read_live_log(path: str | os.PathLike) -> tuple[dict[str, Any] | None, list[dict[str, Any]], int | None]:
     """(header, records, byte offset of a torn last line or None)."""
-    from presist.persistence.jsonl import read_append_log
+    from presist.persistence.jsonl import read_headed_log
 
-    p = Path(path)
-    lines, torn = read_append_log(p, ExMapsError)
-    header: dict[str, Any] | None = None
-    records: list[dict[str, Any]] = []
-    for lineno, doc in lines:
-        i = lineno - 1
-        if header is None:
-            if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
-                raise ExMapsError(f"{p}:1: not a presist ExMaps live-model log (no header with format {LOG_FORMAT!r}); "
-                                  "give --evidence a new file for --quality exmaps --update")
-            if doc.get("version") != LOG_VERSION:
-                raise ExMapsError(f"{p}:1: ExMaps log version {doc.get('version')!r}, this code reads {LOG_VERSION}")
-            header = doc
-            continue
-        if not (isinstance(doc, dict) and doc.get("kind") == "exmaps"):
-            raise ExMapsError(f"{p}:{i + 1}: expected an ExMaps record ({{\"kind\": \"exmaps\", ...}})")
-        for key in ("image", "time", "point3D_ids"):
-            if key not in doc:
-                raise ExMapsError(f"{p}:{i + 1}: ExMaps record without field {key!r}")
-        records.append(doc)
+    header, lines, torn = read_headed_log(
+        path, ExMapsError, fmt=LOG_FORMAT, versions=(LOG_VERSION,), kind="exmaps", what="ExMaps live-model log",
+        record="an ExMaps record", required=("image", "time", "point3D_ids"),
+        hint="; give --evidence a new file for --quality exmaps --update")
+    records = [doc for _, doc in lines]
     return header, records, torn
 
 

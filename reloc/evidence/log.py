@@ -50,26 +50,16 @@ class LogContents:
 
 def read_log(path: str | os.PathLike) -> LogContents:
     """Header and records of an evidence log; a torn last line is reported, not returned."""
-    from presist.persistence.jsonl import read_append_log
+    from presist.persistence.jsonl import read_headed_log
 
     p = Path(path)
-    lines, torn_at = read_append_log(p, EvidenceError)
-    header: dict[str, Any] | None = None
+    header, lines, torn_at = read_headed_log(
+        p, EvidenceError, fmt=LOG_FORMAT, versions=READ_VERSIONS, kind="query", what="evidence log",
+        record="a query record",
+        required=("image", "time", "detected", "missed", "p_miss_detected", "p_miss_missed", "p_false"))
     records: list[dict[str, Any]] = []
     for lineno, doc in lines:
         i = lineno - 1
-        if header is None:
-            if not (isinstance(doc, dict) and doc.get("format") == LOG_FORMAT):
-                raise EvidenceError(f"{p}:1: not a presist evidence log (no header with format {LOG_FORMAT!r})")
-            if doc.get("version") not in READ_VERSIONS:
-                raise EvidenceError(f"{p}:1: evidence log version {doc.get('version')!r}, this code reads {READ_VERSIONS}")
-            header = doc
-            continue
-        if not (isinstance(doc, dict) and doc.get("kind") == "query"):
-            raise EvidenceError(f"{p}:{i + 1}: expected a query record ({{\"kind\": \"query\", ...}})")
-        for key in ("image", "time", "detected", "missed", "p_miss_detected", "p_miss_missed", "p_false"):
-            if key not in doc:
-                raise EvidenceError(f"{p}:{i + 1}: query record without field {key!r}")
         if len(doc["p_miss_detected"]) != len(doc["detected"]) or len(doc["p_miss_missed"]) != len(doc["missed"]):
             raise EvidenceError(f"{p}:{i + 1}: p_miss_detected/p_miss_missed must match detected/missed in length")
         for a, b in PAIRED:
