@@ -15,6 +15,8 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	@if ! ldconfig -p | grep -q libusb-1.0.so.0; then \
 		(apt-get install -y libusb-1.0-0 || (apt-get update && apt-get install -y libusb-1.0-0)); fi
+	@avail=$$(df -Pk . | awk 'NR==2 {print $$4}'); if [ "$$avail" -lt 7340032 ]; then \
+		echo "make setup: only $$((avail / 1048576)) GiB free here; the install takes about 7 GiB (torch's CUDA build alone is 5.5 GiB): free some space, or set VENV=/a/larger/disk/venv" >&2; fi
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q "torch==2.14.1" "torchvision==0.29.1" || $(PIP) install -q "torch>=2.3" torchvision
