@@ -9,8 +9,17 @@ per instance mask of a map image (image time t0):
 * its points: the map points with an observation inside the mask in that image (the
   association's rule: the keypoint's pixel in the instance image) that are object points: inside
   some instance mask in at least ``min_inside`` (half) of their map observations;
-* per query record after t0: the object is *seen* when at least one of its points was detected,
-  *missed* when none was and at least ``min_missed`` were searched and missed;
+* per query record after t0, ``rule="llr"`` (the default): the object's evidence is the sum over
+  its searched points of each outcome's log-likelihood ratio under the detection model the
+  record was written with, ln((1 - P_M) / P_F) for a detection and ln(P_M / (1 - P_F)) for a
+  miss; the object is *seen* when that sum is at least ``min_llr``, *missed* when it is at most
+  ``-min_llr`` and at least ``min_missed`` of its points were searched and missed; in between
+  the query says nothing about it. A map point is a place, not an object: one detection is
+  often a restocked look-alike in the slot or the background through a shopper's outline
+  (inliers of departed points are common), one miss often an occlusion; the model's rates say
+  how much each outcome is worth. ``rule="count"`` (the first rule, kept to compare): seen when
+  at least one of its points was detected, missed when none was and at least ``min_missed``
+  were searched and missed;
 * ``lo`` = the last time it was seen, minus t0 (0 when no query saw it: the map image did);
   ``hi`` = the first miss after that, minus t0, or inf (right-censored: still seen at the last
   query that looked). A mask no query looked at has no bound and is only anchored.
@@ -36,7 +45,8 @@ if TYPE_CHECKING:
     from presist.mapping.dataset import Dataset
     from presist.mapping.persistent_map import PersistentMap
 
-__all__ = ["MaskBounds", "add_arguments", "add_parser", "evidence_bounds", "main", "run", "run_adapt"]
+__all__ = ["MIN_LLR", "RULES", "MaskBounds", "add_arguments", "add_parser", "evidence_bounds", "main", "record_llr",
+           "run", "run_adapt"]
 
 
 @dataclass
@@ -74,8 +84,28 @@ def _records(pmap: PersistentMap, logs: Sequence[str | Path]) -> list[dict[str, 
     return sorted(out, key=lambda r: float(r["time"]))
 
 
+RULES = ("llr", "count")
+MIN_LLR = 5.0  # a likelihood ratio of e^5 (about 150 : 1) either way: docs/vis-adapt.md, the bounds table
+
+
+def record_llr(rec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Per detected and per missed point of an evidence record, the log-likelihood ratio
+    ln P(outcome | present) / P(outcome | departed) of the detection model it was written with:
+    ln((1 - P_M) / P_F) for a detection, ln(P_M / (1 - P_F)) for a miss (P_F per observation
+    where the record has one, else the record's)."""
+    out = []
+    for kind in ("detected", "missed"):
+        n = len(rec[kind])
+        pm = np.asarray(rec[f"p_miss_{kind}"], dtype=np.float64).reshape(n)
+        pf = np.asarray(rec.get(f"p_false_{kind}", np.full(n, float(rec["p_false"]))), dtype=np.float64).reshape(n)
+        pm, pf = np.clip(pm, 1e-6, 1 - 1e-6), np.clip(pf, 1e-6, 1 - 1e-6)
+        out.append(np.log((1.0 - pm) / pf) if kind == "detected" else np.log(pm / (1.0 - pf)))
+    return out[0], out[1]
+
+
 def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path], min_missed: int = 2,
-                    min_inside: float = 0.5, log: Callable[[str], None] = print) -> MaskBounds:
+                    min_inside: float = 0.5, log: Callable[[str], None] = print, rule: str = "llr",
+                    min_llr: float = MIN_LLR) -> MaskBounds:
     """(lo, hi] per map-image mask that some query saw or missed (the module's rule)."""
     import scipy.sparse as sp
 
@@ -83,6 +113,8 @@ def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path]
 
     if min_missed < 1 or not 0.0 <= min_inside <= 1.0:
         raise ValueError(f"min_missed must be >= 1 and min_inside in [0, 1], got {min_missed}, {min_inside}")
+    if rule not in RULES or not min_llr > 0:
+        raise ValueError(f"rule must be one of {RULES} and min_llr > 0, got {rule!r}, {min_llr}")
     rec = pmap.reconstruction
     in_map = {im.name for im in rec.images.values()}
     names = [im.name for im in ds.by_role("map") if im.name in in_map and ds.mask_path(im.name) is not None]
@@ -115,19 +147,33 @@ def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path]
     n_masks = sum(len(ds.instances(n)) for n in names)
     if not recs:
         return MaskBounds({}, n_masks, len(groups), {"records": 0})
-    det = sp.lil_matrix((n_rows, len(recs)))
-    mis = sp.lil_matrix((n_rows, len(recs)))
     times = np.array([float(r["time"]) for r in recs])
-    for j, r in enumerate(recs):
-        if r["detected"]:
-            det[pmap.rows_of(r["detected"]), j] = 1.0
-        if r["missed"]:
-            mis[pmap.rows_of(r["missed"]), j] = 1.0
-    n_det = (incid @ det.tocsc()).toarray()  # (groups, records)
-    n_mis = (incid @ mis.tocsc()).toarray()
+
+    def point_by_record(kind: str, value: Callable[[dict[str, Any]], np.ndarray]) -> sp.csc_matrix:
+        """(map rows, records) sparse: ``value(record)`` at each of the record's ``kind`` points."""
+        rr, cc, vv = [], [], []
+        for j, r in enumerate(recs):
+            if r[kind]:
+                rr.append(pmap.rows_of(r[kind]))
+                cc.append(np.full(len(r[kind]), j))
+                vv.append(value(r))
+        if not rr:
+            return sp.csc_matrix((n_rows, len(recs)))
+        return sp.csc_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n_rows, len(recs)))
+
+    det = point_by_record("detected", lambda r: np.ones(len(r["detected"])))
+    mis = point_by_record("missed", lambda r: np.ones(len(r["missed"])))
+    n_det = (incid @ det).toarray()  # (groups, records)
+    n_mis = (incid @ mis).toarray()
     after = times[None, :] > t_img[:, None]
-    seen = (n_det >= 1) & after
-    missed = (n_det == 0) & (n_mis >= min_missed) & after
+    if rule == "llr":
+        llr = (incid @ point_by_record("detected", lambda r: record_llr(r)[0])).toarray() + \
+            (incid @ point_by_record("missed", lambda r: record_llr(r)[1])).toarray()
+        seen = (llr >= min_llr) & after
+        missed = (llr <= -min_llr) & (n_mis >= min_missed) & after
+    else:
+        seen = (n_det >= 1) & after
+        missed = (n_det == 0) & (n_mis >= min_missed) & after
     tau = times[None, :] - t_img[:, None]
     lo = np.where(seen, tau, 0.0).max(axis=1)
     hi = np.where(missed & (tau > lo[:, None]), tau, np.inf).min(axis=1)
@@ -139,14 +185,15 @@ def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path]
     stats = {"records": len(recs), "masks_looked_at": int(looked.sum()),
              "seen_then_missed": int((looked & np.isfinite(hi) & (lo > 0)).sum()),
              "missed_at_first_look": int((looked & np.isfinite(hi) & (lo == 0)).sum()),
-             "still_seen": int((looked & ~np.isfinite(hi)).sum()), "min_missed": int(min_missed),
+             "still_seen": int((looked & ~np.isfinite(hi)).sum()), "rule": rule,
+             **({"min_llr": float(min_llr)} if rule == "llr" else {}), "min_missed": int(min_missed),
              "min_inside": float(min_inside), "object_points": int(object_point.sum()), "points": int(obs.num_points)}
     return MaskBounds(bounds, n_masks, len(groups), stats)
 
 
 def run_adapt(checkpoint: str | Path, map_dir: str | Path, dataset: str | Path, logs: Sequence[str | Path],
               out: str | Path, cfg: dict[str, Any] | None = None, min_missed: int = 2, min_inside: float = 0.5,
-              device: str | None = None,
+              rule: str = "llr", min_llr: float = MIN_LLR, device: str | None = None,
               progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Bounds from the map's evidence, then ``persistence.vis.adapt``; returns a summary."""
     from presist.mapping.dataset import load
@@ -159,7 +206,7 @@ def run_adapt(checkpoint: str | Path, map_dir: str | Path, dataset: str | Path, 
     t0 = time.perf_counter()
     ds = load(dataset, tracks=False)  # the ground truth is never opened
     pmap = PersistentMap.load(map_dir)
-    mb = evidence_bounds(pmap, ds, logs, min_missed, min_inside, log)
+    mb = evidence_bounds(pmap, ds, logs, min_missed, min_inside, log, rule=rule, min_llr=min_llr)
     log(f"vis adapt: {len(mb.bounds)} of {mb.masks} map masks looked at by {mb.stats.get('records', 0)} queries: "
         f"{mb.stats.get('seen_then_missed', 0)} seen then missed, {mb.stats.get('missed_at_first_look', 0)} missed "
         f"at the first look, {mb.stats.get('still_seen', 0)} still seen (right-censored)")
@@ -219,9 +266,16 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     a.add_argument("--min-inside", type=float, default=0.5, metavar="F",
                    help="an object's points are inside some instance mask in at least this share of their map "
                         "observations (default 0.5; background points seen through a mask's edge are not)")
+    a.add_argument("--rule", choices=RULES, default="llr",
+                   help="when a query sees or misses an object: llr (default) = the summed log-likelihood ratio of "
+                        "its points' outcomes under the detection model is >= --min-llr (seen) or <= minus that "
+                        "(missed); count = one detected point sees it, none detected misses it")
+    a.add_argument("--min-llr", type=float, default=MIN_LLR, metavar="X",
+                   help=f"evidence a query needs to see or miss an object, rule llr (default {MIN_LLR:g}: a "
+                        "likelihood ratio of about 150 : 1)")
     a.add_argument("--min-missed", type=int, default=2, metavar="N",
-                   help="a query misses an object when none of its points was detected and at least N were "
-                        "searched (default 2)")
+                   help="a query misses an object only when at least N of its points were searched and missed "
+                        "(and, rule count, none was detected; default 2)")
     from presist.persistence.vis.adapt import AdaptConfig
 
     d = AdaptConfig()
@@ -259,7 +313,8 @@ def run(args: argparse.Namespace) -> int:
            if getattr(args, k, None) is not None}
     try:
         info = run_adapt(args.checkpoint, args.map_dir, args.dataset, args.evidence, args.out, cfg,
-                         min_missed=args.min_missed, min_inside=args.min_inside, device=args.device,
+                         min_missed=args.min_missed, min_inside=args.min_inside, rule=args.rule,
+                         min_llr=args.min_llr, device=args.device,
                          progress=not args.no_progress)
     except (VisError, DatasetError, MapError, EvidenceError, ValueError, OSError) as e:
         print(f"presist vis adapt: error: {e}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """How often the censored lifetimes ``presist vis adapt`` derives from a map's evidence hold (measuring only).
 
-``vis adapt`` reads no ground truth; this script does, to check its input: for every mask the
-evidence bounds (``reloc.vis_adapt.evidence_bounds``, the same rule and defaults), the object's
+``vis adapt`` reads no ground truth; this script does, to check its input: for every mask and
+each rule of ``--rules`` (``count``, ``llr`` or ``llr:MIN_LLR``; default: both rules, the first
+is the per-context table) the evidence bounds (``reloc.vis_adapt.evidence_bounds``, its defaults otherwise), the object's
 true remaining life from tracks.jsonl (``removed`` minus the map image's time; never removed:
 infinite), per context: how many bounds are interval- and right-censored and how many hold
 (``lo < T <= hi``; right-censored: ``T > lo``); an interval bound fails *late* when the object had
@@ -9,7 +10,8 @@ left before the last query that "saw" it (a detection after it left: a false mat
 look-alike restocked in its slot, points that are not the object's), *early* when it was still
 there at the first miss (an occlusion, a viewpoint the descriptors did not survive).
 
-    python scripts/check_vis_bounds.py MAPDIR DATASET --evidence LOG [LOG ...] [--out docs/results/vis/bounds.json]
+    python scripts/check_vis_bounds.py MAPDIR DATASET --evidence LOG [LOG ...] [--rules llr count llr:2 ...]
+        [--out docs/results/vis/bounds.json]
 """
 from __future__ import annotations
 
@@ -30,14 +32,32 @@ import provenance  # noqa: E402
 KEYS = ("interval", "interval_ok", "interval_late", "interval_early", "right", "right_ok")
 
 
-def check(map_dir: str, dataset: str, logs: list[str]) -> dict[str, Any]:
+def parse_rule(text: str) -> dict[str, Any]:
+    """``count`` / ``llr`` / ``llr:X`` -> evidence_bounds keywords."""
+    from presist.reloc.vis_adapt import MIN_LLR, RULES
+
+    rule, _, x = text.partition(":")
+    if rule not in RULES or (x and rule != "llr"):
+        raise SystemExit(f"--rules: expected one of {RULES} or llr:MIN_LLR, got {text!r}")
+    return {"rule": rule, **({"min_llr": float(x) if x else MIN_LLR} if rule == "llr" else {})}
+
+
+def check(map_dir: str, dataset: str, logs: list[str], rules: list[str] | None = None) -> dict[str, Any]:
+    """Per rule (the first is also the document's top level): per context the counts of KEYS."""
     from presist.mapping.dataset import load
     from presist.mapping.persistent_map import PersistentMap
-    from presist.reloc.vis_adapt import evidence_bounds
 
     ds = load(dataset)
     pmap = PersistentMap.load(map_dir)
-    b = evidence_bounds(pmap, ds, logs, log=lambda s: None)
+    rules = rules or ["llr", "count"]
+    per = {r: _check_one(pmap, ds, dataset, logs, parse_rule(r)) for r in rules}
+    return {**per[rules[0]], "rule": rules[0], "rules": per}
+
+
+def _check_one(pmap: Any, ds: Any, dataset: str, logs: list[str], kw: dict[str, Any]) -> dict[str, Any]:
+    from presist.reloc.vis_adapt import evidence_bounds
+
+    b = evidence_bounds(pmap, ds, logs, log=lambda s: None, **kw)
     tracks = {}
     with open(Path(dataset) / "tracks.jsonl") as f:
         for line in f:
@@ -68,11 +88,43 @@ def check(map_dir: str, dataset: str, logs: list[str]) -> dict[str, Any]:
             "masks": b.masks, "masks_bounded": len(b.bounds)}
 
 
-def markdown(doc: dict[str, Any]) -> str:
-    def pct(a: int, n: int) -> str:
-        return "—" if not n else f"{100 * a / n:.0f} %"
+def _pct(a: int, n: int) -> str:
+    return "—" if not n else f"{100 * a / n:.0f} %"
 
-    lines = ["| context | interval-censored | hold | fail late (seen after it left) | fail early | right-censored | hold |",
+
+SHORT = ("shopper", "hand", "cart", "parked", "promo")  # lives of minutes to hours: the contexts vis adapt lengthened
+
+
+def rules_markdown(doc: dict[str, Any]) -> str:
+    """One line per rule: how many bounds it gives and how often they hold, all and the short-lived contexts."""
+    from presist.reloc.vis_adapt import MIN_LLR
+
+    lines = ["| rule | interval-censored | hold | fail late | fail early | right-censored | hold | all bounds hold | "
+             "short-lived contexts' bounds hold |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in doc["rules"].items():
+        tot: Counter = Counter()
+        short: Counter = Counter()
+        for ctx, c in r["contexts"].items():
+            tot.update(c)
+            if ctx in SHORT:
+                short.update(c)
+        n, ok = tot["interval"] + tot["right"], tot["interval_ok"] + tot["right_ok"]
+        ns, oks = short["interval"] + short["right"], short["interval_ok"] + short["right_ok"]
+        st = r.get("bounds_stats", {})
+        desc = ("`count`: one detected point sees it" if st.get("rule") == "count" else
+                f"`llr`, min_llr {st.get('min_llr', 0):g}" + (" (the default)" if st.get("min_llr") == MIN_LLR else ""))
+        lines.append(f"| {desc} | {tot['interval']} | {_pct(tot['interval_ok'], tot['interval'])} | "
+                     f"{_pct(tot['interval_late'], tot['interval'])} | {_pct(tot['interval_early'], tot['interval'])} | "
+                     f"{tot['right']} | {_pct(tot['right_ok'], tot['right'])} | {_pct(ok, n)} of {n} | "
+                     f"{_pct(oks, ns)} of {ns} |")
+    return "\n".join(lines)
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    pct = _pct
+    st = doc.get("bounds_stats", {})
+    rule = st.get("rule", "count") + (f", min_llr {st['min_llr']:g}" if "min_llr" in st else "")
+    lines = [f"Rule `{rule}`, per context:", "", "| context | interval-censored | hold | fail late (seen after it left) | fail early | right-censored | hold |",
              "|---|---|---|---|---|---|---|"]
     tot: Counter = Counter()
     for ctx, c in doc["contexts"].items():
@@ -83,6 +135,8 @@ def markdown(doc: dict[str, Any]) -> str:
     lines.append(f"| **all** | {tot['interval']} | {pct(tot['interval_ok'], tot['interval'])} | "
                  f"{pct(tot['interval_late'], tot['interval'])} | {pct(tot['interval_early'], tot['interval'])} | "
                  f"{tot['right']} | {pct(tot['right_ok'], tot['right'])} |")
+    if len(doc.get("rules", {})) > 1:
+        lines += ["", "Every rule measured:", "", rules_markdown(doc)]
     return "\n".join(lines)
 
 
@@ -91,10 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("map_dir")
     ap.add_argument("dataset")
     ap.add_argument("--evidence", nargs="+", required=True, metavar="LOG")
+    ap.add_argument("--rules", nargs="+", metavar="RULE",
+                    help="count, llr or llr:MIN_LLR (vis adapt --rule / --min-llr); default: llr count")
     ap.add_argument("--out", metavar="FILE.json")
     args = ap.parse_args(argv)
     run = provenance.run_info(None if argv is None else [sys.argv[0], *argv])
-    doc = check(args.map_dir, args.dataset, args.evidence)
+    doc = check(args.map_dir, args.dataset, args.evidence, args.rules)
     print(markdown(doc))
     if args.out:
         provenance.write_json(args.out, {"run": provenance.finish(run), **doc})

@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--other", nargs="*", default=[], metavar="NAME=CKPT", help="more models to evaluate (references)")
     ap.add_argument("--adapt-seeds", type=int, nargs="*", help="adapt seed per --base (default 0, 1, ...)")
     ap.add_argument("--adapt", nargs="*", default=[], metavar="KEY=VALUE", help="presist vis adapt options (AdaptConfig)")
+    ap.add_argument("--rule", default="llr", help="vis adapt --rule: when a query sees or misses an object (llr, count)")
+    ap.add_argument("--min-llr", type=float, help="vis adapt --min-llr (default: its own)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", metavar="FILE.json")
     args = ap.parse_args(argv)
@@ -144,6 +146,10 @@ def main(argv: list[str] | None = None) -> int:
         (work / d).mkdir(parents=True, exist_ok=True)
     bases, truths, others = _pairs(args.base), _pairs(args.truth), _pairs(args.other)
     adapt_seeds = args.adapt_seeds if args.adapt_seeds else list(range(len(bases)))
+    from presist.reloc.vis_adapt import MIN_LLR
+
+    bounds_kw: dict[str, Any] = {"rule": args.rule, **({"min_llr": args.min_llr if args.min_llr is not None else MIN_LLR}
+                                                       if args.rule == "llr" else {})}
     acfg: dict[str, Any] = {}
     for kv in args.adapt:
         k, v = kv.split("=", 1)
@@ -177,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         d = deploy(name, ckpt, evidence=True)
         models[name] = {"role": "base", "checkpoint": str(Path(ckpt).resolve()), **d}
         adapted = work / "models" / f"{name}+adapt.pt"
-        info = run_adapt(ckpt, d["map"], ds_dir, [d["evidence"]], adapted, {**acfg, "seed": aseed}, progress=False)
+        info = run_adapt(ckpt, d["map"], ds_dir, [d["evidence"]], adapted, {**acfg, "seed": aseed}, progress=False,
+                         **bounds_kw)
         da = deploy(f"{name}+adapt", str(adapted))
         models[f"{name}+adapt"] = {"role": "adapted", "checkpoint": str(adapted), "base": name, "adapt_seed": aseed,
                                    "adapt": {k: info[k] for k in ("epochs_run", "best_epoch", "val_loss", "val_loss_base",
@@ -236,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
            "models": out_models, "references": refs_out, "eval_config": ev.get("config"), "eval_queries": ev.get("queries"),
            "contexts": ctx["contexts"], "contexts_overall": ctx["overall"], "contexts_truth": ctx["truth"],
            "contexts_masks": ctx["masks"], "contexts_sources": [n for n in names if n != "oracle"],
-           "adapt_config": acfg}
+           "adapt_config": acfg, "bounds_rule": bounds_kw}
     for name, m in out_models.items():
         e = m["eval"]
         print(f"{name:24s} {m['role']:8s} Brier {e['brier']:.4f}  MAE {e['mae']:.3f}  B-Acc {e['bacc']:.3f}  "

@@ -1,5 +1,5 @@
 """`presist vis adapt` on the tiny store's map and a real evidence log: the censored bounds follow
-the module's rule (checked against a plain loop over the log), no ground truth is read (the
+the module's rules (count and llr, each checked against a plain loop over the log), no ground truth is read (the
 dataset copy has no tracks.jsonl), the fit moves the model toward the evidence, resumes exactly,
 and the card says what it was adapted on. The censored likelihood against the Weibull closed form."""
 from __future__ import annotations
@@ -36,8 +36,26 @@ def deployed(tmp_path_factory):
     return root, blind, mapdir, log, base
 
 
+def _mask_points(pmap, ds):
+    """Per (image, mask id): the point ids the module's rule takes as the object's (plain loops)."""
+    from presist.mapping.association import observations_from_reconstruction, sample_masks
+
+    names = [im.name for im in ds.by_role("map")]
+    obs = observations_from_reconstruction(pmap.reconstruction, None, names)
+    mids = sample_masks(obs.image_idx, obs.xy, [ds.load_mask(n) for n in names])
+    out = {}
+    for i, name in enumerate(names):
+        for mid in np.unique(mids[(obs.image_idx == i) & (mids > 0)]).tolist():
+            pts = set()
+            for p in np.unique(obs.point_idx[(obs.image_idx == i) & (mids == mid)]).tolist():
+                if (mids[obs.point_idx == p] > 0).mean() >= 0.5:
+                    pts.add(int(obs.point_ids[p]))
+            out[(name, int(mid))] = pts
+    return out
+
+
 def test_bounds_follow_the_rule(deployed) -> None:
-    """Every bound, recomputed with a plain loop over the log's records from the same mask points."""
+    """Every bound of rule count, recomputed with a plain loop over the log's records from the same mask points."""
     from presist.mapping.association import observations_from_reconstruction, sample_masks
     from presist.mapping.dataset import load
     from presist.mapping.persistent_map import PersistentMap
@@ -46,8 +64,8 @@ def test_bounds_follow_the_rule(deployed) -> None:
 
     root, blind, mapdir, log, _ = deployed
     ds, pmap = load(blind, tracks=False), PersistentMap.load(mapdir)
-    mb = evidence_bounds(pmap, ds, [log], min_missed=2, min_inside=0.5, log=lambda s: None)
-    assert mb.bounds and mb.n_interval > 0 and mb.n_right > 0
+    mb = evidence_bounds(pmap, ds, [log], min_missed=2, min_inside=0.5, log=lambda s: None, rule="count")
+    assert mb.bounds and mb.n_interval > 0 and mb.n_right > 0 and mb.stats["rule"] == "count"
     names = [im.name for im in ds.by_role("map")]
     obs = observations_from_reconstruction(pmap.reconstruction, None, names)
     mids = sample_masks(obs.image_idx, obs.xy, [ds.load_mask(n) for n in names])
@@ -68,6 +86,74 @@ def test_bounds_follow_the_rule(deployed) -> None:
         assert lo == pytest.approx(want_lo) and hi == pytest.approx(min(missed, default=np.inf)), (name, mid)
         checked += 1
     assert checked == min(40, len(mb.bounds))
+
+
+@pytest.mark.parametrize("min_llr", [1.0, 5.0])
+def test_llr_bounds_follow_the_rule(deployed, min_llr) -> None:
+    """Rule llr (the default), recomputed per mask with a plain loop: a query sees the object when the
+    summed ln L1/L0 of its points' outcomes (from each record's P_M, P_F) is >= min_llr, misses it
+    when <= -min_llr with at least 2 of its points missed; every mask that some query saw or missed
+    has its bound and no other."""
+    import math
+
+    from presist.mapping.dataset import load
+    from presist.mapping.persistent_map import PersistentMap
+    from presist.reloc.evidence import read_log
+    from presist.reloc.vis_adapt import evidence_bounds
+
+    root, blind, mapdir, log, _ = deployed
+    ds, pmap = load(blind, tracks=False), PersistentMap.load(mapdir)
+    mb = evidence_bounds(pmap, ds, [log], min_llr=min_llr, log=lambda s: None)
+    assert mb.stats["rule"] == "llr" and mb.stats["min_llr"] == min_llr
+    recs = [r for r in read_log(log).records if r["detected"] or r["missed"]]
+    want = {}
+    for (name, mid), pts in _mask_points(pmap, ds).items():
+        t0 = ds.image(name).time
+        seen, missed = [], []
+        for r in recs:
+            if r["time"] <= t0:
+                continue
+            s, n_mis = 0.0, 0
+            for j, p in enumerate(r["detected"]):
+                if p in pts:
+                    pf = r["p_false_detected"][j] if "p_false_detected" in r else r["p_false"]
+                    s += math.log((1 - r["p_miss_detected"][j]) / pf)
+            for j, p in enumerate(r["missed"]):
+                if p in pts:
+                    pf = r["p_false_missed"][j] if "p_false_missed" in r else r["p_false"]
+                    s += math.log(r["p_miss_missed"][j] / (1 - pf))
+                    n_mis += 1
+            if s >= min_llr:
+                seen.append(r["time"] - t0)
+            elif s <= -min_llr and n_mis >= 2:
+                missed.append(r["time"] - t0)
+        if seen or missed:
+            lo = max(seen, default=0.0)
+            want[(name, mid)] = (lo, min((t for t in missed if t > lo), default=np.inf))
+    assert want and set(mb.bounds) == set(want)
+    for key, (lo, hi) in want.items():
+        assert mb.bounds[key] == pytest.approx((lo, hi)), key
+    # A larger threshold asks for more evidence: never more masks with a bound.
+    assert len(evidence_bounds(pmap, ds, [log], min_llr=2 * min_llr, log=lambda s: None).bounds) <= len(want)
+
+
+def test_record_llr_and_bad_rules(deployed) -> None:
+    from presist.mapping.dataset import load
+    from presist.mapping.persistent_map import PersistentMap
+    from presist.reloc.vis_adapt import evidence_bounds, record_llr
+
+    rec = {"detected": [1, 2], "missed": [3], "p_miss_detected": [0.2, 0.5], "p_miss_missed": [0.2],
+           "p_false": 0.1, "p_false_detected": [0.1, 0.25], "p_false_missed": [0.1]}
+    d, m = record_llr(rec)
+    assert d == pytest.approx(np.log([0.8 / 0.1, 0.5 / 0.25])) and m == pytest.approx(np.log([0.2 / 0.9]))
+    del rec["p_false_detected"], rec["p_false_missed"]  # a version-1 record: one P_F for all its observations
+    d, m = record_llr(rec)
+    assert d == pytest.approx(np.log([8.0, 5.0])) and m == pytest.approx(np.log([0.2 / 0.9]))
+    root, blind, mapdir, log, _ = deployed
+    ds, pmap = load(blind, tracks=False), PersistentMap.load(mapdir)
+    for kw in ({"rule": "any"}, {"min_llr": 0.0}):
+        with pytest.raises(ValueError, match="rule must be one of"):
+            evidence_bounds(pmap, ds, [log], log=lambda s: None, **kw)
 
 
 def test_adapt_fits_the_evidence_resumes_and_writes_its_card(deployed, tmp_path, capsys) -> None:
