@@ -45,8 +45,8 @@ if TYPE_CHECKING:
     from presist.mapping.dataset import Dataset
     from presist.mapping.persistent_map import PersistentMap
 
-__all__ = ["MIN_LLR", "RULES", "MaskBounds", "add_arguments", "add_parser", "evidence_bounds", "main", "record_llr",
-           "run", "run_adapt"]
+__all__ = ["MIN_LLR", "RULES", "MaskBounds", "add_arguments", "add_parser", "evidence_bounds", "main", "parse_rule",
+           "record_llr", "rule_text", "run", "run_adapt"]
 
 
 @dataclass
@@ -86,6 +86,22 @@ def _records(pmap: PersistentMap, logs: Sequence[str | Path]) -> list[dict[str, 
 
 RULES = ("llr", "count")
 MIN_LLR = 5.0  # a likelihood ratio of e^5 (about 150 : 1) either way: docs/vis-adapt.md, the bounds table
+
+
+def parse_rule(text: str) -> dict[str, Any]:
+    """``count`` / ``llr`` / ``llr:X`` (the scripts' short form) -> evidence_bounds' keywords."""
+    rule, sep, x = text.partition(":")
+    try:
+        if rule not in RULES or (sep and rule != "llr"):
+            raise ValueError
+        return {"rule": rule, **({"min_llr": float(x) if x else MIN_LLR} if rule == "llr" else {})}
+    except ValueError:
+        raise ValueError(f"a bounds rule is one of {RULES} or llr:MIN_LLR (e.g. llr:10), got {text!r}") from None
+
+
+def rule_text(kw: dict[str, Any]) -> str:
+    """The short form of evidence_bounds' rule keywords (``count``, ``llr:5``)."""
+    return "count" if kw.get("rule") == "count" else f"llr:{kw.get('min_llr', MIN_LLR):g}"
 
 
 def record_llr(rec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:

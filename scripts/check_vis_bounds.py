@@ -32,16 +32,6 @@ import provenance  # noqa: E402
 KEYS = ("interval", "interval_ok", "interval_late", "interval_early", "right", "right_ok")
 
 
-def parse_rule(text: str) -> dict[str, Any]:
-    """``count`` / ``llr`` / ``llr:X`` -> evidence_bounds keywords."""
-    from presist.reloc.vis_adapt import MIN_LLR, RULES
-
-    rule, _, x = text.partition(":")
-    if rule not in RULES or (x and rule != "llr"):
-        raise SystemExit(f"--rules: expected one of {RULES} or llr:MIN_LLR, got {text!r}")
-    return {"rule": rule, **({"min_llr": float(x) if x else MIN_LLR} if rule == "llr" else {})}
-
-
 def check(map_dir: str, dataset: str, logs: list[str], rules: list[str] | None = None) -> dict[str, Any]:
     """Per rule (the first is also the document's top level): per context the counts of KEYS."""
     from presist.mapping.dataset import load
@@ -49,8 +39,14 @@ def check(map_dir: str, dataset: str, logs: list[str], rules: list[str] | None =
 
     ds = load(dataset)
     pmap = PersistentMap.load(map_dir)
+    from presist.reloc.vis_adapt import parse_rule
+
     rules = rules or ["llr", "count"]
-    per = {r: _check_one(pmap, ds, dataset, logs, parse_rule(r)) for r in rules}
+    try:
+        kws = {r: parse_rule(r) for r in rules}
+    except ValueError as e:
+        raise SystemExit(f"--rules: {e}") from None
+    per = {r: _check_one(pmap, ds, dataset, logs, kw) for r, kw in kws.items()}
     return {**per[rules[0]], "rule": rules[0], "rules": per}
 
 

@@ -406,6 +406,16 @@ def vis_bounds(ctx: Ctx, args: list[str]) -> str:
     return _script("check_vis_bounds").markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
 
 
+@block("vis-bounds-rules", "FILE (default results/vis/bounds.json): the rules table of scripts/check_vis_bounds.py --out")
+def vis_bounds_rules(ctx: Ctx, args: list[str]) -> str:
+    path = DOCS / (args[0] if args else "results/vis/bounds.json")
+    if not path.exists():
+        return missing(ctx, path, "python scripts/check_vis_bounds.py MAPDIR DATASET --evidence LOG --rules llr count ... "
+                                  f"--out {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("check_vis_bounds").rules_markdown(doc) + "\n\n" + measured(ctx, doc.get("run"), [path])
+
+
 @block("vis-training", "FILE (default results/vis/training.json): scripts/vis_training.py --out")
 def vis_training(ctx: Ctx, args: list[str]) -> str:
     path = DOCS / (args[0] if args else "results/vis/training.json")

@@ -8,7 +8,8 @@ query features and the ``none`` / ``existence`` rows are reused), for every chec
    the inlier ratio's share of the achievable gain ``(model - none) / (existence - none)``;
 2. ``--base NAME=CKPT``: also deployed with the evidence loop (``localize --update --evidence``)
    and then ``presist vis adapt``-ed on that map's own evidence (seed ``--adapt-seeds``, one per
-   base, in order), giving ``NAME+adapt``, evaluated the same way;
+   base, in order), once per bounds rule of ``--adapt-rules`` (default: ``llr``, vis adapt's
+   default), giving ``NAME+adapt`` (the first rule) and ``NAME+adapt:RULE``, evaluated the same way;
 3. ``presist eval`` of all their priors files (with ``table``, ``oracle-context`` and ``oracle``
    on the same masks) and the per-context check against the true remaining life
    (``scripts/eval_vis_contexts.py --truth-priors``).
@@ -18,7 +19,7 @@ run file docs/vis.md renders): per model its role, card, Brier / MAE / B-Acc, me
 iterations and gain shares; per context the median q25s and errors.
 
     python scripts/eval_vis_adapt.py DEMO --work W --base base0=A.pt base1=B.pt --truth truth0=C.pt truth1=D.pt
-        [--adapt-seeds 0 1] [--out docs/results/vis/adapt.json]
+        [--adapt-seeds 0 1] [--adapt-rules llr count] [--out docs/results/vis/adapt.json]
 """
 from __future__ import annotations
 
@@ -61,8 +62,16 @@ def _spread(vals: list[float]) -> str:
     return f"{np.mean(v):.4g} ± {(max(v) - min(v)) / 2:.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
+def _role(m: dict[str, Any]) -> str:
+    """The role's text; an adapted model's with its bounds rule (runs before rules name none: count)."""
+    text = ROLE_TEXT.get(m["role"], m["role"])
+    if m["role"] == "adapted":
+        text += f" (rule `{m.get('bounds_rule') or 'count'}`)"
+    return text
+
+
 def markdown(doc: dict[str, Any]) -> str:
-    """The models' table, then mean ± half-range per role over their seeds, then the references."""
+    """The models' table, then mean ± half-range per role (and rule) over their seeds, then the references."""
     def pct(v: float | None) -> str:
         return "—" if v is None else f"{100 * v:.1f}"
 
@@ -72,15 +81,15 @@ def markdown(doc: dict[str, Any]) -> str:
     for name, m in doc["models"].items():
         e = m["eval"]
         seed = m.get("adapt_seed") if m["role"] == "adapted" else m.get("train_seed")
-        lines.append(f"| `{name}` | {ROLE_TEXT.get(m['role'], m['role'])} | {', '.join(m['labels'])} | {seed} | "
+        lines.append(f"| `{name}` | {_role(m)} | {', '.join(m['labels'])} | {seed} | "
                      f"{e['brier']:.4f} | {e['mae']:.3f} ± {e['mae_sd']:.3f} | {e['bacc']:.3f} ± {e['bacc_sd']:.3f} | "
                      f"{pct(m['inlier_ratio'])} | {pct(m['share_inliers'])} % |")
-        by_role.setdefault(m["role"], []).append(m)
+        by_role.setdefault(_role(m), []).append(m)
     lines += ["", "Mean ± half the range over the seeds:", "",
               "| role | models | Brier ↓ | MAE ↓ | B-Acc ↑ | inliers % | share of the achievable gain % |",
               "|---|---|---|---|---|---|---|"]
     for role, ms in by_role.items():
-        lines.append(f"| {ROLE_TEXT.get(role, role)} | {len(ms)} | {_spread([m['eval']['brier'] for m in ms])} | "
+        lines.append(f"| {role} | {len(ms)} | {_spread([m['eval']['brier'] for m in ms])} | "
                      f"{_spread([m['eval']['mae'] for m in ms])} | {_spread([m['eval']['bacc'] for m in ms])} | "
                      f"{_spread([100 * m['inlier_ratio'] for m in ms if m['inlier_ratio'] is not None])} | "
                      f"{_spread([100 * m['share_inliers'] for m in ms if m['share_inliers'] is not None])} |")
@@ -113,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--other", nargs="*", default=[], metavar="NAME=CKPT", help="more models to evaluate (references)")
     ap.add_argument("--adapt-seeds", type=int, nargs="*", help="adapt seed per --base (default 0, 1, ...)")
     ap.add_argument("--adapt", nargs="*", default=[], metavar="KEY=VALUE", help="presist vis adapt options (AdaptConfig)")
-    ap.add_argument("--rule", default="llr", help="vis adapt --rule: when a query sees or misses an object (llr, count)")
-    ap.add_argument("--min-llr", type=float, help="vis adapt --min-llr (default: its own)")
+    ap.add_argument("--adapt-rules", nargs="*", metavar="RULE",
+                    help="vis adapt's bounds rules (llr, its default; llr:MIN_LLR; count): every base is adapted "
+                         "once per rule, NAME+adapt with the first, NAME+adapt:RULE with the others (default: llr)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", metavar="FILE.json")
     args = ap.parse_args(argv)
@@ -146,10 +156,15 @@ def main(argv: list[str] | None = None) -> int:
         (work / d).mkdir(parents=True, exist_ok=True)
     bases, truths, others = _pairs(args.base), _pairs(args.truth), _pairs(args.other)
     adapt_seeds = args.adapt_seeds if args.adapt_seeds else list(range(len(bases)))
-    from presist.reloc.vis_adapt import MIN_LLR
+    from presist.reloc.vis_adapt import parse_rule, rule_text
 
-    bounds_kw: dict[str, Any] = {"rule": args.rule, **({"min_llr": args.min_llr if args.min_llr is not None else MIN_LLR}
-                                                       if args.rule == "llr" else {})}
+    rules = args.adapt_rules if args.adapt_rules else ["llr"]
+    if len(adapt_seeds) != len(bases):
+        raise SystemExit(f"--adapt-seeds takes one seed per --base ({len(bases)})")
+    try:
+        bounds_kws = [parse_rule(r) for r in rules]
+    except ValueError as e:
+        raise SystemExit(f"--adapt-rules: {e}") from None
     acfg: dict[str, Any] = {}
     for kv in args.adapt:
         k, v = kv.split("=", 1)
@@ -182,13 +197,17 @@ def main(argv: list[str] | None = None) -> int:
     for (name, ckpt), aseed in zip(bases.items(), adapt_seeds):
         d = deploy(name, ckpt, evidence=True)
         models[name] = {"role": "base", "checkpoint": str(Path(ckpt).resolve()), **d}
-        adapted = work / "models" / f"{name}+adapt.pt"
-        info = run_adapt(ckpt, d["map"], ds_dir, [d["evidence"]], adapted, {**acfg, "seed": aseed}, progress=False,
-                         **bounds_kw)
-        da = deploy(f"{name}+adapt", str(adapted))
-        models[f"{name}+adapt"] = {"role": "adapted", "checkpoint": str(adapted), "base": name, "adapt_seed": aseed,
-                                   "adapt": {k: info[k] for k in ("epochs_run", "best_epoch", "val_loss", "val_loss_base",
-                                                                  "masks_interval", "masks_right", "masks")}, **da}
+        for i, bounds_kw in enumerate(bounds_kws):
+            # The first rule's model is NAME+adapt, the others' NAME+adapt:RULE (same base, map, log and seed).
+            aname = f"{name}+adapt" + ("" if i == 0 else f":{rule_text(bounds_kw)}")
+            adapted = work / "models" / f"{aname}.pt"
+            info = run_adapt(ckpt, d["map"], ds_dir, [d["evidence"]], adapted, {**acfg, "seed": aseed}, progress=False,
+                             **bounds_kw)
+            da = deploy(aname, str(adapted))
+            models[aname] = {"role": "adapted", "checkpoint": str(adapted), "base": name, "adapt_seed": aseed,
+                             "bounds_rule": rule_text(bounds_kw),
+                             "adapt": {k: info[k] for k in ("epochs_run", "best_epoch", "val_loss", "val_loss_base",
+                                                            "masks_interval", "masks_right", "masks")}, **da}
     for role, group in (("truth", truths), ("other", others)):
         for name, ckpt in group.items():
             models[name] = {"role": role, "checkpoint": str(Path(ckpt).resolve()), **deploy(name, ckpt)}
@@ -227,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         ge = gain.get(f"{name}+evidence", {})
         out_models[name] = {
             "role": m["role"], "base": m.get("base"), "adapt_seed": m.get("adapt_seed"), "adapt": m.get("adapt"),
+            "bounds_rule": m.get("bounds_rule"),
             "card": card_of(doc).get("summary"), "labels": sorted(card_of(doc).get("labels", {})),
             "train_seed": (doc.get("train_config") or {}).get("seed"),
             "eval": {k: s.get(k) for k in ("mae", "mae_sd", "bacc", "bacc_sd", "brier")},
@@ -243,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
            "models": out_models, "references": refs_out, "eval_config": ev.get("config"), "eval_queries": ev.get("queries"),
            "contexts": ctx["contexts"], "contexts_overall": ctx["overall"], "contexts_truth": ctx["truth"],
            "contexts_masks": ctx["masks"], "contexts_sources": [n for n in names if n != "oracle"],
-           "adapt_config": acfg, "bounds_rule": bounds_kw}
+           "adapt_config": acfg}
     for name, m in out_models.items():
         e = m["eval"]
         print(f"{name:24s} {m['role']:8s} Brier {e['brier']:.4f}  MAE {e['mae']:.3f}  B-Acc {e['bacc']:.3f}  "

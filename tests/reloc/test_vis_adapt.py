@@ -222,3 +222,15 @@ def test_censored_nll_is_the_weibull_likelihood() -> None:
     val = blocked_split(100, 0.2, 5, seed=0)
     runs = np.flatnonzero(np.diff(np.r_[0, val.astype(int), 0]) == 1)
     assert val.sum() == 20 and len(runs) <= 5
+
+
+def test_rule_short_form() -> None:
+    """The scripts' short form of a rule (check_vis_bounds.py --rules, eval_vis_adapt.py --adapt-rules)."""
+    from presist.reloc.vis_adapt import MIN_LLR, parse_rule, rule_text
+
+    assert parse_rule("llr") == {"rule": "llr", "min_llr": MIN_LLR} and parse_rule("count") == {"rule": "count"}
+    assert parse_rule("llr:10") == {"rule": "llr", "min_llr": 10.0}
+    assert [rule_text(parse_rule(t)) for t in ("llr", "llr:2.5", "count")] == [f"llr:{MIN_LLR:g}", "llr:2.5", "count"]
+    for bad in ("any", "count:3", "llr:x"):
+        with pytest.raises(ValueError, match="a bounds rule is one of"):
+            parse_rule(bad)
