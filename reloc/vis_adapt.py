@@ -17,7 +17,7 @@ per instance mask of a map image (image time t0):
   the query says nothing about it. A map point is a place, not an object: one detection is
   often a restocked look-alike in the slot or the background through a shopper's outline
   (inliers of departed points are common), one miss often an occlusion; the model's rates say
-  how much each outcome is worth. ``rule="count"`` (the first rule, kept to compare): seen when
+  how much each outcome is worth. ``rule="count"`` (kept to compare): seen when
   at least one of its points was detected, missed when none was and at least ``min_missed``
   were searched and missed;
 * ``lo`` = the last time it was seen, minus t0 (0 when no query saw it: the map image did);
