@@ -166,6 +166,7 @@ def test_adapt_fits_the_evidence_resumes_and_writes_its_card(deployed, tmp_path,
     assert hist[doc["adapt"]["best_epoch"]]["val_nll"] < hist[0]["val_nll"]  # closer to what the map saw
     card = doc["card"]
     assert card["adapted"]["masks_interval"] > 0 and card["adapted"]["evidence"][0]["path"] == str(log.resolve())
+    assert card["adapted"]["bounds"]["rule"] == "llr" and card["adapted"]["bounds"]["min_llr"] == 5.0  # the default
     assert [s["role"] for s in card["stores"]] == ["adapt"] and "adapted to" in card["summary"]
     assert doc["target_stats"] == load_checkpoint(base)["target_stats"]  # decodes like the base
     base_w, new_w = load_checkpoint(base)["model"], doc["model"]
@@ -192,6 +193,10 @@ def test_adapt_fits_the_evidence_resumes_and_writes_its_card(deployed, tmp_path,
     capsys.readouterr()
     assert cli.main(["priors", "vis", str(blind), "--checkpoint", str(out), "--out", str(tmp_path / "p.jsonl")]) == 0
     assert "adapted to" in capsys.readouterr().out
+    # The rule is an option, and the card says which one made the bounds.
+    out_c = tmp_path / "count.pt"
+    assert cli.main([*args[:8], str(out_c), "--rule", "count", *ADAPT]) == 0
+    assert load_checkpoint(out_c)["card"]["adapted"]["bounds"]["rule"] == "count"
     # A log of another map is refused by name.
     other = tmp_path / "other.jsonl"
     other.write_text(log.read_text().replace('"ids_sha1":"', '"ids_sha1":"x', 1))
