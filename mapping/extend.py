@@ -64,6 +64,7 @@ import numpy as np
 
 from presist.mapping.dataset import Dataset, ImageRecord, as_dataset, colmap_to_opencv_px, opencv_to_colmap_px
 from presist.mapping.point_priors import P_MISS_UNSEEN, PriorConfig
+from presist.persistence.filter import fold_session_looks
 
 if TYPE_CHECKING:
     import pycolmap
@@ -134,6 +135,20 @@ class ExtendConfig(PriorConfig):
     spatial_max_angle_deg: float = 60.0
     epipolar_px: float = 2.0
     min_tri_angle_deg: float = 1.5
+    # A new point needs this many session images: one matched in two views only is kept by no
+    # third, and most such points are wrong (repeated products along the shelf match along the
+    # epipolar line of a walk parallel to it; on the long store 17 % of query matches to such
+    # points were RANSAC inliers against 87 % for >= 10 views). ORB-SLAM culls a new map point
+    # that fewer than three keyframes observe, for the same reason.
+    min_track_length: int = 3
+    # How the session's looks at the old points enter their filters. "calibrated": each look
+    # (a detection or a miss of the guided search) with the likelihoods of the map's detection
+    # model (map.json detection_model, else the built-in calibration of presist calibrate: P_M by
+    # viewing angle and scale, P_F of finding a departed point's descriptor near its projection),
+    # and a session's looks at one point folded as correlated (the model's session_rho), like a
+    # query session in the evidence log (reloc.evidence.fold). "fixed": every look independent
+    # with p_miss / p_miss_unseen / p_false (P_F 0.05: about a quarter of the measured rate).
+    evidence: str = "calibrated"
     ba_iterations: int = 10
     seed: int = 0
     visibility: dict[str, Any] = field(default_factory=dict)  # mapping.visibility.VisibilityConfig overrides
@@ -141,6 +156,10 @@ class ExtendConfig(PriorConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_rates("p_miss_unseen")
+        if self.evidence not in ("calibrated", "fixed"):
+            raise ExtendError(f"evidence: choose calibrated or fixed, got {self.evidence!r}")
+        if int(self.min_track_length) != self.min_track_length or self.min_track_length < 2:
+            raise ExtendError(f"min_track_length: a whole number >= 2 (views of a new point), got {self.min_track_length}")
         if self.odometry not in ("auto", "off"):
             raise ExtendError(f"odometry: choose auto or off, got {self.odometry!r}")
         if not 0 < self.ratio <= 1:
@@ -171,6 +190,64 @@ class SessionImage:
     inliers: int = 0
     old_kp: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # keypoints on old points
     old_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # their map rows
+
+
+@dataclass
+class WalkDetector:
+    """The likelihoods of a session image's look at an old point (the guided search of step 2: a
+    keypoint with a close descriptor near the projection), from a detection model of
+    ``presist calibrate`` (``reloc.evidence.DetectionModel``'s fields: the query side's evidence
+    uses the same search and the same calibration): P(not found | present) by viewing angle and
+    scale to the nearest map view, P(found | departed), and the correlation of one session's
+    looks at a point."""
+
+    angle_edges: np.ndarray
+    scale_edges: np.ndarray
+    p_miss: np.ndarray  # (angle bins, scale bins)
+    p_false: float
+    session_rho: float
+    source: str
+
+    @classmethod
+    def of_map(cls, pmap: MaintainedMap) -> WalkDetector:
+        """The map's model (map.json ``detection_model``) over the built-in calibration."""
+        from importlib import resources
+
+        shipped = resources.files("presist.persistence") / "data" / "detection_model.json"
+        try:
+            doc = json.loads(shipped.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ExtendError(f"{shipped}: the built-in detection model is unreadable ({e}); reinstall presist") from None
+        own = pmap.meta.get("detection_model")
+        source = "built-in calibration"
+        if isinstance(own, dict):
+            doc = {**doc, **own}
+            source = "map.json detection_model"
+        try:
+            pm = np.clip(np.asarray(doc["p_miss"], dtype=np.float64), RATE_LO, RATE_HI)
+            a, sc = np.asarray(doc["angle_edges"], np.float64), np.asarray(doc["scale_edges"], np.float64)
+            if pm.ndim == 0:
+                pm, a, sc = pm.reshape(1, 1), np.array([0.0, np.inf]), np.array([1.0, np.inf])
+            if pm.shape != (len(a) - 1, len(sc) - 1):
+                raise ValueError(f"p_miss is {pm.shape}, the edges give {(len(a) - 1, len(sc) - 1)}")
+            rho = doc.get("session_rho")
+            return cls(a, sc, pm, float(np.clip(float(doc["p_false"]), RATE_LO, RATE_HI)),
+                       0.0 if rho is None else float(np.clip(float(rho), 0.0, 1.0)), source)
+        except (KeyError, TypeError, ValueError) as e:
+            where = Path(pmap.root or ".") / "map.json" if isinstance(own, dict) else shipped
+            raise ExtendError(f"{where}: detection model: {e} (write it with presist calibrate)") from None
+
+    def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        a = np.nan_to_num(np.asarray(angle_deg, dtype=np.float64), nan=1e9, posinf=1e9)
+        s = np.asarray(scale, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.nan_to_num(np.maximum(s, 1.0 / s), nan=1e9, posinf=1e9)  # farther or nearer alike
+        ai = np.clip(np.searchsorted(self.angle_edges, a, side="right") - 1, 0, len(self.angle_edges) - 2)
+        si = np.clip(np.searchsorted(self.scale_edges, s, side="right") - 1, 0, len(self.scale_edges) - 2)
+        return self.p_miss[ai, si]
+
+
+RATE_LO, RATE_HI = 1e-3, 0.999  # as the evidence log clips every rate
 
 
 # ----------------------------------------------------------------------------- checks
@@ -750,7 +827,7 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         ok = np.array([int(k) not in claimed[int(i)] and _reprojection_ok(imgs[int(i)], X3, int(k), cfg.max_error_px)
                        for i, k in zip(ii, kk)], dtype=bool)
         ii, kk = ii[ok], kk[ok]
-        if len(ii) >= 2 and _tri_angle_deg(X3, np.stack([centers[int(i)] for i in ii])) >= cfg.min_tri_angle_deg:
+        if len(ii) >= cfg.min_track_length and _tri_angle_deg(X3, np.stack([centers[int(i)] for i in ii])) >= cfg.min_tri_angle_deg:
             kept.append((X3, ii, kk))
 
     # ------------------------------------------------------------ the new model
@@ -800,6 +877,8 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     vconf = VisibilityConfig.from_dict(cfg.visibility)
     views = map_views(pmap.reconstruction, pmap.point_ids)
     miss_rows, miss_t = [], []
+    det_geo: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])  # (angle, scale) of each look, for the
+    miss_geo: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])  # detector's p_miss bins
     for i, s in enumerate(imgs):
         if i not in image_id:
             continue
@@ -810,6 +889,10 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         rows = np.flatnonzero(vis.expected & ~seen)
         miss_rows.append(rows)
         miss_t.append(np.full(rows.size, float(s.record.time)))
+        det_geo[0].append(vis.angle_deg[s.old_rows])
+        det_geo[1].append(vis.scale[s.old_rows])
+        miss_geo[0].append(vis.angle_deg[rows])
+        miss_geo[1].append(vis.scale[rows])
     bank = pmap.bank.copy()
     d_rows = np.concatenate(det_rows or [np.zeros(0, np.int64)])
     d_t = np.concatenate(det_t or [np.zeros(0)])
@@ -818,10 +901,22 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     all_rows = np.concatenate([d_rows, m_rows]).astype(np.int64)
     all_t = np.concatenate([d_t, m_t])
     all_det = np.r_[np.ones(d_rows.size, bool), np.zeros(m_rows.size, bool)]
-    all_pm = np.r_[np.full(d_rows.size, cfg.p_miss), np.full(m_rows.size, cfg.p_miss_unseen)]
-    order = np.lexsort((~all_det, all_t))  # time order, detections before misses at one time
-    if order.size:
-        bank.update(all_rows[order], all_det[order], all_t[order], all_pm[order], cfg.p_false)
+    evidence_info: dict[str, Any] = {"evidence": cfg.evidence}
+    if cfg.evidence == "calibrated":
+        det_a, det_s = np.concatenate(det_geo[0] or [np.zeros(0)]), np.concatenate(det_geo[1] or [np.zeros(0)])
+        mis_a, mis_s = np.concatenate(miss_geo[0] or [np.zeros(0)]), np.concatenate(miss_geo[1] or [np.zeros(0)])
+        rates = WalkDetector.of_map(pmap)
+        pm = rates.p_miss_at(np.r_[det_a, mis_a], np.r_[det_s, mis_s])
+        rows_u, t_u, pm_u, pf_u = fold_session_looks(all_rows, all_det, all_t, pm, rates.p_false, rates.session_rho)
+        if rows_u.size:
+            bank.update(rows_u, True, t_u, pm_u, pf_u)
+        evidence_info.update(detector=rates.source, p_false=rates.p_false, session_rho=rates.session_rho,
+                             points=int(rows_u.size))
+    else:
+        all_pm = np.r_[np.full(d_rows.size, cfg.p_miss), np.full(m_rows.size, cfg.p_miss_unseen)]
+        order = np.lexsort((~all_det, all_t))  # time order, detections before misses at one time
+        if order.size:
+            bank.update(all_rows[order], all_det[order], all_t[order], all_pm[order], cfg.p_false)
     timings["evidence_s"] = time.perf_counter() - t
 
     # ------------------------------------------------------------ the new points' priors and filters
@@ -866,7 +961,7 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         "misses": int(m_rows.size), "new_points": n_new,
         "new_points_with_prior": int(assoc.stats.get("points_with_prior", 0)) if n_new else 0,
         "odometry": None if odo is None else ("map images" if sim3_odo is map_from_odo else "session"),
-        "priors": prior_info, "bundle_adjustment": ba, "alignment": align, "notes": notes,
+        "priors": prior_info, "evidence": evidence_info, "bundle_adjustment": ba, "alignment": align, "notes": notes,
         "time_start": float(images[0].time), "time_end": float(images[-1].time),
         "config": asdict(cfg), "work": str(work.resolve()), "timings": timings,
     }

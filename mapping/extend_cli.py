@@ -32,9 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keyframes: register every N-th map image of the session (default 1: all)")
     parser.add_argument("--min-inliers", type=int, default=ExtendConfig.min_inliers,
                         help=f"2D-3D inliers to register an image by its features ({ExtendConfig.min_inliers})")
+    parser.add_argument("--min-track-length", type=int, default=ExtendConfig.min_track_length, metavar="N",
+                        help=f"session images a new point needs ({ExtendConfig.min_track_length}; two-view points are "
+                             "mostly wrong matches)")
+    parser.add_argument("--evidence", choices=("calibrated", "fixed"), default=ExtendConfig.evidence,
+                        help="the session's looks at old points: calibrated (the map's detection model, looks of the "
+                             "session folded as correlated; default) or fixed (each look independent, --p-miss-unseen)")
     parser.add_argument("--p-miss-unseen", type=float, default=ExtendConfig.p_miss_unseen,
-                        help="P_M of a miss, an old point a session image should have seen and did not "
-                             f"({ExtendConfig.p_miss_unseen:g})")
+                        help="with --evidence fixed: P_M of a miss, an old point a session image should have seen and "
+                             f"did not ({ExtendConfig.p_miss_unseen:g})")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed (0)")
     parser.add_argument("--force", action="store_true", help="replace an existing NEWMAP")
 
@@ -49,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         refuse_existing(args.out, args.force)
         cfg = ExtendConfig(odometry=args.odometry, every=args.every, min_inliers=args.min_inliers, p_miss_unseen=args.p_miss_unseen,
-                           seed=args.seed)
+                           min_track_length=args.min_track_length, evidence=args.evidence, seed=args.seed)
         pmap = PersistentMap.load(args.map)
         new = pmap.extend(args.dataset, args.session, args.out, priors=args.priors, config=cfg, work=args.work,
                           log=lambda s: None)

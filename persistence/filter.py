@@ -746,3 +746,40 @@ class PersistenceFilter:
     @property
     def log_post_last(self) -> float:
         return float(self.bank.log_post_last[0])
+
+
+def fold_session_looks(rows: ArrayLike, detected: ArrayLike, t: ArrayLike, p_miss: ArrayLike, p_false: ArrayLike,
+                       rho: float) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One session's looks at points (a point may be looked at many times) as one observation per
+    point: (rows, t, p_miss, p_false) for ``FilterBank.update(rows, True, t, p_miss, p_false)``.
+
+    The looks of one session at a point (one walk, minutes apart, nearby poses, the same light and
+    clutter) are not independent: as equicorrelated looks with correlation ``rho`` they carry the
+    evidence of n_eff = n / (1 + (n - 1) rho) independent ones (the design effect; rho 0: every look
+    counts, rho 1: one look per session). Their summed log likelihoods are scaled by n_eff / n and
+    written as a detection at the point's last look (P_M = 1 - L1, P_F = L0, scaled so that the
+    larger is 0.5: only the ratio reaches the posterior), the batch form of the evidence log's
+    session fold (``reloc.evidence.fold``)."""
+    r = np.asarray(rows, dtype=np.int64).reshape(-1)
+    det = np.broadcast_to(np.asarray(detected, dtype=bool), r.shape)
+    tt = np.broadcast_to(np.asarray(t, dtype=np.float64), r.shape)
+    pm = np.broadcast_to(np.asarray(p_miss, dtype=np.float64), r.shape)
+    pf = np.broadcast_to(np.asarray(p_false, dtype=np.float64), r.shape)
+    if not 0.0 <= float(rho) <= 1.0:
+        raise ValueError(f"rho: a correlation in [0, 1], got {rho}")
+    if r.size == 0:
+        z = np.zeros(0)
+        return np.zeros(0, np.int64), z, z.copy(), z.copy()
+    if not (np.all((pm > 0) & (pm < 1)) and np.all((pf > 0) & (pf < 1))):
+        raise ValueError("p_miss and p_false must be in (0, 1)")
+    u, inv, n = np.unique(r, return_inverse=True, return_counts=True)
+    l1 = np.bincount(inv, np.log(np.where(det, 1.0 - pm, pm)), minlength=u.size)
+    l0 = np.bincount(inv, np.log(np.where(det, pf, 1.0 - pf)), minlength=u.size)
+    t_last = np.full(u.size, -np.inf)
+    np.maximum.at(t_last, inv, tt)
+    f = 1.0 / (1.0 + (n - 1) * float(rho))
+    a1, a0 = l1 * f, l0 * f
+    top = np.maximum(a1, a0) + math.log(2.0)
+    g1 = np.exp(np.maximum(a1 - top, -690.0))
+    g0 = np.exp(np.maximum(a0 - top, -690.0))
+    return u, t_last, 1.0 - g1, g0

@@ -131,7 +131,7 @@ def test_extend_keeps_old_points_adds_new_ones_with_evidence(long_store: tuple[P
         np.testing.assert_array_equal(getattr(new, name)[:n], getattr(old, name), err_msg=name)
     np.testing.assert_array_equal(new.bank.k[:n], old.bank.k)
     x = new.meta["extensions"][-1]
-    assert x["session"] == "day1_map" and x["registered_by_features"] >= 6 and x["new_points"] == len(new) - n > 20
+    assert x["session"] == "day1_map" and x["registered_by_features"] >= 6 and x["new_points"] == len(new) - n > 5
     assert new.point_ids[n:].min() > old.point_ids.max()
     assert new.meta["sessions"] == ["day0_map", "day1_map"]
     # The session's detections and misses went into the old filters (and only there).
@@ -148,6 +148,57 @@ def test_extend_keeps_old_points_adds_new_ones_with_evidence(long_store: tuple[P
         old.reconstruction.points3D[int(p)].track.length() for p in old.point_ids)
     # Poses agree with the dataset's through the map's Sim3 (ground truth: a measurement).
     assert x["alignment"]["center_error_median"] < 0.1
+
+
+def test_extend_new_points_need_three_views(long_store: tuple[Path, Path, Path], extended: Path) -> None:
+    """A new point is kept only where at least min_track_length (3) session images observe it: a
+    point matched in two views only is mostly a wrong match (repeated products along the shelf)."""
+    old, new = PersistentMap.load(long_store[2]), PersistentMap.load(extended)
+    rec = new.reconstruction
+    lens = [rec.points3D[int(p)].track.length() for p in new.point_ids[len(old):]]
+    assert lens and min(lens) >= 3
+    assert new.meta["extensions"][-1]["config"]["min_track_length"] == 3
+    with pytest.raises(ExtendError, match="min_track_length"):
+        old.extend(long_store[0], "day1_map", long_store[2].parent / "never", config={"min_track_length": 1})
+    with pytest.raises(ExtendError, match="evidence: choose"):
+        old.extend(long_store[0], "day1_map", long_store[2].parent / "never", config={"evidence": "strong"})
+
+
+def test_extend_walk_evidence_uses_the_detection_model(long_store: tuple[Path, Path, Path], extended: Path,
+                                                       tmp_path: Path) -> None:
+    """The session's looks at old points carry the calibrated detector's likelihoods, folded per
+    point: a detector that finds departed points as often as present ones (P_F = 1 - P_M) tells
+    the filters nothing, so the old points' survival is what it was; the built-in calibration
+    (P_F 0.18, looks correlated) moves the detected points less than independent looks at P_F 0.05."""
+    ds, priors, day0 = long_store
+    old = PersistentMap.load(day0)
+    n = len(old)
+    x = PersistentMap.load(extended).meta["extensions"][-1]
+    assert x["evidence"]["evidence"] == "calibrated" and x["evidence"]["detector"] == "built-in calibration"
+    assert 0 < x["evidence"]["session_rho"] < 1 and x["evidence"]["points"] >= x["old_points_detected"]
+    later = x["time_end"] + 3600.0
+    blind = PersistentMap.load(day0)
+    blind.meta["detection_model"] = {"p_miss": 0.5, "p_false": 0.5}
+    b = blind.extend(ds, "day1_map", tmp_path / "blind", log=lambda s: None)
+    assert b.meta["extensions"][-1]["evidence"]["detector"] == "map.json detection_model"
+    np.testing.assert_allclose(b.bank.predict_clamped(later)[:n], old.bank.predict_clamped(later), atol=1e-9)
+    fixed = PersistentMap.load(day0).extend(ds, "day1_map", tmp_path / "fixed", config={"evidence": "fixed"},
+                                            log=lambda s: None)
+    cal = PersistentMap.load(extended)
+    rec = cal.reconstruction
+    day1 = {i for i, im in rec.images.items() if im.name.startswith("day1_map/")}
+    seen = np.array([sum(int(e.image_id) in day1 for e in rec.points3D[int(p)].track.elements) >= 2
+                     for p in cal.point_ids[:n]])
+    assert seen.sum() > 20
+
+    def logit(v: np.ndarray) -> np.ndarray:
+        v = np.clip(v, 1e-12, 1 - 1e-12)
+        return np.log(v / (1 - v))
+
+    s0 = logit(old.bank.predict_clamped(later)[seen])
+    gain_cal = logit(cal.bank.predict_clamped(later)[:n][seen]) - s0
+    gain_fixed = logit(fixed.bank.predict_clamped(later)[:n][seen]) - s0
+    assert np.median(gain_cal) > 0 and np.median(gain_cal) < 0.5 * np.median(gain_fixed)
 
 
 def test_extended_map_localizes_the_next_days_queries(long_store: tuple[Path, Path, Path], extended: Path) -> None:

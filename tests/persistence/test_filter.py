@@ -459,3 +459,37 @@ def test_state_snapshot_undoes_later_observations():
         bank.set_state(np.array([1, 1]), bank.state(np.array([1, 1])))
     with pytest.raises(ValueError, match="shape"):
         bank.set_state(rows, bank.state(np.array([1])))
+
+
+def test_fold_session_looks_counts_correlated_looks_by_their_design_effect():
+    """A session's n looks at a point fold into one observation with the evidence of
+    n / (1 + (n - 1) rho) looks: three equal misses at rho 0.25 weigh as two independent misses,
+    at rho 0 as three (the same posterior as updating look by look), at rho 1 as one; points looked
+    at once keep their single look's likelihoods, and the observation sits at the last look."""
+    from presist.persistence.filter import fold_session_looks
+
+    k, lam = [1.0, 1.0], [50.0, 50.0]
+    rows, det, t = [0, 1, 0, 0], [False, True, False, False], [10.0, 10.1, 10.2, 10.3]
+    for rho, n_eff in ((0.25, 2), (0.0, 3), (1.0, 1)):
+        r, tt, pm, pf = fold_session_looks(rows, det, t, 0.4, 0.1, rho)
+        np.testing.assert_array_equal(r, [0, 1])
+        np.testing.assert_allclose(tt, [10.3, 10.1])
+        folded = FilterBank(k, lam, 0.0)
+        folded.update(r, True, tt, pm, pf)
+        ref = FilterBank(k, lam, 0.0)
+        for j in range(n_eff):
+            ref.update(0, False, 10.3, 0.4, 0.1)
+        ref.update(1, True, 10.1, 0.4, 0.1)
+        np.testing.assert_allclose(folded.predict_clamped(11.0), ref.predict_clamped(11.0), rtol=1e-9)
+    # Detections and misses mixed, rho 0: the product of the looks' likelihood ratios.
+    r, tt, pm, pf = fold_session_looks([4, 4, 4], [True, True, False], 5.0, [0.3, 0.5, 0.6], 0.2, 0.0)
+    lr = (0.7 / 0.2) * (0.5 / 0.2) * (0.6 / 0.8)
+    assert r.tolist() == [4] and math.isclose((1 - pm[0]) / pf[0], lr, rel_tol=1e-12)
+    assert max(1 - pm[0], pf[0]) == pytest.approx(0.5)  # scaled: no underflow for long sessions
+    r, tt, pm, pf = fold_session_looks(np.zeros(4000, np.int64), True, 1.0, 0.1, 0.01, 0.0)
+    assert 0 < pf[0] < 1 and pm[0] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="rho"):
+        fold_session_looks([0], True, 1.0, 0.2, 0.1, 1.5)
+    with pytest.raises(ValueError, match="p_miss"):
+        fold_session_looks([0], True, 1.0, 1.0, 0.1, 0.0)
+    assert fold_session_looks([], True, 1.0, 0.2, 0.1, 0.3)[0].size == 0
