@@ -320,6 +320,6 @@ def export_matches(
     qs = []
     for im in select_queries(dataset, images):
         kp, desc = loc.features(dataset, im.name)
-        m = loc.matcher.match(descriptors_to_float(desc))
+        m = loc.map_matcher.match_whole(descriptors_to_float(desc))
         qs.append(QueryCorrespondences(im.name, kp[m.query_idx], np.asarray(pmap.point_ids)[m.map_idx], None))
     return write_correspondences(out, qs)

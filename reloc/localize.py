@@ -280,6 +280,15 @@ def map_sift_conf(pmap: PersistentMap) -> dict[str, Any] | None:
     return dict(conf) if isinstance(conf, dict) else None
 
 
+def retired_descriptors(pmap: PersistentMap) -> np.ndarray | None:
+    """Unit-L2 descriptors of a compacted map's retired points (its archive), the ratio test's
+    references (``reloc.matching.MapMatcher``); None for a map never compacted."""
+    arch = getattr(pmap, "archive", None)
+    if arch is None or arch.descriptors is None or len(arch.descriptors) == 0:
+        return None
+    return descriptors_to_float(arch.descriptors)
+
+
 def map_st_time(pmap: PersistentMap) -> float | None:
     v = pmap.meta.get("timings", {}).get("S_T_s")
     return float(v) if isinstance(v, (int, float)) else None
@@ -386,6 +395,8 @@ class Localizer:
 
     @property
     def matcher(self) -> DescriptorMatcher:
+        """The whole-map search: the map's rows, then a compacted map's retired points (the ratio
+        test's references; ``map_matcher.match_whole`` drops matches to those)."""
         return self.map_matcher.full
 
     @property
@@ -401,7 +412,7 @@ class Localizer:
                 def graph() -> Any:
                     return self._descriptor_index().index
             self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap),
-                                           hnsw_index=graph)
+                                           hnsw_index=graph, references=retired_descriptors(self.pmap))
         return self._map_matcher
 
     def prepare_quality(self, ds: Dataset) -> None:

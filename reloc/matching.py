@@ -504,11 +504,27 @@ class MapMatcher:
 
     def __init__(self, desc: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None,
                  visibility: Callable[[], list[np.ndarray]] | None = None,
-                 hnsw_index: Callable[[], Any] | None = None):
+                 hnsw_index: Callable[[], Any] | None = None, references: np.ndarray | None = None):
         """``hnsw_index``: returns the map's built graph over ``desc`` (``PersistentMap.descriptor_index``),
-        called once, when the whole-map search is HNSW; without it the graph is built here."""
+        called once, when the whole-map search is HNSW; without it the graph is built here.
+
+        ``references``: descriptors that take part in the whole-map ratio test but are never
+        matched (a compacted map's retired points, ``PersistentMap.archive``): a retired point is
+        out of the map like a pruned one, and like a pruned one its descriptor still says that
+        this appearance is not distinctive in this place. Pruning after matching runs the ratio
+        test over every map point, pruned or not; without the retired ones a compaction would
+        let through the ambiguous matches they used to stop (on the long store the inlier ratio of
+        the day-0 map pruned after matching is 0.80, before matching 0.69). A match whose nearest
+        neighbour is a reference is dropped, as a pruned match is; pruning before matching (the
+        ratio test among the survivors) leaves them out, as it leaves out every pruned point; the
+        retrieval candidates are rows of map images, which hold no retired point."""
         self.conf = MatchConfig.from_dict(conf)
         self.desc = _as_f32(desc, "map descriptors")
+        refs = None if references is None or len(references) == 0 else _as_f32(references, "reference descriptors")
+        if refs is not None and refs.shape[1] != self.desc.shape[1]:
+            raise ValueError(f"reference descriptors have {refs.shape[1]} dimensions, the map's have {self.desc.shape[1]}")
+        self.n_references = 0 if refs is None else len(refs)
+        self._search = self.desc if refs is None else np.concatenate([self.desc, refs])
         self._visibility = visibility
         self._hnsw_index = hnsw_index
         self._resolved = resolve_search(self.conf)
@@ -529,12 +545,21 @@ class MapMatcher:
 
     @property
     def full(self) -> DescriptorMatcher:
+        """The whole-map search: the map's rows, then the references' (:meth:`match_whole` drops
+        matches to those)."""
         if self._full is None:
             graph = None
-            if self._hnsw_index is not None and self.search_method == "hnsw":
-                graph = self._hnsw_index()
-            self._full = DescriptorMatcher(self.desc, self.conf, hnsw_index=graph)
+            if self._hnsw_index is not None and self.search_method == "hnsw" and not self.n_references:
+                graph = self._hnsw_index()  # the map's saved graph is over its own rows only
+            self._full = DescriptorMatcher(self._search, self.conf, hnsw_index=graph)
         return self._full
+
+    def _drop_references(self, m: Matches) -> Matches:
+        return m if not self.n_references else m.subset(m.map_idx < len(self.desc))
+
+    def match_whole(self, query: np.ndarray) -> Matches:
+        """Ratio-test matches of ``query`` over the whole map (and the references), no pruning."""
+        return self._drop_references(self.full.match(_as_f32(query, "query descriptors")))
 
     @property
     def retrieval(self) -> BowIndex | None:
@@ -572,7 +597,7 @@ class MapMatcher:
         if conf.method in ("brute", "hnsw") or (conf.method == "auto" and len(rows) <= conf.flann_above):
             # A gather of the full index's augmented rows (norms not recomputed) when it is exact.
             m = DescriptorMatcher.__new__(DescriptorMatcher)
-            m.conf, m.ref, m.method, m._flann, m._hnsw = conf, self.desc[rows], "brute", None, None
+            m.conf, m.ref, m.method, m._flann, m._hnsw = conf, self._search[rows], "brute", None, None
             full = self._full
             if full is not None and full._exact is not None:
                 m._exact = full._exact.take(rows)
@@ -581,7 +606,7 @@ class MapMatcher:
                 m._exact = ExactIndex(m.ref, backend, device, conf.block_entries)
             m.backend, m.device = m._exact.backend, m._exact.device
             return m
-        return DescriptorMatcher(self.desc[rows], conf)
+        return DescriptorMatcher(self._search[rows], conf)
 
     def _pruned_full(self, keep: np.ndarray, info: dict[str, Any]) -> tuple[np.ndarray | None, DescriptorMatcher, np.ndarray | None]:
         """(rows searched or None for all, matcher, mask over those rows or None) for the kept set."""
@@ -618,7 +643,8 @@ class MapMatcher:
             t_prune = pr.time_s
             t1 = time.perf_counter()
             if rows is None:
-                searched, matcher, mask = self._pruned_full(pr.keep, info)
+                keep = pr.keep if not self.n_references else np.r_[pr.keep, np.zeros(self.n_references, bool)]
+                searched, matcher, mask = self._pruned_full(keep, info)
             else:
                 searched = rows[pr.keep]
                 matcher, mask = (self._sub_matcher(searched) if len(searched) else None), None
@@ -634,9 +660,11 @@ class MapMatcher:
             return MatchStep(q_idx, map_idx, len(q_idx), t_match, t_prune, info)
         if rows is None:
             info["search"] = self.full.search_name
-            m = self.full.match(q)
+            m = self._drop_references(self.full.match(q))
             q_idx, map_idx = m.query_idx, m.map_idx
             info["n_searched"] = len(self.desc)
+            if self.n_references:
+                info["n_references"] = self.n_references
         elif len(rows):
             sub = self._sub_matcher(rows)
             info["search"] = sub.search_name

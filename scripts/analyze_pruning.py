@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     n_queries = 0
     for im in ds.by_role("query"):
         kp, qd = loc.features(ds, im.name)
-        m = loc.matcher.match(descriptors_to_float(qd))
+        m = loc.map_matcher.match_whole(descriptors_to_float(qd))
         X = pmap.xyz[m.map_idx]
         if pmap.sim3 is not None:  # SfM maps: into the ground-truth frame of the query poses
             X = pmap.sim3.apply(X)

@@ -304,6 +304,14 @@ def test_compact_archives_and_restores(long_store: tuple[Path, Path, Path], exte
     c2 = PersistentMap.load(tmp_path / "c")
     assert c2.archive is not None and sorted(c2.archive.point_ids.tolist()) == sorted(gone.tolist())
     assert c2.meta["compactions"][-1]["retired"] == len(gone)
+    # The retired points stay references of the queries' ratio test (never matched).
+    from presist.reloc.localize import Localizer, select_queries
+
+    loc = Localizer(c2, {"prune": {"threshold": 0.25}})
+    assert loc.map_matcher.n_references == len(gone) and Localizer(m).map_matcher.n_references == 0
+    q = next(im for im in select_queries(D.load(ds)) if im.session == "day2_pm")
+    res = loc.localize_one(D.load(ds), q)
+    assert res.match_info.get("n_references") == len(gone) and (res.kept[1] < len(c2)).all()
     # A wrong retirement undone: ids, positions, filters and tracks come back.
     back = gone[:5]
     r = c2.compact(tmp_path / "r", restore=back.tolist(), log=lambda x: None)

@@ -124,6 +124,41 @@ def test_prune_after_matching_keeps_the_full_map_ratio_test():
     assert step.n_kept < step.n_matches
 
 
+@pytest.mark.parametrize("method", ["brute", "hnsw"])
+def test_retired_points_stay_in_the_ratio_test_and_are_never_matched(method):
+    """References (a compacted map's retired points) make the whole-map ratio test what it was
+    before the compaction: a map row with a near-twin among them fails it, a query whose nearest
+    neighbour is one of them gets no match; pruning before matching leaves them out like every
+    pruned row; without references the matcher is unchanged."""
+    rng = np.random.default_rng(7)
+    ref, q, pick = _planted(rng, 900, 200, 50)
+    active, retired = np.arange(600), np.arange(600, 900)  # the map after compacting rows 600..
+    conf = {"method": method}
+    bank = FilterBank(np.ones(600), np.full(600, 1e9), 0.0)  # every active point alive
+    pc = PruneConfig(threshold=0.25, before_matching=False)
+    whole = DescriptorMatcher(ref, conf).match(q)  # the map before compaction
+    with_refs = MapMatcher(ref[active], conf, references=ref[retired])
+    step = with_refs.match(q, 1.0, bank, pc)
+    expect = whole.map_idx < 600  # the same ratio test; matches to retired rows dropped
+    assert step.query_idx.tolist() == whole.query_idx[expect].tolist()
+    assert step.map_idx.tolist() == whole.map_idx[expect].tolist() and step.map_idx.max() < 600
+    m = with_refs.match_whole(q)
+    assert m.map_idx.tolist() == whole.map_idx[expect].tolist()
+    # Without them the queries of the retired rows find a wrong active row more often, and a
+    # row whose twin was retired passes: the test is less selective.
+    twin = _unit(ref[:50] + 0.01 * rng.normal(size=(50, 128)))  # rows 0..49 get near-twins
+    ref2 = np.vstack([ref[active], twin])
+    q2 = _unit(ref[:50] + 0.02 * rng.normal(size=(50, 128)))
+    strict = MapMatcher(ref2[:600], conf, references=ref2[600:]).match(q2, 1.0, bank, pc)
+    loose = MapMatcher(ref2[:600], conf).match(q2, 1.0, bank, pc)
+    assert strict.n_kept < 10 < loose.n_kept
+    before = MapMatcher(ref2[:600], conf, references=ref2[600:]).match(q2, 1.0, bank,
+                                                                      PruneConfig(threshold=0.25, before_matching=True))
+    assert before.map_idx.tolist() == loose.map_idx.tolist() and before.map_idx.max() < 600
+    with pytest.raises(ValueError, match="reference descriptors have 64"):
+        MapMatcher(ref[active], conf, references=ref[retired][:, :64])
+
+
 def _image_world(rng: np.random.Generator, n_images: int = 30, per_image: int = 120, overlap: int = 40):
     """A strip of map images, each seeing ``per_image`` points, neighbours sharing ``overlap``."""
     stride = per_image - overlap
