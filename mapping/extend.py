@@ -28,15 +28,19 @@ Per session image (in time order), with the map's SIFT options (features cached 
    the nearest cameras looking the same way): mutual nearest neighbours with the ratio test whose
    epipolar error under the poses is below ``epipolar_px``; matches join into tracks (a track that
    meets an image twice is dropped) and each track is triangulated with COLMAP's robust
-   multi-view triangulation (``pycolmap.estimate_triangulation``, ``min_tri_angle_deg``).
+   multi-view triangulation (``pycolmap.estimate_triangulation``, ``min_tri_angle_deg``); a point
+   is kept with ``min_track_length`` (3) or more views after step 4.
 4. **Bundle adjustment** (GTSAM) of the session's poses and new points, the old points fixed (they
    are the map's frame), with each image's odometry pose as a prior when there is odometry; then
    step 2 again at the refined poses, and observations reprojecting beyond ``max_error_px`` dropped.
-5. **Evidence.** The old points observed in step 2 are detections at that image's time
-   (``p_miss``); old points the image should have seen (``mapping.visibility``: in view, a
-   comparable map view, not occluded) but did not observe are misses (``p_miss_unseen``): the
-   multi-session evidence of ``presist map`` (``visibility.multi_session_bank``), for the new
-   session. They go into the old points' filters in time order.
+5. **Evidence.** The old points observed in step 2 are detections; old points the image should
+   have seen (``mapping.visibility``: in view, a comparable map view, not occluded) but did not
+   observe are misses. ``evidence="calibrated"`` (default): each look has the likelihoods of the
+   map's detection model (:class:`WalkDetector`: P_M by viewing angle and scale, P_F), and the
+   session's looks at a point fold into one observation at its last look with the model's
+   session correlation (``persistence.filter.fold_session_looks``). ``"fixed"``: every look
+   independent at ``p_miss`` / ``p_miss_unseen`` / ``p_false``, the multi-session rule of
+   ``presist map`` (``visibility.multi_session_bank``).
 6. **New points' priors** come from the session's masks by ``presist map``'s association rule
    (``mapping.association``; a priors file for the session's masks, else the background prior);
    their filters start at their first observation with one detection per observation time, their
