@@ -21,6 +21,12 @@ shared machine are noisy; compare rows of one run.
 
     python scripts/bench_query.py --demo-dir demo_out [--out /tmp/bench_query] [--queries 40]
     python scripts/bench_query.py --demo-dir demo_out --queries 0 --out docs/results/bench_query   # the docs' run
+    python scripts/bench_query.py --demo-dir demo_out --goals --out /tmp/bq_goals   # the goals only (minutes)
+
+``--goals`` runs only what the issue's two goals are judged on: the demo's cold start (the default
+configuration as ``presist localize`` runs it), the default row and ``none`` with the same search,
+the exact full-map rows they are compared with, each over all queries in turn (no interleaving),
+and the 10^6-point synthetic map with retrieval on numpy.
 """
 from __future__ import annotations
 
@@ -55,6 +61,24 @@ SIZE = (640, 480)
 def _load() -> str:
     a, b, c = os.getloadavg()
     return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def _threads() -> str:
+    """The thread pools a timing ran with: numpy's BLAS (its kernel set: ``OPENBLAS_CORETYPE`` pins
+    it, e.g. to Haswell's AVX2 kernels on an AVX-512 machine) and faiss's OpenMP (the HNSW search)."""
+    from threadpoolctl import threadpool_info
+
+    import faiss
+
+    parts = []
+    for info in threadpool_info():
+        if info.get("user_api") == "blas" and "numpy" in info.get("filepath", ""):
+            parts.append(f"numpy BLAS {info.get('internal_api')} {info.get('architecture') or '?'} "
+                         f"{info.get('num_threads')} threads")
+    if os.environ.get("OPENBLAS_CORETYPE") is not None:
+        parts.append(f"OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}")
+    parts.append(f"faiss {faiss.omp_get_max_threads()} OpenMP threads")
+    return ", ".join(parts)
 
 
 def _mean(v: list[float]) -> float | None:
@@ -128,7 +152,10 @@ def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any
 
 
 def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int,
-               efs: list[int], only: list[str] | None = None, interleave: bool = True) -> dict[str, Any]:
+               efs: list[int], only: list[str] | None = None, interleave: bool = True,
+               labels: list[str] | None = None) -> dict[str, Any]:
+    """``only``: the rows whose label contains one of these; ``labels``: exactly these rows (the
+    exact full-map row of each pruning choice stays in both: the others are compared with it)."""
     from presist.mapping import PersistentMap
     from presist.mapping.dataset import load
     from presist.reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
@@ -148,12 +175,14 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
     out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
                            "features_per_query": n_feat, "k": ks, "load_before": _load(),
-                           "index_first_open": first_open, "rows": {}}
+                           "index_first_open": first_open, "interleave": interleave, "rows": {}}
     out["cold"] = cold_start(demo_dir / map_name, ds, queries, feats)
     configs = demo_configs(ks, efs)
     if only:
         # The exact full-map row of each pruning choice stays: the others are compared with it.
         configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or any(o in lb for o in only)]
+    if labels:
+        configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or lb in labels]
     built: list[tuple[str, dict[str, Any], Any, float]] = []
     for label, spec in configs:
         match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
@@ -357,13 +386,24 @@ def goal_lines(doc: dict[str, Any]) -> list[str]:
     """The issue's goals against this run: met or missed, with the machine's load beside them."""
     out = []
     load = (doc.get("run") or {}).get("load_start") or doc.get("load_start")
-    rows = (doc.get("demo") or {}).get("rows", {})
+    demo = doc.get("demo") or {}
+    rows = demo.get("rows", {})
+
+    def demo_goal(what: str, median: float, p99: float) -> str:
+        ok = median <= GOALS["demo_median_ms"] and p99 <= GOALS["demo_p99_ms"]
+        return (f"* {what}: median {median:.1f} ms, p99 {p99:.1f} ms against ≤ {GOALS['demo_median_ms']:g} / "
+                f"≤ {GOALS['demo_p99_ms']:g} ms: **{'met' if ok else 'missed'}**")
+
+    cold = demo.get("cold")
+    if cold and cold["rest"]["median"] == cold["rest"]["median"]:
+        out.append(demo_goal("pruned query on the demo map, the default configuration as `presist localize` runs it "
+                             "(the cold start: a fresh map load, the queries after the first, in order)",
+                             cold["rest"]["median"], cold["rest"]["p99"]))
     r = rows.get(DEFAULT_ROW)
     if r is not None and "median_ms" in r:
-        ok = r["median_ms"] <= GOALS["demo_median_ms"] and r["p99_ms"] <= GOALS["demo_p99_ms"]
-        out.append(f"* pruned query on the demo map (`{DEFAULT_ROW}`, the default): median {r['median_ms']:.1f} ms, "
-                   f"p99 {r['p99_ms']:.1f} ms against ≤ {GOALS['demo_median_ms']:g} / ≤ {GOALS['demo_p99_ms']:g} ms: "
-                   f"**{'met' if ok else 'missed'}**")
+        how = {True: "rows interleaved", False: "each row over all queries in turn"}.get(demo.get("interleave"), "")
+        out.append(demo_goal(f"the same in the row `{DEFAULT_ROW}`" + (f" ({how})" if how else ""),
+                             r["median_ms"], r["p99_ms"]))
     big = [s_ for s_ in doc.get("synthetic") or [] if s_["points"] >= 1_000_000]
     for s_ in big:
         for label, rr in s_["rows"].items():
@@ -496,7 +536,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="demo: run each configuration over all queries in turn (warm caches, as presist localize)")
     p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
     p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
-    p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
+    p.add_argument("--sizes", type=float, nargs="*", default=None,
+                   help="synthetic map sizes (1e4 1e5 1e6; with --goals: 1e6)")
     p.add_argument("--per-image", type=int, default=1500, help="synthetic: points each map image observes")
     p.add_argument("--synthetic-queries", type=int, default=10)
     p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
@@ -508,7 +549,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
     p.add_argument("--replot", type=Path, metavar="JSON", help="only redraw tables and plot from a bench_query.json")
+    p.add_argument("--goals", action="store_true",
+                   help="only what the issue's goals are judged on, quickly: the demo's cold start, the default "
+                        "row and `none` (same search) beside the exact rows, not interleaved, and the 10^6-point "
+                        "map with retrieval on numpy (overrides --only --hnsw-ef --k --backends --no-interleave; "
+                        "--sizes, when given, replaces 1e6)")
     args = p.parse_args(argv)
+    labels: list[str] | None = None
+    if args.goals:
+        ef = int(DEFAULT_ROW.rsplit("=", 1)[1])
+        args.hnsw_ef, args.k, args.backends, args.no_interleave = [ef], [10], ["numpy"], True
+        args.only, labels = None, [DEFAULT_ROW, DEFAULT_ROW.replace("after /", "none /", 1)]
+    if args.sizes is None:
+        args.sizes = [1e6] if args.goals else [1e4, 1e5, 1e6]
     if args.replot is not None:
         write_outputs(args.out, json.loads(args.replot.read_text()))
         return 0
@@ -531,12 +584,13 @@ def main(argv: list[str] | None = None) -> int:
     run_meta = provenance.run_info(None if argv is None else [sys.argv[0], *argv])
     dev = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     doc: dict[str, Any] = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.get_num_threads()} threads, {dev}, "
-                                      f"{platform.processor() or platform.machine()}", "load_start": _load()}
+                                      f"{platform.processor() or platform.machine()}; {_threads()}",
+                           "load_start": _load(), "goals_only": bool(args.goals)}
     t0 = time.perf_counter()
     if args.demo_dir is not None:
         print(f"demo map ({args.demo_dir}) ...", flush=True)
         doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef,
-                                 args.only, not args.no_interleave)
+                                 args.only, not args.no_interleave, labels)
         doc["demo"]["hnsw_ef"] = args.hnsw_ef
     doc["synthetic"] = []
     for size in args.sizes:

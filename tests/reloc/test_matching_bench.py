@@ -62,3 +62,29 @@ def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_p
         assert r["first_ms"] > 0 and r["median_ms"] <= r["p90_ms"] <= r["p99_ms"] <= r["max_ms"]
     md = (out / "bench_query.md").read_text()
     assert "Cold start" in md and "Pruning against no pruning" in md and "| hnsw ef=12 | before |" in md
+
+
+def test_bench_query_goals_runs_only_the_goal_rows_each_over_all_queries(tmp_path_factory):
+    """--goals: the cold start, the default row and `none` with the same search, beside the exact
+    full-map rows, not interleaved; the goal lines judge both the cold start and the default row."""
+    import shutil
+
+    from tests.tiny_map import tiny_map
+
+    ds_dir, _, map_dir = tiny_map(tmp_path_factory)
+    demo = tmp_path_factory.mktemp("bq_goals")
+    (demo / "dataset").symlink_to(ds_dir)
+    shutil.copytree(map_dir, demo / "map_oracle")
+    bench = _bench()
+    out = demo / "out"
+    assert bench.main(["--demo-dir", str(demo), "--queries", "3", "--goals", "--sizes", "--out", str(out)]) == 0
+    doc = json.loads((out / "bench_query.json").read_text())
+    d = doc["demo"]
+    assert doc["goals_only"] and d["interleave"] is False and doc["synthetic"] == []
+    assert set(d["rows"]) == {f"{p} / full / exact numpy" for p in ("none", "after", "before")} | {
+        bench.DEFAULT_ROW, "none / full / hnsw ef=12"}
+    assert "faiss" in doc["machine"] and "OpenMP threads" in doc["machine"]
+    goals = bench.goal_lines(doc)
+    assert any("as `presist localize` runs it" in g for g in goals)
+    assert any(f"`{bench.DEFAULT_ROW}` (each row over all queries in turn)" in g for g in goals)
+    assert all(("**met**" in g) != ("**missed**" in g) for g in goals if g.startswith("* "))
