@@ -123,6 +123,9 @@ class LocalizeConfig(DictConfig):
             del d["exmaps"]
         if not d["retry_unpruned"]:
             del d["retry_unpruned"]
+        # How many threads searched changes the time, not the matches (like --workers): a run resumed
+        # with another count is the same configuration.
+        del d["match"]["hnsw_threads"]
         if not d["prune"]["min_kept"]:
             del d["prune"]["min_kept"]
         return d

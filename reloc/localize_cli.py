@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "flann: OpenCV kd-trees; auto: brute up to 50000 points, else flann")
     parser.add_argument("--hnsw-ef", type=int, default=MatchConfig.hnsw_ef_search,
                         help=f"hnsw: candidates kept while searching ({MatchConfig.hnsw_ef_search}); more: closer to exact, slower")
+    parser.add_argument("--hnsw-threads", type=int, default=MatchConfig.hnsw_threads,
+                        help="hnsw: OpenMP threads of one search (0, the default: faiss's own, every core); 1 where "
+                             "the cores are busy with other work (a two-thread search waits on its slower thread)")
     parser.add_argument("--backend", choices=("auto", "numpy", "torch"), default="auto",
                         help="auto (default): on a machine where torch sees a CUDA GPU, every search is exact on "
                              "it (torch); elsewhere numpy and --matcher. numpy / torch: exact search (--matcher "
@@ -124,7 +127,8 @@ def _base_config(args: argparse.Namespace) -> LocalizeConfig:
         prune=PruneConfig(enabled=not args.no_prune, threshold=args.threshold,
                           before_matching=(True if args.prune_before_matching else
                                            False if args.prune_after_matching else None)),
-        match=MatchConfig(ratio=args.ratio, method=args.matcher, hnsw_ef_search=args.hnsw_ef, backend=args.backend,
+        match=MatchConfig(ratio=args.ratio, method=args.matcher, hnsw_ef_search=args.hnsw_ef,
+                          hnsw_threads=args.hnsw_threads, backend=args.backend,
                           device=args.device,
                           retrieval={"method": args.retrieval, "k": args.retrieval_k,
                                      "min_matches": args.retrieval_min_matches}),

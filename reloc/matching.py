@@ -76,6 +76,10 @@ class MatchConfig(DictConfig):
     hnsw_ef_construction: int = IndexConfig.ef_construction
     hnsw_storage: str = IndexConfig.storage  # fp16 | flat (float32): how the graph stores the map's rows
     hnsw_ef_search: int = 12  # candidates kept while searching (recall vs time); at least 2 are used
+    # OpenMP threads of one HNSW search (faiss spreads a query's features over them); 0: faiss's
+    # own setting (every core). 1 where the cores are busy with other work: a two-thread search
+    # there waits on its slower thread (docs/speed.md, "Threads"). The matches do not depend on it.
+    hnsw_threads: int = 0
     block_entries: int = 4_000_000  # max query x map entries per distance block (16 MB of float32)
     unique_map_points: bool = False  # keep only the closest query feature per map point
     # auto: torch on CUDA when torch sees a GPU -- every search is then exact there (one matrix product
@@ -101,6 +105,8 @@ class MatchConfig(DictConfig):
                 raise MatchConfigError(f"{name}: must be >= 2, got {getattr(self, name)}")
         if self.hnsw_storage not in STORAGES:
             raise MatchConfigError(f"hnsw_storage: expected one of {STORAGES}, got {self.hnsw_storage!r}")
+        if self.hnsw_threads < 0:
+            raise MatchConfigError(f"hnsw_threads: a number of threads >= 1, or 0 for faiss's own, got {self.hnsw_threads}")
         if self.block_entries < 1:
             raise MatchConfigError(f"block_entries: must be >= 1, got {self.block_entries}")
         if not 0.0 <= self.recache_fraction <= 1.0:
@@ -321,9 +327,10 @@ class HnswIndex:
     """
 
     def __init__(self, ref: np.ndarray | None, m: int = IndexConfig.m, ef_construction: int = IndexConfig.ef_construction,
-                 ef_search: int = 12, index: Any = None, storage: str = IndexConfig.storage):
+                 ef_search: int = 12, index: Any = None, storage: str = IndexConfig.storage, threads: int = 0):
         """``index``: an already built graph over ``ref``'s rows (``mapping.descriptor_index``: the
-        map's saved one); else one is built here (the same build)."""
+        map's saved one); else one is built here (the same build). ``threads``: OpenMP threads of a
+        search (0: faiss's process-wide setting), set for the search and restored after it."""
         if index is None:
             if ref is None:
                 raise ValueError("HnswIndex: give the rows (ref) or a built faiss index")
@@ -332,9 +339,16 @@ class HnswIndex:
         self.index = index
         self.n, self.dim = int(index.ntotal), int(index.d)
         self.ef_search = max(int(ef_search), 2)
+        self.threads = int(threads)
+        self._params = self._search_params()  # the unmasked search's, made once
 
     def __len__(self) -> int:
         return self.n
+
+    def _search_params(self) -> Any:
+        params = _faiss().SearchParametersHNSW()
+        params.efSearch = self.ef_search
+        return params
 
     def search(self, query: np.ndarray, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Indices (M, 2) and squared distances (M, 2) of the two nearest kept rows found (index 0,
@@ -345,16 +359,24 @@ class HnswIndex:
             raise ValueError(f"query descriptors have {q.shape[1]} dimensions, the map's have {self.dim}")
         if len(q) == 0 or self.n == 0:
             return np.zeros((len(q), 2), np.int64), np.full((len(q), 2), np.inf, np.float32)
-        params = faiss.SearchParametersHNSW()
-        params.efSearch = self.ef_search
+        params = self._params
         if keep is not None:
             keep = np.asarray(keep, bool)
             if keep.shape != (self.n,):
                 raise ValueError(f"keep mask: expected shape ({self.n},), got {keep.shape}")
             bits = np.packbits(keep, bitorder="little")  # faiss's IDSelectorBitmap bit order
             sel = faiss.IDSelectorBitmap(self.n, faiss.swig_ptr(bits))
+            params = self._search_params()
             params.sel = sel  # `bits` and `sel` stay referenced until the search returns
-        d2, idx = self.index.search(q, 2, params=params)
+        if self.threads > 0:
+            before = faiss.omp_get_max_threads()
+            faiss.omp_set_num_threads(self.threads)
+            try:
+                d2, idx = self.index.search(q, 2, params=params)
+            finally:
+                faiss.omp_set_num_threads(before)
+        else:
+            d2, idx = self.index.search(q, 2, params=params)
         missing = idx < 0
         idx = np.where(missing, 0, idx).astype(np.int64)
         d2 = np.where(missing, np.inf, np.maximum(d2, 0.0)).astype(np.float32)
@@ -407,7 +429,7 @@ class DescriptorMatcher:
                 raise ValueError(f"hnsw_index: {hnsw_index.ntotal} x {hnsw_index.d} rows, the descriptors "
                                  f"{self.ref.shape[0]} x {self.ref.shape[1]}")
             self._hnsw = HnswIndex(self.ref, c.hnsw_m, c.hnsw_ef_construction, c.hnsw_ef_search, index=hnsw_index,
-                                   storage=c.hnsw_storage)
+                                   storage=c.hnsw_storage, threads=c.hnsw_threads)
         elif method == "flann" and len(self.ref) >= 2:
             import cv2
 

@@ -148,4 +148,35 @@ def test_hnsw_options_are_checked():
         MatchConfig(hnsw_m=0)
     with pytest.raises(MatchConfigError, match="hnsw_storage"):
         MatchConfig(hnsw_storage="int4")
+    with pytest.raises(MatchConfigError, match="hnsw_threads"):
+        MatchConfig(hnsw_threads=-1)
     assert MatchConfig().method == "hnsw"
+
+
+def test_search_threads_change_nothing_but_the_time_and_are_restored():
+    """hnsw_threads sets faiss's OpenMP threads for the search only: the same neighbours and matches
+    as the default, masked or not, and the process's setting is back after the search; the
+    results' configuration (config_id, resume) does not depend on it."""
+    import faiss
+
+    from presist.reloc.localize import LocalizeConfig
+
+    ref, q, _ = _planted(4)
+    keep = np.random.default_rng(5).random(len(ref)) < 0.7
+    default = DescriptorMatcher(ref, {"method": "hnsw"})
+    one = DescriptorMatcher(ref, {"method": "hnsw", "hnsw_threads": 1}, hnsw_index=default._hnsw.index)
+    assert one._hnsw.threads == 1 and default._hnsw.threads == 0
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(2)
+    try:
+        for mask in (None, keep):
+            i0, d0 = default.knn2(q, mask)
+            i1, d1 = one.knn2(q, mask)
+            assert faiss.omp_get_max_threads() == 2  # restored after the one-thread search
+            np.testing.assert_array_equal(i0, i1)
+            np.testing.assert_array_equal(d0, d1)
+            m0, m1 = default.match(q, mask), one.match(q, mask)
+            assert _pairs(m0) == _pairs(m1) and len(m0) > 0
+    finally:
+        faiss.omp_set_num_threads(before)
+    assert LocalizeConfig(match={"hnsw_threads": 1}).to_dict() == LocalizeConfig().to_dict()
