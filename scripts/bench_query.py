@@ -204,16 +204,21 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     per_row: dict[str, list[dict[str, Any]]] = {label: [] for label, *_ in built}
     first: dict[str, dict[str, Any]] = {}  # each configuration's first query after prepare()
     groups = [built] if interleave else [[b] for b in built]
+    import faiss
+
+    stats = faiss.cvar.hnsw_stats  # faiss's HNSW search counters (process-wide)
     passes = [(group, rep) for group in groups for rep in range(repeats)]
     for group, rep in passes:
         for im in queries:
             kp, desc = feats[im.name]
             Kq, dist, size = query_intrinsics(pmap, ds, im)
             for label, _, loc, _ in group:
+                stats.reset()
                 c0 = time.process_time()
                 res = loc.localize_features(im, kp, desc, Kq, dist, size)
                 cpu = time.process_time() - c0  # all threads of this process
-                r = {**res.row(), "cpu_s": cpu}
+                # The graph walk's distance computations: its cost, counted (load does not change it).
+                r = {**res.row(), "cpu_s": cpu, "ndis": int(stats.ndis)}
                 if label not in first:
                     first[label] = r
                 elif rep == repeats - 1:
@@ -243,6 +248,9 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
             "iterations": _mean([r["iterations"] for r in per]),
             "localized_pct": 100 * float(np.mean([r["success"] for r in per])),
             "t_err_m": float(np.median([r["t_err"] for r in per if r["t_err"] is not None] or [np.nan])),
+            # HNSW rows: fp16 distance computations per query feature (searched with the graph)
+            "ndis_per_feature": (float(np.sum([r["ndis"] for r in per]) / max(1, np.sum([r["n_features"] for r in per])))
+                                 if mi[0].get("search") == "hnsw" else None),
         }
         print(f"  demo {label:40s} {out['rows'][label]['time_ms']:7.1f} ms  inl {out['rows'][label]['inlier_pct']:.2f} %"
               f"  searched {out['rows'][label]['searched']:.0f}", flush=True)
@@ -443,9 +451,9 @@ def markdown(doc: dict[str, Any]) -> str:
         if any("median_ms" in r for r in d["rows"].values()):
             lines += ["Pruning against no pruning, same map and queries (full-map search):", "", *pruning_table(d), ""]
         lines += ["| pruning / candidates / backend | first ms | median | p90 | p99 | max | mean | CPU ms | match "
-                  "med. / p99 | (retrieval) | prune | RANSAC | points searched | fallbacks | inl. % | Δ inl. vs full "
-                  "| iter. | localized | t err |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "med. / p99 | (retrieval) | prune | RANSAC | points searched | dist. / feature | fallbacks | inl. % "
+                  "| Δ inl. vs full | iter. | localized | t err |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
             ref = rows.get(label.split(" / ")[0] + f" / full / {EXACT}", r)
@@ -453,7 +461,8 @@ def markdown(doc: dict[str, Any]) -> str:
                          f"{_ms(r.get('p99_ms'))} | {_ms(r.get('max_ms'))} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | "
                          f"{_ms(r.get('match_median_ms', r['match_ms']))} / {_ms(r.get('match_p99_ms'))} | "
                          f"{r['retrieval_ms']:.1f} | "
-                         f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
+                         f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | "
+                         f"{_ms(r.get('ndis_per_feature'), '.0f')} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
                          f"{r['localized_pct']:.0f} % | {r['t_err_m']:.3f} m |")
         lines.append("")

@@ -84,6 +84,9 @@ def test_bench_query_goals_runs_only_the_goal_rows_each_over_all_queries(tmp_pat
     assert set(d["rows"]) == {f"{p} / full / exact numpy" for p in ("none", "after", "before")} | {
         bench.DEFAULT_ROW, "none / full / hnsw ef=12"}
     assert "faiss" in doc["machine"] and "OpenMP threads" in doc["machine"]
+    # the graph walk's distance computations are counted for the HNSW rows only
+    assert d["rows"][bench.DEFAULT_ROW]["ndis_per_feature"] > 2
+    assert d["rows"]["after / full / exact numpy"]["ndis_per_feature"] is None
     goals = bench.goal_lines(doc)
     assert any("as `presist localize` runs it" in g for g in goals)
     assert any(f"`{bench.DEFAULT_ROW}` (each row over all queries in turn)" in g for g in goals)
