@@ -21,6 +21,12 @@ shared machine are noisy; compare rows of one run.
 
     python scripts/bench_query.py --demo-dir demo_out [--out /tmp/bench_query] [--queries 40]
     python scripts/bench_query.py --demo-dir demo_out --queries 0 --out docs/results/bench_query   # the docs' run
+    python scripts/bench_query.py --demo-dir demo_out --goals --out /tmp/bq_goals   # the goals only (minutes)
+
+``--goals`` runs only what the issue's two goals are judged on: the demo's cold start (the default
+configuration as ``presist localize`` runs it), the default row and ``none`` with the same search,
+the exact full-map rows they are compared with, each over all queries in turn (no interleaving),
+and the 10^6-point synthetic map with retrieval on numpy.
 """
 from __future__ import annotations
 
@@ -55,6 +61,24 @@ SIZE = (640, 480)
 def _load() -> str:
     a, b, c = os.getloadavg()
     return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def _threads() -> str:
+    """The thread pools a timing ran with: numpy's BLAS (its kernel set: ``OPENBLAS_CORETYPE`` pins
+    it, e.g. to Haswell's AVX2 kernels on an AVX-512 machine) and faiss's OpenMP (the HNSW search)."""
+    from threadpoolctl import threadpool_info
+
+    import faiss
+
+    parts = []
+    for info in threadpool_info():
+        if info.get("user_api") == "blas" and "numpy" in info.get("filepath", ""):
+            parts.append(f"numpy BLAS {info.get('internal_api')} {info.get('architecture') or '?'} "
+                         f"{info.get('num_threads')} threads")
+    if os.environ.get("OPENBLAS_CORETYPE") is not None:
+        parts.append(f"OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}")
+    parts.append(f"faiss {faiss.omp_get_max_threads()} OpenMP threads")
+    return ", ".join(parts)
 
 
 def _mean(v: list[float]) -> float | None:
@@ -128,7 +152,10 @@ def demo_configs(ks: list[int], efs: list[int]) -> list[tuple[str, dict[str, Any
 
 
 def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], repeats: int,
-               efs: list[int], only: list[str] | None = None, interleave: bool = True) -> dict[str, Any]:
+               efs: list[int], only: list[str] | None = None, interleave: bool = True,
+               labels: list[str] | None = None) -> dict[str, Any]:
+    """``only``: the rows whose label contains one of these; ``labels``: exactly these rows (the
+    exact full-map row of each pruning choice stays in both: the others are compared with it)."""
     from presist.mapping import PersistentMap
     from presist.mapping.dataset import load
     from presist.reloc.localize import LocalizeConfig, Localizer, query_intrinsics, select_queries
@@ -148,12 +175,14 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     n_feat = float(np.mean([len(f[0]) for f in feats.values()]))
     out: dict[str, Any] = {"map": str(demo_dir / map_name), "points": len(pmap), "queries": len(queries),
                            "features_per_query": n_feat, "k": ks, "load_before": _load(),
-                           "index_first_open": first_open, "rows": {}}
+                           "index_first_open": first_open, "interleave": interleave, "rows": {}}
     out["cold"] = cold_start(demo_dir / map_name, ds, queries, feats)
     configs = demo_configs(ks, efs)
     if only:
         # The exact full-map row of each pruning choice stays: the others are compared with it.
         configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or any(o in lb for o in only)]
+    if labels:
+        configs = [(lb, sp) for lb, sp in configs if lb.endswith(f"/ full / {EXACT}") or lb in labels]
     built: list[tuple[str, dict[str, Any], Any, float]] = []
     for label, spec in configs:
         match: dict[str, Any] = {"backend": spec.get("backend", "numpy"), "method": spec["method"]}
@@ -175,16 +204,21 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
     per_row: dict[str, list[dict[str, Any]]] = {label: [] for label, *_ in built}
     first: dict[str, dict[str, Any]] = {}  # each configuration's first query after prepare()
     groups = [built] if interleave else [[b] for b in built]
+    import faiss
+
+    stats = faiss.cvar.hnsw_stats  # faiss's HNSW search counters (process-wide)
     passes = [(group, rep) for group in groups for rep in range(repeats)]
     for group, rep in passes:
         for im in queries:
             kp, desc = feats[im.name]
             Kq, dist, size = query_intrinsics(pmap, ds, im)
             for label, _, loc, _ in group:
+                stats.reset()
                 c0 = time.process_time()
                 res = loc.localize_features(im, kp, desc, Kq, dist, size)
                 cpu = time.process_time() - c0  # all threads of this process
-                r = {**res.row(), "cpu_s": cpu}
+                # The graph walk's distance computations: its cost, counted (load does not change it).
+                r = {**res.row(), "cpu_s": cpu, "ndis": int(stats.ndis)}
                 if label not in first:
                     first[label] = r
                 elif rep == repeats - 1:
@@ -214,6 +248,9 @@ def bench_demo(demo_dir: Path, map_name: str, n_queries: int, ks: list[int], rep
             "iterations": _mean([r["iterations"] for r in per]),
             "localized_pct": 100 * float(np.mean([r["success"] for r in per])),
             "t_err_m": float(np.median([r["t_err"] for r in per if r["t_err"] is not None] or [np.nan])),
+            # HNSW rows: fp16 distance computations per query feature (searched with the graph)
+            "ndis_per_feature": (float(np.sum([r["ndis"] for r in per]) / max(1, np.sum([r["n_features"] for r in per])))
+                                 if mi[0].get("search") == "hnsw" else None),
         }
         print(f"  demo {label:40s} {out['rows'][label]['time_ms']:7.1f} ms  inl {out['rows'][label]['inlier_pct']:.2f} %"
               f"  searched {out['rows'][label]['searched']:.0f}", flush=True)
@@ -357,13 +394,24 @@ def goal_lines(doc: dict[str, Any]) -> list[str]:
     """The issue's goals against this run: met or missed, with the machine's load beside them."""
     out = []
     load = (doc.get("run") or {}).get("load_start") or doc.get("load_start")
-    rows = (doc.get("demo") or {}).get("rows", {})
+    demo = doc.get("demo") or {}
+    rows = demo.get("rows", {})
+
+    def demo_goal(what: str, median: float, p99: float) -> str:
+        ok = median <= GOALS["demo_median_ms"] and p99 <= GOALS["demo_p99_ms"]
+        return (f"* {what}: median {median:.1f} ms, p99 {p99:.1f} ms against ≤ {GOALS['demo_median_ms']:g} / "
+                f"≤ {GOALS['demo_p99_ms']:g} ms: **{'met' if ok else 'missed'}**")
+
+    cold = demo.get("cold")
+    if cold and cold["rest"]["median"] == cold["rest"]["median"]:
+        out.append(demo_goal("pruned query on the demo map, the default configuration as `presist localize` runs it "
+                             "(the cold start: a fresh map load, the queries after the first, in order)",
+                             cold["rest"]["median"], cold["rest"]["p99"]))
     r = rows.get(DEFAULT_ROW)
     if r is not None and "median_ms" in r:
-        ok = r["median_ms"] <= GOALS["demo_median_ms"] and r["p99_ms"] <= GOALS["demo_p99_ms"]
-        out.append(f"* pruned query on the demo map (`{DEFAULT_ROW}`, the default): median {r['median_ms']:.1f} ms, "
-                   f"p99 {r['p99_ms']:.1f} ms against ≤ {GOALS['demo_median_ms']:g} / ≤ {GOALS['demo_p99_ms']:g} ms: "
-                   f"**{'met' if ok else 'missed'}**")
+        how = {True: "rows interleaved", False: "each row over all queries in turn"}.get(demo.get("interleave"), "")
+        out.append(demo_goal(f"the same in the row `{DEFAULT_ROW}`" + (f" ({how})" if how else ""),
+                             r["median_ms"], r["p99_ms"]))
     big = [s_ for s_ in doc.get("synthetic") or [] if s_["points"] >= 1_000_000]
     for s_ in big:
         for label, rr in s_["rows"].items():
@@ -403,9 +451,9 @@ def markdown(doc: dict[str, Any]) -> str:
         if any("median_ms" in r for r in d["rows"].values()):
             lines += ["Pruning against no pruning, same map and queries (full-map search):", "", *pruning_table(d), ""]
         lines += ["| pruning / candidates / backend | first ms | median | p90 | p99 | max | mean | CPU ms | match "
-                  "med. / p99 | (retrieval) | prune | RANSAC | points searched | fallbacks | inl. % | Δ inl. vs full "
-                  "| iter. | localized | t err |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "med. / p99 | (retrieval) | prune | RANSAC | points searched | dist. / feature | fallbacks | inl. % "
+                  "| Δ inl. vs full | iter. | localized | t err |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = d["rows"]
         for label, r in rows.items():
             ref = rows.get(label.split(" / ")[0] + f" / full / {EXACT}", r)
@@ -413,7 +461,8 @@ def markdown(doc: dict[str, Any]) -> str:
                          f"{_ms(r.get('p99_ms'))} | {_ms(r.get('max_ms'))} | {r['time_ms']:.1f} | {r['cpu_ms']:.1f} | "
                          f"{_ms(r.get('match_median_ms', r['match_ms']))} / {_ms(r.get('match_p99_ms'))} | "
                          f"{r['retrieval_ms']:.1f} | "
-                         f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | {r['fallbacks']} | "
+                         f"{r['prune_ms']:.2f} | {r['ransac_ms']:.1f} | {r['searched']:.0f} | "
+                         f"{_ms(r.get('ndis_per_feature'), '.0f')} | {r['fallbacks']} | "
                          f"{r['inlier_pct']:.2f} | {r['inlier_pct'] - ref['inlier_pct']:+.2f} | {r['iterations']:.0f} | "
                          f"{r['localized_pct']:.0f} % | {r['t_err_m']:.3f} m |")
         lines.append("")
@@ -496,7 +545,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="demo: run each configuration over all queries in turn (warm caches, as presist localize)")
     p.add_argument("--repeats", type=int, default=1, help="passes over the demo queries; the last one is reported")
     p.add_argument("--k", type=int, nargs="+", default=[10, 20, 5], help="retrieved map images (demo: each; synthetic: the first)")
-    p.add_argument("--sizes", type=float, nargs="*", default=[1e4, 1e5, 1e6], help="synthetic map sizes")
+    p.add_argument("--sizes", type=float, nargs="*", default=None,
+                   help="synthetic map sizes (1e4 1e5 1e6; with --goals: 1e6)")
     p.add_argument("--per-image", type=int, default=1500, help="synthetic: points each map image observes")
     p.add_argument("--synthetic-queries", type=int, default=10)
     p.add_argument("--brute-max", type=float, default=2e5, help="brute force only up to this many points")
@@ -508,7 +558,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="BLAS / torch threads (0: the library defaults)")
     p.add_argument("--out", type=Path, default=Path("/tmp/bench_query"))
     p.add_argument("--replot", type=Path, metavar="JSON", help="only redraw tables and plot from a bench_query.json")
+    p.add_argument("--goals", action="store_true",
+                   help="only what the issue's goals are judged on, quickly: the demo's cold start, the default "
+                        "row and `none` (same search) beside the exact rows, not interleaved, and the 10^6-point "
+                        "map with retrieval on numpy (overrides --only --hnsw-ef --k --backends --no-interleave; "
+                        "--sizes, when given, replaces 1e6)")
     args = p.parse_args(argv)
+    labels: list[str] | None = None
+    if args.goals:
+        ef = int(DEFAULT_ROW.rsplit("=", 1)[1])
+        args.hnsw_ef, args.k, args.backends, args.no_interleave = [ef], [10], ["numpy"], True
+        args.only, labels = None, [DEFAULT_ROW, DEFAULT_ROW.replace("after /", "none /", 1)]
+    if args.sizes is None:
+        args.sizes = [1e6] if args.goals else [1e4, 1e5, 1e6]
     if args.replot is not None:
         write_outputs(args.out, json.loads(args.replot.read_text()))
         return 0
@@ -531,12 +593,13 @@ def main(argv: list[str] | None = None) -> int:
     run_meta = provenance.run_info(None if argv is None else [sys.argv[0], *argv])
     dev = "cuda: " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     doc: dict[str, Any] = {"machine": f"{os.cpu_count()} CPU cores, torch {torch.get_num_threads()} threads, {dev}, "
-                                      f"{platform.processor() or platform.machine()}", "load_start": _load()}
+                                      f"{platform.processor() or platform.machine()}; {_threads()}",
+                           "load_start": _load(), "goals_only": bool(args.goals)}
     t0 = time.perf_counter()
     if args.demo_dir is not None:
         print(f"demo map ({args.demo_dir}) ...", flush=True)
         doc["demo"] = bench_demo(args.demo_dir, args.map, args.queries, args.k, args.repeats, args.hnsw_ef,
-                                 args.only, not args.no_interleave)
+                                 args.only, not args.no_interleave, labels)
         doc["demo"]["hnsw_ef"] = args.hnsw_ef
     doc["synthetic"] = []
     for size in args.sizes:
