@@ -165,26 +165,27 @@ def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path]
         return MaskBounds({}, n_masks, len(groups), {"records": 0})
     times = np.array([float(r["time"]) for r in recs])
 
-    def point_by_record(kind: str, value: Callable[[dict[str, Any]], np.ndarray]) -> sp.csc_matrix:
-        """(map rows, records) sparse: ``value(record)`` at each of the record's ``kind`` points."""
+    def point_by_record(kind: str, value: Callable[[int], np.ndarray]) -> sp.csc_matrix:
+        """(map rows, records) sparse: ``value(j)`` at each of record j's ``kind`` points."""
         rr, cc, vv = [], [], []
         for j, r in enumerate(recs):
             if r[kind]:
                 rr.append(pmap.rows_of(r[kind]))
                 cc.append(np.full(len(r[kind]), j))
-                vv.append(value(r))
+                vv.append(value(j))
         if not rr:
             return sp.csc_matrix((n_rows, len(recs)))
         return sp.csc_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n_rows, len(recs)))
 
-    det = point_by_record("detected", lambda r: np.ones(len(r["detected"])))
-    mis = point_by_record("missed", lambda r: np.ones(len(r["missed"])))
+    det = point_by_record("detected", lambda j: np.ones(len(recs[j]["detected"])))
+    mis = point_by_record("missed", lambda j: np.ones(len(recs[j]["missed"])))
     n_det = (incid @ det).toarray()  # (groups, records)
     n_mis = (incid @ mis).toarray()
     after = times[None, :] > t_img[:, None]
     if rule == "llr":
-        llr = (incid @ point_by_record("detected", lambda r: record_llr(r)[0])).toarray() + \
-            (incid @ point_by_record("missed", lambda r: record_llr(r)[1])).toarray()
+        per = [record_llr(r) for r in recs]  # (detected, missed) ratios, once per record
+        llr = (incid @ point_by_record("detected", lambda j: per[j][0])).toarray() + \
+            (incid @ point_by_record("missed", lambda j: per[j][1])).toarray()
         seen = (llr >= min_llr) & after
         missed = (llr <= -min_llr) & (n_mis >= min_missed) & after
     else:
