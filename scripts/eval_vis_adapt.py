@@ -62,6 +62,19 @@ def _spread(vals: list[float]) -> str:
     return f"{np.mean(v):.4g} ± {(max(v) - min(v)) / 2:.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
+def _over(ms: list[dict[str, Any]]) -> str:
+    """What differs between a role's rows: the adapt seeds, the training seeds, or nothing (one
+    model's rows repeated: their ± 0 is no seed spread)."""
+    adapted = ms[0]["role"] == "adapted"
+    seeds = [m.get("adapt_seed") if adapted else m.get("train_seed") for m in ms]
+    kind = "adapt seeds" if adapted else "training seeds"
+    if len(ms) == 1:
+        return f"one {kind[:-1]} ({seeds[0]})"
+    if len(set(seeds)) == 1:
+        return f"the same {kind[:-1]} ({seeds[0]}) {len(ms)}×: no seed spread"
+    return f"{kind} {', '.join(map(str, seeds))}"
+
+
 def _role(m: dict[str, Any]) -> str:
     """The role's text; an adapted model's with its bounds rule (runs before rules name none: count)."""
     text = ROLE_TEXT.get(m["role"], m["role"])
@@ -86,10 +99,10 @@ def markdown(doc: dict[str, Any]) -> str:
                      f"{pct(m['inlier_ratio'])} | {pct(m['share_inliers'])} % |")
         by_role.setdefault(_role(m), []).append(m)
     lines += ["", "Mean ± half the range over the seeds:", "",
-              "| role | models | Brier ↓ | MAE ↓ | B-Acc ↑ | inliers % | share of the achievable gain % |",
-              "|---|---|---|---|---|---|---|"]
+              "| role | models | over | Brier ↓ | MAE ↓ | B-Acc ↑ | inliers % | share of the achievable gain % |",
+              "|---|---|---|---|---|---|---|---|"]
     for role, ms in by_role.items():
-        lines.append(f"| {role} | {len(ms)} | {_spread([m['eval']['brier'] for m in ms])} | "
+        lines.append(f"| {role} | {len(ms)} | {_over(ms)} | {_spread([m['eval']['brier'] for m in ms])} | "
                      f"{_spread([m['eval']['mae'] for m in ms])} | {_spread([m['eval']['bacc'] for m in ms])} | "
                      f"{_spread([100 * m['inlier_ratio'] for m in ms if m['inlier_ratio'] is not None])} | "
                      f"{_spread([100 * m['share_inliers'] for m in ms if m['share_inliers'] is not None])} |")

@@ -41,19 +41,49 @@ def summarize(checkpoints: dict[str, str]) -> dict[str, Any]:
 
 
 def markdown(doc: dict[str, Any]) -> str:
+    """One row per checkpoint; then, for the trainings that differ only in their seed (same labels,
+    split, stopping rule, epochs), each number's mean ± half the range over those seeds."""
+    import numpy as np
+
     def f(v: Any) -> str:
         return "—" if v is None else f"{v:.3f}"
 
-    lines = ["| model | labels | validation | kept by | epoch 0: loss / median / balanced | kept epoch | "
-             "kept: loss / median / balanced |", "|---|---|---|---|---|---|---|"]
+    def spread(vals: list[Any], fmt: str = ".3f") -> str:
+        v = [x for x in vals if x is not None]
+        if not v:
+            return "—"
+        return f"{np.mean(v):{fmt}} ± {(max(v) - min(v)) / 2:{fmt}}"
+
+    def split_text(t: dict[str, Any]) -> str:
+        return {"given": "a store never trained on", "frames": "random frames of the training stores"}.get(
+            t.get("val_split"), str(t.get("val_split")))
+
+    def labels(m: dict[str, Any]) -> str:
+        return f"{', '.join(m['labels'])}{' (fine-tune)' if m['fine_tuned'] else ''}"
+
+    lines = ["| model | labels | seed | validation | kept by | epoch 0: loss / median / balanced | kept epoch | "
+             "kept: loss / median / balanced |", "|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple, list[tuple[str, dict[str, Any]]]] = {}
     for name, m in doc["models"].items():
         t = m["training"]
         e0, k = t.get("epoch_0", {}), t.get("kept", {})
-        split = {"given": "a store never trained on", "frames": "random frames of the training stores"}.get(
-            t.get("val_split"), str(t.get("val_split")))
-        lines.append(f"| {name} | {', '.join(m['labels'])}{' (fine-tune)' if m['fine_tuned'] else ''} | {split} | "
+        lines.append(f"| {name} | {labels(m)} | {m.get('seed')} | {split_text(t)} | "
                      f"{t.get('select')} | {' / '.join(f(e0.get(x)) for x in KEYS)} | {k.get('epoch')} of "
                      f"{t.get('epochs_run')} | {' / '.join(f(k.get(x)) for x in KEYS)} |")
+        key = (labels(m), t.get("val_split"), t.get("select"), m.get("epochs"), (t.get("init") or {}).get("sha1"))
+        groups.setdefault(key, []).append((name, m))
+    seeded = [g for g in groups.values() if len({m.get("seed") for _, m in g}) > 1]
+    if seeded:
+        lines += ["", "Mean ± half the range over the training seeds:", "",
+                  "| models | labels | seeds | epoch 0: loss / median / balanced | kept epoch | kept: loss / median / balanced |",
+                  "|---|---|---|---|---|---|"]
+        for g in seeded:
+            ts = [m["training"] for _, m in g]
+            e0 = " / ".join(spread([t.get("epoch_0", {}).get(x) for t in ts]) for x in KEYS)
+            kept = " / ".join(spread([t.get("kept", {}).get(x) for t in ts]) for x in KEYS)
+            lines.append(f"| {', '.join(n for n, _ in g)} | {labels(g[0][1])} | "
+                         f"{', '.join(str(m.get('seed')) for _, m in g)} | {e0} | "
+                         f"{spread([t.get('kept', {}).get('epoch') for t in ts], '.1f')} | {kept} |")
     return "\n".join(lines)
 
 
