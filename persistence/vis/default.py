@@ -88,15 +88,17 @@ OFFLINE_LABEL = "oracle"
 # The balance bins of stage 2: the oracle-context priors (each context's lifetime), so every context
 # weighs as in 0.1.0, not each mask by how rare its own remaining life is. Binned by the label
 # itself, the shelf items that happen to have little life left are upweighted and shelf stock as a
-# whole is predicted about half its remaining life on the held-out store (docs/vis.md).
+# whole was predicted about half its remaining life on the held-out store (0.48x; CHANGELOG.md);
+# with these bins 0.62-0.69x over two training seeds (docs/vis.md).
 OFFLINE_BALANCE_LABEL = "oracle-context"
 
 # How many stages of the recipe the shipped checkpoint went through: 1, the 0.1.0 model on
 # `oracle-context` labels. Stage 2 (the remaining-life fine-tune) is measured against it on a
-# held-out store (docs/vis.md) and not shipped: it lowers the balanced loss but raises the median
-# |ln q25 error| of the validation store's masks, and its context-balanced variant has not been
-# trained and measured yet (CHANGELOG.md). `presist demo` trains this many stages when it must
-# train its own model, so that it stands in for the shipped one.
+# held-out store (docs/vis.md, docs/vis-adapt.md; two training seeds) and not shipped: it lowers
+# the balanced validation loss but raises the median |ln q25 error| of the validation store's
+# masks, and on the held-out store it gives better B-Acc and more of the inlier gain with worse
+# Brier and MAE. `presist demo` trains this many stages when it must train its own model, so that
+# it stands in for the shipped one.
 SHIPPED_STAGES = 1
 
 # Synthetic store seeds the shipped model is trained on; the demo evaluates on seed 0.
