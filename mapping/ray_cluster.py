@@ -115,7 +115,8 @@ def pack_dir(root: str | os.PathLike[str]) -> bytes:
 
 
 def unpack_dir(blob: bytes, prefix: str = "presist-") -> str:
-    """:func:`pack_dir`'s bytes into a fresh temporary folder (removed when the process exits)."""
+    """:func:`pack_dir`'s bytes into a fresh temporary folder, removed when the process exits
+    normally (atexit); a process that is killed (a Ray actor) must remove it itself."""
     import atexit
     import io
     import shutil

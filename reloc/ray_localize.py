@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -45,18 +46,25 @@ class LocalizeActor:
 
         threadpool_limits(max(1, threads))
         t0 = time.perf_counter()
-        self.root = unpack_dir(blob, prefix="presist-map-")
-        self.pmap = PersistentMap.load(self.root)
-        self.ds = load(dataset)
-        self.conf = LocalizeConfig.from_dict(conf)
-        self.loc = Localizer(self.pmap, self.conf, feature_cache)
-        self.loc.require_descriptors()
-        self.load_info = {**self.loc.prepare(), "unpack_load_s": time.perf_counter() - t0}
+        root = self.unpacked_to = unpack_dir(blob, prefix="presist-map-")
+        try:
+            self.pmap = PersistentMap.load(root)
+            self.ds = load(dataset)
+            self.conf = LocalizeConfig.from_dict(conf)
+            self.loc = Localizer(self.pmap, self.conf, feature_cache)
+            self.loc.require_descriptors()
+            self.load_info = {**self.loc.prepare(), "unpack_load_s": time.perf_counter() - t0}
+        finally:
+            # Ray ends an actor by killing its process, so unpack_dir's atexit never runs and every
+            # actor would leave a copy of the map in the node's temp folder. Once loaded and prepared
+            # nothing is read from the folder again (the search graph is memory-mapped, and a
+            # mapping outlives its file's unlink), so it goes now.
+            shutil.rmtree(root, ignore_errors=True)
         self.rows = ResultRows(self.pmap, self.ds, self.conf, with_map=False)
         self.by_name = {im.name: im for im in self.ds.images}
 
     def info(self) -> dict[str, Any]:
-        return {"pid": os.getpid(), **self.load_info}
+        return {"pid": os.getpid(), "unpacked_to": self.unpacked_to, **self.load_info}
 
     def localize(self, shard: list[tuple[int, str]]) -> list[dict[str, Any]]:
         from presist.mapping.sfm import quiet_colmap

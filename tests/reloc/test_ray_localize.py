@@ -110,3 +110,31 @@ def test_ray_localize_worker_killed_mid_job(ray_local, tiny, serial):
     lines = _lines(out)
     assert len(lines) == n and len({r["image"] for r in lines}) == n  # none lost, none twice
     assert _strip(rows) == _strip(serial)
+
+
+def test_ray_actor_leaves_no_map_copy_behind(ray_local, tiny, serial):
+    """Ray kills actors (no atexit), so an actor removes its unpacked copy of the map itself, once
+    loaded; its queries still run from what it loaded (the graph's memory map outlives the file)."""
+    import os
+
+    import ray
+
+    from presist.mapping.dataset import load
+    from presist.mapping.persistent_map import PersistentMap
+    from presist.reloc.localize import LocalizeConfig
+    from presist.reloc.ray_localize import map_blob, start_actors
+
+    root, ds_dir, mapdir = tiny
+    conf = LocalizeConfig.from_dict({"departed": True})
+    blob = map_blob(PersistentMap.load(mapdir), conf)
+    (actor,) = start_actors(ray.put(blob), load(ds_dir), conf, 1, 1, root / "f")
+    try:
+        info = ray.get(actor.info.remote())
+        assert info["unpacked_to"] and not os.path.exists(info["unpacked_to"])
+        assert info["index"]["source"] == "file"  # the saved graph, not a rebuild
+        first = serial[0]["image"]
+        (row,) = ray.get(actor.localize.remote([(0, first)]))
+        got, want = _strip([row], ["run_query"])[first], _strip(serial[:1], ["run_query"])[first]
+        assert got == {k: want[k] for k in got}  # the map's own fields are the driver's to add
+    finally:
+        ray.kill(actor)
