@@ -777,9 +777,21 @@ def fold_session_looks(rows: ArrayLike, detected: ArrayLike, t: ArrayLike, p_mis
     l0 = np.bincount(inv, np.log(np.where(det, pf, 1.0 - pf)), minlength=u.size)
     t_last = np.full(u.size, -np.inf)
     np.maximum.at(t_last, inv, tt)
-    f = 1.0 / (1.0 + (n - 1) * float(rho))
-    a1, a0 = l1 * f, l0 * f
+    pm_eff, pf_eff = effective_observation(l1, l0, n, rho)
+    return u, t_last, pm_eff, pf_eff
+
+
+def effective_observation(sum_l1: ArrayLike, sum_l0: ArrayLike, n: ArrayLike,
+                          rho: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(P_M, P_F) of the one detection that carries n equicorrelated looks' evidence: their summed
+    log likelihoods log P(outcome | present) (``sum_l1``) and log P(outcome | departed) (``sum_l0``)
+    times n_eff / n = 1 / (1 + (n - 1) rho), scaled so that the larger likelihood is 0.5 (only the
+    ratio reaches the posterior, and the scaling keeps it exact when the product of many looks is
+    tiny); a detection with P_M = 1 - L1 and P_F = L0 is read by the filter as exactly those
+    likelihoods. Shared by the batch fold above and the evidence log's online one."""
+    f = 1.0 / (1.0 + (np.asarray(n) - 1) * float(rho))
+    a1, a0 = np.asarray(sum_l1) * f, np.asarray(sum_l0) * f
     top = np.maximum(a1, a0) + math.log(2.0)
     g1 = np.exp(np.maximum(a1 - top, -690.0))
     g0 = np.exp(np.maximum(a0 - top, -690.0))
-    return u, t_last, 1.0 - g1, g0
+    return 1.0 - g1, g0

@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from presist.persistence.filter import effective_observation
+
 from .model import EvidenceError
 
 if TYPE_CHECKING:
@@ -140,12 +142,6 @@ class RecordFolder:
         self.count[rows] += 1
         self.sum_l1[rows] += l1
         self.sum_l0[rows] += l0
-        # The effective observation: the session's log likelihoods times n_eff / n = 1 / (1 + (n - 1) rho),
-        # scaled so that the larger likelihood is 0.5 (only the ratio matters to the posterior), written
-        # as a detection (P_M = 1 - L1, P_F = L0), which the filter reads as exactly those likelihoods.
-        f = 1.0 / (1.0 + (self.count[rows] - 1) * self.rho)
-        a1, a0 = self.sum_l1[rows] * f, self.sum_l0[rows] * f
-        top = np.maximum(a1, a0) + np.log(2.0)
-        g1 = np.exp(np.maximum(a1 - top, -690.0))
-        g0 = np.exp(np.maximum(a0 - top, -690.0))
-        bank.update(rows, True, t, 1.0 - g1, g0)
+        # The session's looks so far as one effective detection (persistence.filter.effective_observation).
+        pm_eff, pf_eff = effective_observation(self.sum_l1[rows], self.sum_l0[rows], self.count[rows], self.rho)
+        bank.update(rows, True, t, pm_eff, pf_eff)

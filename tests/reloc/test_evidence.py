@@ -642,3 +642,37 @@ def test_session_fold_counts_correlated_looks_by_their_design_effect(world):
         assert float(folder.bank.predict(3 * DAY, 3)) == pytest.approx(float(want.predict(3 * DAY, 3)), rel=1e-9), rho
     with pytest.raises(EvidenceError, match="rho"):
         RecordFolder(pmap.bank.copy(), pmap, "session", rho=1.5)
+
+
+def test_online_session_fold_ends_where_the_batch_fold_does(world):
+    """The evidence log's online fold (each record undoes and re-derives its session's observation)
+    and ``fold_session_looks`` (the whole session at once) give the same filters: one rule, two
+    schedules. Two sessions, mixed outcomes and rates, points looked at once, twice and thrice."""
+    from presist.persistence.filter import fold_session_looks
+    from presist.reloc.evidence.fold import RecordFolder
+
+    pmap, _ = world
+    ids = pmap.point_ids
+    recs = [  # (session, time, detected ids, missed ids, P_M per detected / missed, P_F)
+        ("s0", 1.0 * DAY, [ids[0], ids[1]], [ids[2]], [0.3, 0.4], [0.5], 0.05),
+        ("s0", 1.01 * DAY, [ids[0]], [ids[1], ids[3]], [0.2], [0.6, 0.45], 0.1),
+        ("s0", 1.02 * DAY, [], [ids[0], ids[1]], [], [0.35, 0.5], 0.08),
+        ("s1", 3.0 * DAY, [ids[2]], [ids[0]], [0.25], [0.4], 0.05),
+        ("s1", 3.01 * DAY, [ids[2], ids[0]], [], [0.3, 0.3], [], 0.07),
+    ]
+    rho = 0.3
+    online = FilterBank(pmap.bank.k, pmap.bank.lam, pmap.bank.t0)
+    folder = RecordFolder(online, pmap, "session", rho)
+    for s, t, det, mis, pmd, pmm, pf in recs:
+        folder.apply({"session": s, "time": t, "detected": [int(i) for i in det], "missed": [int(i) for i in mis],
+                      "p_miss_detected": pmd, "p_miss_missed": pmm, "p_false": pf})
+    batch = FilterBank(pmap.bank.k, pmap.bank.lam, pmap.bank.t0)
+    for s in ("s0", "s1"):
+        looks = [(i, True, t, p, pf) for ss, t, det, _, pmd, _, pf in recs if ss == s for i, p in zip(det, pmd)]
+        looks += [(i, False, t, p, pf) for ss, t, _, mis, _, pmm, pf in recs if ss == s for i, p in zip(mis, pmm)]
+        r, det, t, pm, pf = (np.array(c) for c in zip(*looks))
+        u, tt, pme, pfe = fold_session_looks(pmap.rows_of(r), det, t, pm, pf, rho)
+        batch.update(u, True, tt, pme, pfe)
+    assert folder.n_folded > 0  # the online fold did undo and redo sessions
+    np.testing.assert_allclose(online.predict_clamped(5 * DAY), batch.predict_clamped(5 * DAY), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(online.last_time), np.asarray(batch.last_time))
