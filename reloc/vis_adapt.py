@@ -108,15 +108,13 @@ def record_llr(rec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Per detected and per missed point of an evidence record, the log-likelihood ratio
     ln P(outcome | present) / P(outcome | departed) of the detection model it was written with:
     ln((1 - P_M) / P_F) for a detection, ln(P_M / (1 - P_F)) for a miss (P_F per observation
-    where the record has one, else the record's)."""
-    out = []
-    for kind in ("detected", "missed"):
-        n = len(rec[kind])
-        pm = np.asarray(rec[f"p_miss_{kind}"], dtype=np.float64).reshape(n)
-        pf = np.asarray(rec.get(f"p_false_{kind}", np.full(n, float(rec["p_false"]))), dtype=np.float64).reshape(n)
-        pm, pf = np.clip(pm, 1e-6, 1 - 1e-6), np.clip(pf, 1e-6, 1 - 1e-6)
-        out.append(np.log((1.0 - pm) / pf) if kind == "detected" else np.log(pm / (1.0 - pf)))
-    return out[0], out[1]
+    where the record has one, else the record's): the evidence log's own per-observation ratio
+    (``reloc.evidence.fold.record_likelihoods``), split into the detections' and the misses'."""
+    from presist.reloc.evidence.fold import record_likelihoods
+
+    llr = record_likelihoods(rec)[4]
+    n = len(rec["detected"])
+    return llr[:n], llr[n:]
 
 
 def evidence_bounds(pmap: PersistentMap, ds: Dataset, logs: Sequence[str | Path], min_missed: int = 2,
