@@ -62,14 +62,20 @@ def _spread(vals: list[float]) -> str:
     return f"{np.mean(v):.4g} ± {(max(v) - min(v)) / 2:.2g}" if len(v) > 1 else f"{v[0]:.4g}"
 
 
-def _over(ms: list[dict[str, Any]]) -> str:
+def _over(ms: list[dict[str, Any]], models: dict[str, dict[str, Any]] | None = None) -> str:
     """What differs between a role's rows: the adapt seeds, the training seeds, or nothing (one
-    model's rows repeated: their ± 0 is no seed spread)."""
+    model's rows repeated: their ± 0 is no seed spread). Adapted rows also name their bases'
+    training seeds when those differ (``models``: the run's models, to look the bases up)."""
     adapted = ms[0]["role"] == "adapted"
     seeds = [m.get("adapt_seed") if adapted else m.get("train_seed") for m in ms]
     kind = "adapt seeds" if adapted else "training seeds"
     if len(ms) == 1:
         return f"one {kind[:-1]} ({seeds[0]})"
+    if adapted and models is not None:
+        base_seeds = [(models.get(m.get("base") or "") or {}).get("train_seed") for m in ms]
+        if len(set(base_seeds)) > 1:
+            return (f"bases of training seeds {', '.join(map(str, base_seeds))}, "
+                    f"adapt seeds {', '.join(map(str, seeds))}")
     if len(set(seeds)) == 1:
         return f"the same {kind[:-1]} ({seeds[0]}) {len(ms)}×: no seed spread"
     return f"{kind} {', '.join(map(str, seeds))}"
@@ -102,7 +108,7 @@ def markdown(doc: dict[str, Any]) -> str:
               "| role | models | over | Brier ↓ | MAE ↓ | B-Acc ↑ | inliers % | share of the achievable gain % |",
               "|---|---|---|---|---|---|---|---|"]
     for role, ms in by_role.items():
-        lines.append(f"| {role} | {len(ms)} | {_over(ms)} | {_spread([m['eval']['brier'] for m in ms])} | "
+        lines.append(f"| {role} | {len(ms)} | {_over(ms, doc['models'])} | {_spread([m['eval']['brier'] for m in ms])} | "
                      f"{_spread([m['eval']['mae'] for m in ms])} | {_spread([m['eval']['bacc'] for m in ms])} | "
                      f"{_spread([100 * m['inlier_ratio'] for m in ms if m['inlier_ratio'] is not None])} | "
                      f"{_spread([100 * m['share_inliers'] for m in ms if m['share_inliers'] is not None])} |")

@@ -35,6 +35,14 @@ def test_adapt_table_names_what_the_spread_is_over():
     assert rows["base + `vis adapt` (rule `llr:5`)"][1:3] == ["adapt seeds 0, 1", "0.062 ± 0.002"]
     assert rows["generator truth"][1:3] == ["training seeds 0, 1", "0.085 ± 0.005"]
     assert rows["generator truth"][-1] == "85 ± 5"
+    # Bases of two training seeds: the adapted rows name both seeds.
+    doc["models"]["b1"]["train_seed"] = 1
+    for n, b in (("b+adapt", "b"), ("b1+adapt", "b1")):
+        doc["models"][n]["base"] = b
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]]
+            for r in mod.markdown(doc).split("Mean ± half the range")[1].splitlines() if r.startswith("| ") and "---" not in r}
+    assert rows["base"][1] == "training seeds 0, 1"
+    assert rows["base + `vis adapt` (rule `llr:5`)"][1] == "bases of training seeds 0, 1, adapt seeds 0, 1"
 
 
 def test_training_table_spreads_over_training_seeds_only():
