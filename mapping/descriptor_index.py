@@ -1,4 +1,6 @@
-"""The map's descriptor search index: a faiss HNSW graph over the map's unit-L2 descriptors.
+"""The map's descriptor search index: a faiss HNSW graph over the map's unit-L2 descriptors (on a
+compacted map, the map's rows and then its archive's: the rows the whole-map ratio test searches,
+``PersistentMap.search_rows``).
 
 Built once, when a map is written (``PersistentMap.save``: ``presist map``, ``attach``, and every
 stage that writes a map through it), saved beside the descriptors, and opened with the map, so
@@ -11,7 +13,7 @@ demo map, 2 cores)::
                                      storage, faiss, build_s}
 
 Staleness: ``fingerprint`` is a SHA-1 of the point ids and the stored (uint8) descriptors, rows in
-map order. A map whose index file is missing, unreadable, stale (the point set or a descriptor
+map order (then the archive's; a map without an archive: its own rows only). A map whose index file is missing, unreadable, stale (the point set or a descriptor
 changed) or built with other graph settings is rebuilt once, with a message, and written back into
 MAPDIR (atomically; a read-only MAPDIR keeps the rebuilt graph in memory and says so).
 

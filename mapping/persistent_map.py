@@ -9,8 +9,9 @@ MAPDIR/
   descriptors.npy   (N, 128) uint8 per-point descriptors, rows aligned with point_ids; optional
                     for maps made by `presist attach` without --database/--hloc-features
   archive.npz       (compacted maps) the retired points, to restore them (mapping.archive)
-  descriptor_index.faiss + .json   the matcher's HNSW graph over the descriptors and its
-                    fingerprint (mapping.descriptor_index): built by save, opened by
+  descriptor_index.faiss + .json   the matcher's HNSW graph over the descriptors (a compacted
+                    map's: the map's rows, then the archive's) and its fingerprint
+                    (mapping.descriptor_index): built by save, opened by
                     PersistentMap.descriptor_index (memory-mapped), rebuilt once when missing/stale
 ```
 Written into a temp dir beside MAPDIR and renamed into place, so a reader never sees
@@ -111,48 +112,94 @@ class PersistentMap:
             object.__setattr__(self, "_unit_cache", cached)
         return cached[1]
 
+    def _archived_descriptors(self) -> np.ndarray | None:
+        """The archive's descriptors when the map has descriptors and a non-empty archive, else None."""
+        arch = self.archive
+        if self.descriptors is None or arch is None or arch.descriptors is None or len(arch) == 0:
+            return None
+        return arch.descriptors
+
+    def search_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(point ids, stored descriptors) of the rows the whole-map search holds: the map's, then a
+        compacted map's archived points' (the ratio test's references, ``reloc.matching.MapMatcher``),
+        in that order. Without an archive: the map's own arrays (the objects themselves)."""
+        if self.descriptors is None:
+            raise MapError(f"{self.root}: the map has no descriptors, so it has no descriptor index")
+        ref = self._archived_descriptors()
+        if ref is None:
+            return self.point_ids, self.descriptors
+        assert self.archive is not None
+        return (np.concatenate([np.asarray(self.point_ids, np.int64), np.asarray(self.archive.point_ids, np.int64)]),
+                np.concatenate([self.descriptors, ref]))
+
+    def search_unit_descriptors(self) -> np.ndarray:
+        """Unit-L2 float32 rows of :meth:`search_rows` (the map's :meth:`unit_descriptors`, then the
+        archived ones): what the matcher's graph indexes, row for row."""
+        from presist.mapping.features import descriptors_to_float
+
+        unit = self.unit_descriptors()
+        if unit is None:
+            raise MapError(f"{self.root}: the map has no descriptors, so it has no descriptor index")
+        ref = self._archived_descriptors()
+        return unit if ref is None else np.concatenate([unit, descriptors_to_float(ref)])
+
+    def _index_key(self) -> tuple[Any, ...]:
+        # What the held graph was made for: the arrays themselves (identity; the fingerprint catches
+        # changes in place at save time) and the archive, whose rows follow the map's in the graph.
+        return (self.descriptors, self.point_ids, self.archive)
+
+    def _held_index(self, conf: IndexConfig) -> DescriptorIndex | None:
+        cached = getattr(self, "_index_cache", None)
+        if cached is None or cached[1] != conf or len(cached[0]) != 3:
+            return None
+        if not all(a is b for a, b in zip(cached[0], self._index_key())):
+            return None
+        return cached[2]
+
     def descriptor_index(self, conf: IndexConfig | dict[str, Any] | None = None, write_back: bool = True,
                          log: Callable[[str], None] | None = None) -> DescriptorIndex:
-        """The HNSW graph over :meth:`unit_descriptors` (``mapping.descriptor_index``): the one saved
-        in MAPDIR (memory-mapped) when it is current, else rebuilt once (with a message on stderr,
-        or through ``log``) and, with ``write_back``, saved into MAPDIR. Held per descriptor array."""
+        """The HNSW graph the matcher searches (``mapping.descriptor_index``): over
+        :meth:`search_unit_descriptors`, the map's rows and then, on a compacted map, its archived
+        points' (the whole-map ratio test's references), so that a compacted map's first query
+        builds nothing either. The one saved in MAPDIR (memory-mapped) when it is current, else
+        rebuilt once (with a message on stderr, or through ``log``) and, with ``write_back``, saved
+        into MAPDIR. Held per descriptor array and archive."""
         from presist.mapping import descriptor_index as di
 
         conf = di.IndexConfig.from_dict(conf)
-        if self.descriptors is None:
-            raise MapError(f"{self.root}: the map has no descriptors, so it has no descriptor index")
-        cached = getattr(self, "_index_cache", None)
-        if (cached is not None and cached[0] is self.descriptors and cached[1] is self.point_ids
-                and cached[2] == conf):
-            return cached[3]
+        ids, desc = self.search_rows()
+        held = self._held_index(conf)
+        if held is not None:
+            return held
         root = Path(self.root) if self.root is not None and (Path(self.root) / "map.json").is_file() else None
         # Only the folder this map was loaded from (or saved to) is its own: a graph is written back
         # there, never into another map that happens to sit at ``root`` (e.g. one a build replaces).
         own = root is not None and getattr(self, "_on_disk", None) == root
-        idx = di.open_index(root, self.point_ids, self.descriptors, self.unit_descriptors, conf,
+        idx = di.open_index(root, ids, desc, self.search_unit_descriptors, conf,
                             write_back=write_back and own, log=(log if log is not None else _stderr) if own else None)
         if not own and idx.source == "rebuilt":
             idx.source, idx.note = "built", None
-        object.__setattr__(self, "_index_cache", (self.descriptors, self.point_ids, conf, idx))
+        object.__setattr__(self, "_index_cache", (self._index_key(), conf, idx))
         return idx
 
     def _index_to_save(self, conf: IndexConfig) -> DescriptorIndex:
         """The graph save writes: the held one, or the one in MAPDIR, when either is for exactly these
-        point ids and descriptors (fingerprints compared, so arrays changed in place are caught);
-        else a fresh build."""
+        rows (:meth:`search_rows`: point ids and descriptors, the archive's after the map's;
+        fingerprints compared, so arrays changed in place are caught); else a fresh build."""
         from presist.mapping import descriptor_index as di
 
-        fp = di.fingerprint(self.point_ids, self.descriptors)
+        ids, desc = self.search_rows()
+        fp = di.fingerprint(ids, desc)
         cached = getattr(self, "_index_cache", None)
-        if cached is not None and cached[2] == conf and cached[3].fingerprint == fp:
-            return cached[3]
+        if cached is not None and cached[1] == conf and cached[2].fingerprint == fp:
+            return cached[2]
         root = Path(self.root) if self.root is not None and (Path(self.root) / "map.json").is_file() else None
         # No write-back: ``root`` is the map being replaced (or another one), never the one being written.
-        idx = di.open_index(root, self.point_ids, self.descriptors, self.unit_descriptors, conf,
+        idx = di.open_index(root, ids, desc, self.search_unit_descriptors, conf,
                             write_back=False, log=None, fp=fp)
         if idx.source == "rebuilt":
             idx.source, idx.note = "built", None
-        object.__setattr__(self, "_index_cache", (self.descriptors, self.point_ids, conf, idx))
+        object.__setattr__(self, "_index_cache", (self._index_key(), conf, idx))
         return idx
 
     def survival_of(self, point3D_ids: np.ndarray | list[int], t: float) -> np.ndarray:

@@ -331,6 +331,7 @@ class HnswIndex:
         """``index``: an already built graph over ``ref``'s rows (``mapping.descriptor_index``: the
         map's saved one); else one is built here (the same build). ``threads``: OpenMP threads of a
         search (0: faiss's process-wide setting), set for the search and restored after it."""
+        self.built = index is None  # True: built here, in this process (no saved graph handed over)
         if index is None:
             if ref is None:
                 raise ValueError("HnswIndex: give the rows (ref) or a built faiss index")
@@ -527,8 +528,9 @@ class MapMatcher:
     def __init__(self, desc: np.ndarray, conf: MatchConfig | dict[str, Any] | None = None,
                  visibility: Callable[[], list[np.ndarray]] | None = None,
                  hnsw_index: Callable[[], Any] | None = None, references: np.ndarray | None = None):
-        """``hnsw_index``: returns the map's built graph over ``desc`` (``PersistentMap.descriptor_index``),
-        called once, when the whole-map search is HNSW; without it the graph is built here.
+        """``hnsw_index``: returns the map's built graph over ``desc`` and then ``references``
+        (``PersistentMap.descriptor_index``, saved with the map), called once, when the whole-map
+        search is HNSW; without it, or when it holds other rows, the graph is built here.
 
         ``references``: descriptors that take part in the whole-map ratio test but are never
         matched (a compacted map's retired points, ``PersistentMap.archive``): a retired point is
@@ -571,8 +573,13 @@ class MapMatcher:
         matches to those)."""
         if self._full is None:
             graph = None
-            if self._hnsw_index is not None and self.search_method == "hnsw" and not self.n_references:
-                graph = self._hnsw_index()  # the map's saved graph is over its own rows only
+            if self._hnsw_index is not None and self.search_method == "hnsw":
+                # The map's saved graph: over its rows, then its archive's (PersistentMap.search_rows),
+                # the rows searched here. One over other rows (a caller's graph of the map's rows
+                # only, with references given) is not this search's: built here instead.
+                graph = self._hnsw_index()
+                if graph is not None and (int(graph.ntotal), int(graph.d)) != self._search.shape:
+                    graph = None
             self._full = DescriptorMatcher(self._search, self.conf, hnsw_index=graph)
         return self._full
 

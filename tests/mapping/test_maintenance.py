@@ -359,5 +359,64 @@ def test_extended_and_compacted_maps_carry_a_current_search_index(long_store: tu
     for root, pmap in ((extended, m), (tmp_path / "c", PersistentMap.load(tmp_path / "c"))):
         assert (root / di.INDEX_FILE).is_file()
         idx = pmap.descriptor_index(write_back=False, log=lambda s: None)
-        assert idx.source == "file" and idx.fingerprint == di.fingerprint(pmap.point_ids, pmap.descriptors)
+        assert idx.source == "file" and idx.fingerprint == di.fingerprint(*pmap.search_rows())
     assert len(c) < len(m)
+    assert m.search_rows()[0] is m.point_ids  # never compacted: the graph of the map's own rows
+
+
+def test_compacted_maps_save_the_graph_their_queries_search(long_store: tuple[Path, Path, Path], extended: Path,
+                                                            tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """compact, --restore and extend of a compacted map save the graph over the map's rows and then
+    the archive's (the whole-map ratio test's rows): a query after a load opens it and builds
+    nothing, with the matches and pose of a graph the matcher builds itself; a missing file is
+    rebuilt once, with a message, and saved."""
+    from presist.mapping import descriptor_index as di
+    from presist.reloc.localize import Localizer, retired_descriptors, select_queries
+    from presist.reloc.matching import MapMatcher
+
+    ds_root, priors, _ = long_store
+    ds = D.load(ds_root)
+    m = PersistentMap.load(extended)
+    at = 3 * DAY
+    m.compact(tmp_path / "c", below=float(np.quantile(m.bank.predict_clamped(at), 0.3)), at=at, log=lambda x: None)
+    c = PersistentMap.load(tmp_path / "c")
+    assert c.archive is not None and len(c.archive) > 10
+    c.compact(tmp_path / "r", restore=c.archive.point_ids[:3].tolist(), log=lambda x: None)
+    c.extend(ds, "day2_map", tmp_path / "e", priors=priors, log=lambda x: None)
+    q = next(im for im in select_queries(ds) if im.session == "day2_pm")
+    conf = {"prune": {"threshold": 0.25}}
+    capsys.readouterr()
+    for name in ("c", "r", "e"):
+        pm = PersistentMap.load(tmp_path / name)
+        assert pm.archive is not None and len(pm.archive) > 0
+        ids, desc = pm.search_rows()
+        side = json.loads((tmp_path / name / di.META_FILE).read_text())
+        assert side["points"] == len(pm) + len(pm.archive) == len(ids)
+        assert side["fingerprint"] == di.fingerprint(ids, desc)
+        np.testing.assert_array_equal(ids[len(pm):], pm.archive.point_ids)
+        loc = Localizer(pm, conf)
+        res = loc.localize_one(ds, q)  # the first query: no prepare() before it
+        full = loc.map_matcher.full
+        assert full.method == "hnsw" and not full._hnsw.built and full._hnsw.index is pm.descriptor_index().index
+        assert pm.descriptor_index().source == "file" and res.match_info["n_references"] == len(pm.archive)
+        assert "descriptor index" not in capsys.readouterr().err
+        # The same matches as the graph the matcher builds over map + archive rows when given none.
+        fresh = MapMatcher(loc.desc, loc.conf.match, references=retired_descriptors(pm))
+        a, b = loc.map_matcher.match_whole(res.descriptors), fresh.match_whole(res.descriptors)
+        assert fresh.full._hnsw.built and len(a) > 50
+        np.testing.assert_array_equal(a.query_idx, b.query_idx)
+        np.testing.assert_array_equal(a.map_idx, b.map_idx)
+    # A compacted map without its graph file: rebuilt once, with a message, and written back; the same query result.
+    shutil.copytree(tmp_path / "c", tmp_path / "c2")
+    (tmp_path / "c2" / di.INDEX_FILE).unlink()
+    res_file = Localizer(PersistentMap.load(tmp_path / "c"), conf).localize_one(ds, q)
+    capsys.readouterr()
+    pm2 = PersistentMap.load(tmp_path / "c2")
+    res2 = Localizer(pm2, conf).localize_one(ds, q)
+    err = capsys.readouterr().err
+    assert err.count("descriptor index no descriptor_index.faiss") == 1 and "saved to" in err
+    assert pm2.descriptor_index().source == "rebuilt"
+    np.testing.assert_array_equal(res2.kept[1], res_file.kept[1])
+    np.testing.assert_array_equal(res2.ransac.cam_from_world, res_file.ransac.cam_from_world)
+    assert (tmp_path / "c2" / di.INDEX_FILE).read_bytes() == (tmp_path / "c" / di.INDEX_FILE).read_bytes()
+    assert PersistentMap.load(tmp_path / "c2").descriptor_index(log=pytest.fail).source == "file"
