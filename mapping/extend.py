@@ -36,7 +36,8 @@ Per session image (in time order), with the map's SIFT options (features cached 
 5. **Evidence.** The old points observed in step 2 are detections; old points the image should
    have seen (``mapping.visibility``: in view, a comparable map view, not occluded) but did not
    observe are misses. ``evidence="calibrated"`` (default): each look has the likelihoods of the
-   map's detection model (:class:`WalkDetector`: P_M by viewing angle and scale, P_F), and the
+   map's detection model (``persistence.detection_model.DetectionModel``, the query side's:
+   P_M by viewing angle and scale, P_F; :func:`walk_rates`), and the
    session's looks at a point fold into one observation at its last look with the model's
    session correlation (``persistence.filter.fold_session_looks``). ``"fixed"``: every look
    independent at ``p_miss`` / ``p_miss_unseen`` / ``p_false``, the multi-session rule of
@@ -68,6 +69,7 @@ import numpy as np
 
 from presist.mapping.dataset import Dataset, ImageRecord, as_dataset, colmap_to_opencv_px, opencv_to_colmap_px
 from presist.mapping.point_priors import P_MISS_UNSEEN, PriorConfig
+from presist.persistence.detection_model import RATE_HI, RATE_LO, DetectionModel, EvidenceError
 from presist.persistence.filter import fold_session_looks
 
 if TYPE_CHECKING:
@@ -196,62 +198,21 @@ class SessionImage:
     old_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # their map rows
 
 
-@dataclass
-class WalkDetector:
-    """The likelihoods of a session image's look at an old point (the guided search of step 2: a
-    keypoint with a close descriptor near the projection), from a detection model of
-    ``presist calibrate`` (``reloc.evidence.DetectionModel``'s fields: the query side's evidence
-    uses the same search and the same calibration): P(not found | present) by viewing angle and
-    scale to the nearest map view, P(found | departed), and the correlation of one session's
-    looks at a point."""
-
-    angle_edges: np.ndarray
-    scale_edges: np.ndarray
-    p_miss: np.ndarray  # (angle bins, scale bins)
-    p_false: float
-    session_rho: float
-    source: str
-
-    @classmethod
-    def of_map(cls, pmap: MaintainedMap) -> WalkDetector:
-        """The map's model (map.json ``detection_model``) over the built-in calibration."""
-        from importlib import resources
-
-        shipped = resources.files("presist.persistence") / "data" / "detection_model.json"
-        try:
-            doc = json.loads(shipped.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ExtendError(f"{shipped}: the built-in detection model is unreadable ({e}); reinstall presist") from None
-        own = pmap.meta.get("detection_model")
-        source = "built-in calibration"
-        if isinstance(own, dict):
-            doc = {**doc, **own}
-            source = "map.json detection_model"
-        try:
-            pm = np.clip(np.asarray(doc["p_miss"], dtype=np.float64), RATE_LO, RATE_HI)
-            a, sc = np.asarray(doc["angle_edges"], np.float64), np.asarray(doc["scale_edges"], np.float64)
-            if pm.ndim == 0:
-                pm, a, sc = pm.reshape(1, 1), np.array([0.0, np.inf]), np.array([1.0, np.inf])
-            if pm.shape != (len(a) - 1, len(sc) - 1):
-                raise ValueError(f"p_miss is {pm.shape}, the edges give {(len(a) - 1, len(sc) - 1)}")
-            rho = doc.get("session_rho")
-            return cls(a, sc, pm, float(np.clip(float(doc["p_false"]), RATE_LO, RATE_HI)),
-                       0.0 if rho is None else float(np.clip(float(rho), 0.0, 1.0)), source)
-        except (KeyError, TypeError, ValueError) as e:
-            where = Path(pmap.root or ".") / "map.json" if isinstance(own, dict) else shipped
-            raise ExtendError(f"{where}: detection model: {e} (write it with presist calibrate)") from None
-
-    def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        a = np.nan_to_num(np.asarray(angle_deg, dtype=np.float64), nan=1e9, posinf=1e9)
-        s = np.asarray(scale, dtype=np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.nan_to_num(np.maximum(s, 1.0 / s), nan=1e9, posinf=1e9)  # farther or nearer alike
-        ai = np.clip(np.searchsorted(self.angle_edges, a, side="right") - 1, 0, len(self.angle_edges) - 2)
-        si = np.clip(np.searchsorted(self.scale_edges, s, side="right") - 1, 0, len(self.scale_edges) - 2)
-        return self.p_miss[ai, si]
-
-
-RATE_LO, RATE_HI = 1e-3, 0.999  # as the evidence log clips every rate
+def walk_rates(pmap: MaintainedMap) -> tuple[DetectionModel, float, float, str]:
+    """(the map's detection model, P_F, the session correlation, where the model came from) for a
+    walk's looks at old points (the guided search of step 2: a keypoint with a close descriptor near
+    the projection, the query side's search after the pose, so the same calibration): the map's
+    ``map.json`` ``detection_model`` over the built-in calibration (``DetectionModel.of_map``);
+    P_M comes from ``DetectionModel.p_miss_at`` by viewing angle and scale to the nearest map view.
+    The rates are clipped as the evidence log clips them; a model without a measured correlation
+    folds a session's looks as one observation (rho 1), as the log's session fold does."""
+    try:
+        model = DetectionModel.of_map(pmap)
+    except EvidenceError as e:
+        raise ExtendError(f"{e} (write it with presist calibrate)") from None
+    source = "map.json detection_model" if isinstance(pmap.meta.get("detection_model"), dict) else "built-in calibration"
+    rho = 1.0 if model.session_rho is None else float(np.clip(float(model.session_rho), 0.0, 1.0))
+    return model, float(np.clip(float(model.p_false), RATE_LO, RATE_HI)), rho, source
 
 
 # ----------------------------------------------------------------------------- checks
@@ -909,13 +870,12 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     if cfg.evidence == "calibrated":
         det_a, det_s = np.concatenate(det_geo[0] or [np.zeros(0)]), np.concatenate(det_geo[1] or [np.zeros(0)])
         mis_a, mis_s = np.concatenate(miss_geo[0] or [np.zeros(0)]), np.concatenate(miss_geo[1] or [np.zeros(0)])
-        rates = WalkDetector.of_map(pmap)
-        pm = rates.p_miss_at(np.r_[det_a, mis_a], np.r_[det_s, mis_s])
-        rows_u, t_u, pm_u, pf_u = fold_session_looks(all_rows, all_det, all_t, pm, rates.p_false, rates.session_rho)
+        model, p_false, rho, source = walk_rates(pmap)
+        pm = np.clip(model.p_miss_at(np.r_[det_a, mis_a], np.r_[det_s, mis_s]), RATE_LO, RATE_HI)
+        rows_u, t_u, pm_u, pf_u = fold_session_looks(all_rows, all_det, all_t, pm, p_false, rho)
         if rows_u.size:
             bank.update(rows_u, True, t_u, pm_u, pf_u)
-        evidence_info.update(detector=rates.source, p_false=rates.p_false, session_rho=rates.session_rho,
-                             points=int(rows_u.size))
+        evidence_info.update(detector=source, p_false=p_false, session_rho=rho, points=int(rows_u.size))
     else:
         all_pm = np.r_[np.full(d_rows.size, cfg.p_miss), np.full(m_rows.size, cfg.p_miss_unseen)]
         order = np.lexsort((~all_det, all_t))  # time order, detections before misses at one time
