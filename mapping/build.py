@@ -37,7 +37,7 @@ from presist.mapping.point_priors import (  # noqa: F401
 )
 from presist.mapping.priors import duration_arg
 from presist.mapping.sfm import MATCHERS, ODOMETRY_MAPPING, SfMConfig, SfMError, config_dict, run_sfm
-from presist.mapping.sim3 import Sim3, Sim3Error, fit_sim3_to_poses, pose_errors
+from presist.mapping.sim3 import Sim3, Sim3Error, align_to_ground_truth, fit_sim3_to_poses, pose_errors  # noqa: F401
 
 if TYPE_CHECKING:
     import pycolmap
@@ -59,44 +59,6 @@ class MapConfig(PriorConfig):
         super().__post_init__()
         self._check_rates("p_miss_unseen")
 
-
-def align_to_ground_truth(rec: pycolmap.Reconstruction, ds: Dataset) -> tuple[Sim3 | None, dict[str, Any]]:
-    """gt_from_map from the registered map images that have ground-truth poses."""
-    est, gt, names = [], [], []
-    for im in rec.images.values():
-        if not im.has_pose:
-            continue
-        try:
-            r = ds.image(im.name)
-        except KeyError:
-            continue
-        if r.cam_from_world is None:
-            continue
-        est.append(np.asarray(im.cam_from_world().matrix()))
-        gt.append(r.cam_from_world)
-        names.append(im.name)
-    if len(est) < 3:
-        return None, {"aligned": False, "reason": f"{len(est)} registered map image(s) with ground-truth poses (need 3)"}
-    est_a, gt_a = np.stack(est), np.stack(gt)
-    try:
-        sim3 = fit_sim3_to_poses(est_a, gt_a)
-    except Sim3Error as e:
-        return None, {"aligned": False, "reason": str(e)}
-    aligned = np.stack([sim3.transform_pose(P) for P in est_a])
-    dc, dr = pose_errors(aligned, gt_a)
-    centers = -np.einsum("nji,nj->ni", gt_a[:, :, :3], gt_a[:, :, 3])
-    extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
-    return sim3, {
-        "aligned": True,
-        "num_images": len(est),
-        "center_error_median": float(np.median(dc)),
-        "center_error_mean": float(np.mean(dc)),
-        "center_error_max": float(np.max(dc)),
-        "rotation_error_median_deg": float(np.median(dr)),
-        "rotation_error_max_deg": float(np.max(dr)),
-        "gt_extent": extent,
-        "center_error_median_rel": float(np.median(dc) / extent) if extent > 0 else None,
-    }
 
 
 def build_map(

@@ -2,8 +2,8 @@
 
 The session's map images are registered into the map's existing model, new points are triangulated
 from what the map does not hold yet, and what the session saw of the old points goes into their
-filters. The old model is never re-optimized: old images, old points (ids, positions, tracks,
-priors, descriptors) stay as they are and only gain observations, so every id, log and result that
+filters. The old model is never re-optimized (unless ``readjust`` asks for it, step 7): old
+images, old points (ids, positions, tracks, priors, descriptors) stay as they are and only gain observations, so every id, log and result that
 refers to the map keeps its meaning.
 
 Per session image (in time order), with the map's SIFT options (features cached in NEWMAP.work):
@@ -47,6 +47,10 @@ Per session image (in time order), with the map's SIFT options (features cached 
    their filters start at their first observation with one detection per observation time, their
    descriptors are the mean of their track's, and they get ids above every id the map (and its
    archive) ever used.
+
+7. **Re-adjustment** (``readjust``, off by default): every image and every point of the new model,
+   old ones included, bundle-adjusted with each image's odometry pose as a prior
+   (:func:`readjust_model`), every point id, track and row kept, and the map's Sim3 re-fitted.
 
 NEWMAP is written atomically through ``PersistentMap.save`` (with the map's archive, if any);
 MAPDIR is only read. A rerun after a kill resumes from the cached features and writes the same
@@ -156,6 +160,13 @@ class ExtendConfig(PriorConfig):
     # with p_miss / p_miss_unseen / p_false (P_F 0.05: about a quarter of the measured rate).
     evidence: str = "calibrated"
     ba_iterations: int = 10
+    # Step 7 (off by default): after the session, bundle-adjust the WHOLE model -- every image and
+    # every point, old ones included -- with each image's odometry pose as a prior (rotation
+    # included; mapping.odometry_ba, GTSAM), every point id kept, and re-fit the map's Sim3. The
+    # old model is otherwise never re-optimized, so a day-0 map whose geometry is off stays off.
+    # It needs DATASET/odometry.jsonl for every image of the map, all in one frame.
+    readjust: bool = False
+    readjust_iterations: int = 20
     seed: int = 0
     visibility: dict[str, Any] = field(default_factory=dict)  # mapping.visibility.VisibilityConfig overrides
 
@@ -178,6 +189,8 @@ class ExtendConfig(PriorConfig):
             raise ExtendError(f"every: a whole number >= 1 (every N-th image), got {self.every}")
         if self.min_inliers < 4:
             raise ExtendError(f"min_inliers: need at least 4 (a pose), got {self.min_inliers}")
+        if int(self.readjust_iterations) != self.readjust_iterations or self.readjust_iterations < 1:
+            raise ExtendError(f"readjust_iterations: a whole number >= 1, got {self.readjust_iterations}")
 
 
 @dataclass
@@ -917,6 +930,15 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     full_bank = FilterBank.concat([bank, new_bank]) if new_bank is not None else bank
     n_reg = {h: sum(s.how == h for s in imgs) for h in ("features", "odometry", "failed")}
     align = session_alignment(imgs, pmap.sim3)
+    all_ids = np.concatenate([pmap.point_ids, new_ids])
+    all_xyz = np.concatenate([xyz, new_pts])
+    sim3_new, readjusted = pmap.sim3, None
+    if cfg.readjust:
+        t = time.perf_counter()
+        c0 = time.process_time()
+        rec, all_xyz, sim3_new, readjusted = readjust_model(rec, all_ids, ds, pmap.sim3, cfg)
+        readjusted.update(seconds=time.perf_counter() - t, cpu_s=time.process_time() - c0)
+        timings["readjust_s"] = time.perf_counter() - t
     info = {
         "session": session, "dataset": str(ds.root.resolve()), "images": len(imgs), "session_images": len(all_images),
         "registered_by_features": n_reg["features"], "registered_by_odometry": n_reg["odometry"],
@@ -925,7 +947,8 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         "misses": int(m_rows.size), "new_points": n_new,
         "new_points_with_prior": int(assoc.stats.get("points_with_prior", 0)) if n_new else 0,
         "odometry": None if odo is None else ("map images" if sim3_odo is map_from_odo else "session"),
-        "priors": prior_info, "evidence": evidence_info, "bundle_adjustment": ba, "alignment": align, "notes": notes,
+        "priors": prior_info, "evidence": evidence_info, "bundle_adjustment": ba, "alignment": align,
+        "readjust": readjusted, "notes": notes,
         "time_start": float(images[0].time), "time_end": float(images[-1].time),
         "config": asdict(cfg), "work": str(work.resolve()), "timings": timings,
     }
@@ -941,9 +964,11 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     counts.update(points=len(pmap) + n_new, registered_images=int(rec.num_reg_images()))
     meta["counts"] = counts
     desc = np.concatenate([pmap.descriptors, new_desc]) if pmap.descriptors is not None else None
+    if readjusted is not None and readjusted.get("alignment_after"):
+        meta["alignment"] = readjusted["alignment_after"]  # the whole model's, against the re-fitted Sim3
     newmap = replace(
-        pmap, root=out, reconstruction=rec,
-        point_ids=np.concatenate([pmap.point_ids, new_ids]), xyz=np.concatenate([xyz, new_pts]),
+        pmap, root=out, reconstruction=rec, sim3=sim3_new,
+        point_ids=all_ids, xyz=all_xyz,
         q25=np.concatenate([pmap.q25, assoc.q25]), q75=np.concatenate([pmap.q75, assoc.q75]),
         k=full_bank.k, lam=full_bank.lam, t0=full_bank.t0,
         votes=np.concatenate([pmap.votes, assoc.votes]).astype(np.int32), bank=full_bank, descriptors=desc,
@@ -955,6 +980,54 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         f"{n_reg['failed']} not; {info['old_points_detected']} old points seen, {int(m_rows.size)} misses, "
         f"{n_new} new points -> {out}")
     return newmap
+
+
+def readjust_model(rec: pycolmap.Reconstruction, point_ids: np.ndarray, ds: Dataset, sim3: Sim3 | None,
+                   cfg: ExtendConfig) -> tuple[pycolmap.Reconstruction, np.ndarray, Sim3 | None, dict[str, Any]]:
+    """Step 7 (``cfg.readjust``): every image and every point of ``rec`` bundle-adjusted with each
+    image's odometry pose as a prior (``mapping.odometry_ba.bundle_adjust_with_odometry``, in the
+    odometry frame, then back in the map's by the same Sim3), no point or observation deleted, so
+    every point id, track and row stays. Returns (the adjusted model, the points' xyz in the rows of
+    ``point_ids``, the map's Sim3 re-fitted to the dataset's poses as ``presist map`` fits it (a
+    measurement frame: ground truth in a synthetic store, never an input of the adjustment), what
+    was done). A map without odometry for all its images is left as it is, with the reason."""
+    import pycolmap
+
+    from presist.mapping.sim3 import align_to_ground_truth
+    from presist.mapping.odometry import OdometryError, read_odometry
+    from presist.mapping.odometry_ba import OdometryBAError, bundle_adjust_with_odometry, to_odometry_frame
+
+    info: dict[str, Any] = {"done": False}
+    xyz_of = lambda r: np.stack([np.asarray(r.points3D[int(p)].xyz, dtype=np.float64) for p in point_ids.tolist()]) \
+        if len(point_ids) else np.zeros((0, 3))  # noqa: E731
+    try:
+        odo = read_odometry(ds.root)
+    except OdometryError as e:
+        raise ExtendError(f"readjust: {e}") from None
+    regs = [im.name for im in rec.images.values() if im.has_pose]
+    missing = [n for n in regs if odo is None or n not in odo]
+    if missing:
+        info["reason"] = (f"{len(missing)} of the map's {len(regs)} images have no odometry pose (first {missing[0]}): "
+                          "the model is not re-adjusted")
+        return rec, xyz_of(rec), sim3, info
+    before = align_to_ground_truth(rec, ds)[1] if sim3 is not None else None
+    adj = pycolmap.Reconstruction(rec)
+    try:
+        odo_from_map = to_odometry_frame(adj, odo)
+        stats = bundle_adjust_with_odometry(adj, odo, int(cfg.readjust_iterations))
+    except (OdometryBAError, RuntimeError) as e:  # GTSAM raises RuntimeError on an indeterminate system
+        info["reason"] = f"the adjustment failed ({e}): the model is not re-adjusted"
+        return rec, xyz_of(rec), sim3, info
+    inv = odo_from_map.inverse()
+    adj.transform(pycolmap.Sim3d(inv.scale, pycolmap.Rotation3d(inv.R), inv.t))  # back in the map's frame
+    new_sim3, after = (align_to_ground_truth(adj, ds) if sim3 is not None else (None, None))
+    xyz_new = xyz_of(adj)
+    moved = np.linalg.norm(xyz_new - xyz_of(rec), axis=1) if len(point_ids) else np.zeros(0)
+    info.update(done=True, images=len(regs), **{k: stats[k] for k in ("points", "observations", "iterations",
+                                                                       "error_before", "error_after")},
+                point_shift_median=float(np.median(moved)) if moved.size else 0.0,
+                alignment_before=before, alignment_after=after)
+    return adj, xyz_new, (new_sim3 if new_sim3 is not None else sim3), info
 
 
 def _opencv_intrinsics(cam: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--p-miss-unseen", type=float, default=ExtendConfig.p_miss_unseen,
                         help="with --evidence fixed: P_M of a miss, an old point a session image should have seen and "
                              f"did not ({ExtendConfig.p_miss_unseen:g})")
+    parser.add_argument("--readjust", action="store_true",
+                        help="after the session, bundle-adjust the whole model (every image and point, old ones too) "
+                             "with each image's odometry pose as a prior, every point id kept, and re-fit the map's "
+                             "Sim3 (needs DATASET/odometry.jsonl for every map image; off by default: the old model "
+                             "is never moved)")
     parser.add_argument("--seed", type=int, default=0, help="RANSAC seed (0)")
     parser.add_argument("--force", action="store_true", help="replace an existing NEWMAP")
 
@@ -55,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         refuse_existing(args.out, args.force)
         cfg = ExtendConfig(odometry=args.odometry, every=args.every, min_inliers=args.min_inliers, p_miss_unseen=args.p_miss_unseen,
-                           min_track_length=args.min_track_length, evidence=args.evidence, seed=args.seed)
+                           min_track_length=args.min_track_length, evidence=args.evidence, seed=args.seed,
+                           readjust=args.readjust)
         pmap = PersistentMap.load(args.map)
         new = pmap.extend(args.dataset, args.session, args.out, priors=args.priors, config=cfg, work=args.work,
                           log=lambda s: None)

@@ -8,9 +8,14 @@ of every camera on its optical axis, at a distance of the order of the scene siz
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import pycolmap
+
+    from presist.mapping.dataset import Dataset
 
 
 class Sim3Error(ValueError):
@@ -145,3 +150,42 @@ def pose_errors(cam_from_gt_est: np.ndarray, cam_from_gt: np.ndarray) -> tuple[n
     dR = np.einsum("nij,nkj->nik", a[:, :, :3], b[:, :, :3])
     cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)
     return np.linalg.norm(ca - cb, axis=1), np.degrees(np.arccos(cos))
+
+
+def align_to_ground_truth(rec: pycolmap.Reconstruction, ds: Dataset) -> tuple[Sim3 | None, dict[str, Any]]:
+    """gt_from_map from the registered map images that have ground-truth poses."""
+    est, gt, names = [], [], []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        try:
+            r = ds.image(im.name)
+        except KeyError:
+            continue
+        if r.cam_from_world is None:
+            continue
+        est.append(np.asarray(im.cam_from_world().matrix()))
+        gt.append(r.cam_from_world)
+        names.append(im.name)
+    if len(est) < 3:
+        return None, {"aligned": False, "reason": f"{len(est)} registered map image(s) with ground-truth poses (need 3)"}
+    est_a, gt_a = np.stack(est), np.stack(gt)
+    try:
+        sim3 = fit_sim3_to_poses(est_a, gt_a)
+    except Sim3Error as e:
+        return None, {"aligned": False, "reason": str(e)}
+    aligned = np.stack([sim3.transform_pose(P) for P in est_a])
+    dc, dr = pose_errors(aligned, gt_a)
+    centers = -np.einsum("nji,nj->ni", gt_a[:, :, :3], gt_a[:, :, 3])
+    extent = float(np.linalg.norm(centers.max(0) - centers.min(0)))
+    return sim3, {
+        "aligned": True,
+        "num_images": len(est),
+        "center_error_median": float(np.median(dc)),
+        "center_error_mean": float(np.mean(dc)),
+        "center_error_max": float(np.max(dc)),
+        "rotation_error_median_deg": float(np.median(dr)),
+        "rotation_error_max_deg": float(np.max(dr)),
+        "gt_extent": extent,
+        "center_error_median_rel": float(np.median(dc) / extent) if extent > 0 else None,
+    }

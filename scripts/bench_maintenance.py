@@ -16,7 +16,11 @@ sessions through each day). Per day d, the day's queries are localized against
 * ``remapped``: a fresh map of the day's walk alone (``presist map --session day{d}_map``), the
   reference a team would otherwise pay for; pruning and evidence (within the day) as above;
 * ``existence``: the day-0 map pruned by ground truth (the points whose object has left): the upper
-  bound of pruning a static map, labelled as ground truth.
+  bound of pruning a static map, labelled as ground truth;
+* ``maintained+readjust`` (only when ``--strategies`` names it): ``maintained`` with extend's
+  ``readjust`` after every ``--readjust-every``-th day's extension (the whole model bundle-adjusted
+  with each image's odometry pose as a prior, every point id kept, the Sim3 re-fitted); its goals
+  are in ``goals_optional``.
 
 ``DIR/maintenance.json``: ``{"days": [{"day", "strategy", "inlier_ratio", "iterations_mean",
 "localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s", ...}], "goals",
@@ -51,6 +55,9 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import provenance  # noqa: E402
 
 STRATEGIES = ("static", "static+prune", "maintained", "remapped", "existence")
+# Not run by default (--strategies names it): maintained with the whole model re-adjusted every
+# --readjust-every days (presist extend's readjust: every image and point, odometry pose priors).
+OPTIONAL = ("maintained+readjust",)
 THRESHOLD = 0.25
 LOCALIZED_T_M, LOCALIZED_R_DEG = 0.05, 1.0
 
@@ -118,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--extend-every", type=int, default=2,
                     help="maintained: extend with every N-th image of the day's walk (keyframes; 2)")
     ap.add_argument("--below", type=float, default=0.05, help="maintained: compact below this survival (0.05)")
-    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
+    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES + OPTIONAL, default=list(STRATEGIES),
+                    help=f"default: {' '.join(STRATEGIES)}; also {' '.join(OPTIONAL)}")
+    ap.add_argument("--readjust-every", type=int, default=1, metavar="N",
+                    help="maintained+readjust: re-adjust the whole model (bundle adjustment of every image and point "
+                         "with odometry pose priors, extend's readjust) after every N-th day's extension (1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, metavar="FILE", help="also write maintenance.json here")
     a = ap.parse_args(argv)
@@ -197,7 +208,11 @@ def main(argv: list[str] | None = None) -> int:
         c0 = fresh_map(0, day0)
         n0 = len(PersistentMap.load(day0).point_ids)
         for strategy in a.strategies:
-            if state.unit(strategy, d) is not None:
+            done = state.unit(strategy, d)
+            if done is not None and strategy in OPTIONAL and done.get("readjust_every") != a.readjust_every:
+                raise SystemExit(f"{out}: {strategy} day {d} was run with --readjust-every "
+                                 f"{done.get('readjust_every')}; use another --out for {a.readjust_every}")
+            if done is not None:
                 continue
             cost = {"map_cost_s": 0.0, "map_wall_s": 0.0, "prior_cost_s": 0.0}
             if strategy == "static":
@@ -226,13 +241,14 @@ def main(argv: list[str] | None = None) -> int:
                         "prior_cost_s": prior_cpu_per_image * walk_images(d)}
                 row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
                 n_pts = len(PersistentMap.load(mapdir).point_ids)
-            else:  # maintained
+            else:  # maintained, maintained+readjust
+                readjust = strategy == "maintained+readjust" and d > 0 and d % max(1, a.readjust_every) == 0
                 mapdir = day0 if d == 0 else out / strategy / f"map_day{d}"
                 if d == 0:
                     cost = {"map_cost_s": c0["cpu_s"], "map_wall_s": c0["wall_s"],
                             "prior_cost_s": prior_cpu_per_image * walk_images(0)}
                 else:
-                    name = f"maintained_day{d}"
+                    name = f"maintained_day{d}" if strategy == "maintained" else f"{strategy}{a.readjust_every}_day{d}"
                     if state.cost(name) is None or not (mapdir / "map.json").exists():
                         prev = day0 if d == 1 else out / strategy / f"map_day{d - 1}"
                         prev_log = out / strategy / "evidence" / f"day{d - 1}.jsonl"
@@ -246,16 +262,20 @@ def main(argv: list[str] | None = None) -> int:
                                     "records": len(read_log(prev_log).records)}]
                             compact = a.compact_every > 0 and d % a.compact_every == 0
                             target = mapdir.parent / f"{mapdir.name}.extended" if compact else mapdir
-                            new = pmap.extend(ds, walks[d], target, priors=priors, config={"seed": a.seed, "every": a.extend_every},
+                            new = pmap.extend(ds, walks[d], target, priors=priors,
+                                              config={"seed": a.seed, "every": a.extend_every, "readjust": readjust},
                                               work=mapdir.parent / f"{mapdir.name}.work", log=lambda s: None)
                             if compact:
                                 new.compact(mapdir, below=a.below, log=lambda s: None)
-                        state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall, "compacted": compact})
+                        state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall, "compacted": compact,
+                                              "readjusted": readjust})
                     c = state.cost(name)
                     cost = {"map_cost_s": c["cpu_s"], "map_wall_s": c["wall_s"],
                             "prior_cost_s": prior_cpu_per_image * walk_images(d)}
                 row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
                 n_pts = len(PersistentMap.load(mapdir).point_ids)
+            if strategy in OPTIONAL:
+                row["readjust_every"] = a.readjust_every
             row = {"day": d, "strategy": strategy, **row, "n_points": n_pts, **cost,
                    "map_rotation_error_deg": map_rotation_error(day0 if strategy in ("static", "static+prune", "existence")
                                                                 else mapdir)}
@@ -275,6 +295,10 @@ def main(argv: list[str] | None = None) -> int:
            "extend_every": a.extend_every,
            "localized": {"t_m": LOCALIZED_T_M, "r_deg": LOCALIZED_R_DEG},
            "costs": state.doc["costs"], "events": store_events(ds), "days": rows, "goals": goals(rows)}
+    opt = [s for s in OPTIONAL if s in a.strategies]
+    if opt:
+        doc["readjust_every"] = a.readjust_every
+        doc["goals_optional"] = {s: goals(rows, s) for s in opt}
     provenance.write_json(out / "maintenance.json", doc)
     if a.json is not None:
         provenance.write_json(a.json, doc)
@@ -289,17 +313,20 @@ def map_rotation_error(mapdir: Path) -> float | None:
     against the dataset's poses after its Sim3: the floor under the localized share (R < 1 deg)."""
     meta = json.loads((mapdir / "map.json").read_text())
     al = meta.get("alignment") or {}
-    ext = [x.get("alignment") or {} for x in meta.get("extensions", [])]
-    vals = [al.get("rotation_error_median_deg")] + [x.get("rotation_error_median_deg") for x in ext[-1:]]
+    last = meta.get("extensions", [])[-1:]
+    # A re-adjusted model (extend's readjust): its cameras against the re-fitted Sim3.
+    ext = [((x.get("readjust") or {}).get("alignment_after") or x.get("alignment") or {}) for x in last]
+    vals = [al.get("rotation_error_median_deg")] + [x.get("rotation_error_median_deg") for x in ext]
     vals = [v for v in vals if v is not None]
     return float(vals[-1]) if vals else None
 
 
-def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's goals, checked on the rows: maintained within 95 % of remapped on inlier ratio and
-    localized share every day after the first week, at <= 25 % of its cumulative mapping cost, with
-    at most 2x the day-0 map's points on the last day."""
-    by = {(r["strategy"], r["day"]): r for r in rows}
+def goals(rows: list[dict[str, Any]], strategy: str = "maintained") -> dict[str, Any]:
+    """The issue's goals, checked on the rows: maintained (or ``strategy``) within 95 % of remapped on
+    inlier ratio and localized share every day after the first week, at <= 25 % of its cumulative
+    mapping cost, with at most 2x the day-0 map's points on the last day."""
+    by = {(r["strategy"] if r["strategy"] != strategy else "maintained", r["day"]): r
+          for r in rows if r["strategy"] != "maintained" or strategy == "maintained"}
     days = sorted({r["day"] for r in rows})
     late = [d for d in days if d >= 7 and ("maintained", d) in by and ("remapped", d) in by]
     out: dict[str, Any] = {"days_checked": late}

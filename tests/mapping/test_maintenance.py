@@ -420,3 +420,30 @@ def test_compacted_maps_save_the_graph_their_queries_search(long_store: tuple[Pa
     np.testing.assert_array_equal(res2.ransac.cam_from_world, res_file.ransac.cam_from_world)
     assert (tmp_path / "c2" / di.INDEX_FILE).read_bytes() == (tmp_path / "c" / di.INDEX_FILE).read_bytes()
     assert PersistentMap.load(tmp_path / "c2").descriptor_index(log=pytest.fail).source == "file"
+
+
+def test_extend_readjust_moves_the_whole_model_and_keeps_every_id(long_store: tuple[Path, Path, Path], extended: Path,
+                                                                  tmp_path: Path) -> None:
+    """readjust (off by default): after the session, every image and point bundle-adjusted with the
+    odometry priors; the same point ids, tracks and rows as without it, old points moved, the
+    per-point xyz the model's, the Sim3 re-fitted. Without it the old points stay exactly put."""
+    ds, priors, day0 = long_store
+    old = PersistentMap.load(day0)
+    plain = PersistentMap.load(extended)
+    np.testing.assert_array_equal(plain.xyz[:len(old)], old.xyz)  # default: the old model is not re-optimized
+    assert plain.meta["extensions"][-1]["readjust"] is None
+    r = old.extend(ds, "day1_map", tmp_path / "r", priors=priors, config={"readjust": True}, log=lambda s: None)
+    x = r.meta["extensions"][-1]["readjust"]
+    assert x["done"] and x["images"] == r.reconstruction.num_reg_images() and x["error_after"] < x["error_before"]
+    np.testing.assert_array_equal(r.point_ids, plain.point_ids)
+    for pid in r.point_ids[::25].tolist():
+        assert r.reconstruction.points3D[pid].track.length() == plain.reconstruction.points3D[pid].track.length()
+    model_xyz = np.stack([r.reconstruction.points3D[int(p)].xyz for p in r.point_ids])
+    np.testing.assert_allclose(r.xyz, model_xyz)
+    shift = np.linalg.norm(r.xyz[:len(old)] - old.xyz, axis=1)
+    assert np.median(shift) > 0 and x["point_shift_median"] > 0
+    loaded = PersistentMap.load(tmp_path / "r")
+    assert loaded.sim3 is not None and loaded.sim3.to_json() != old.sim3.to_json()
+    assert loaded.meta["alignment"] == x["alignment_after"]
+    with pytest.raises(ExtendError, match="readjust_iterations"):
+        old.extend(ds, "day1_map", tmp_path / "bad", config={"readjust": True, "readjust_iterations": 0})
