@@ -23,8 +23,9 @@ sessions through each day). Per day d, the day's queries are localized against
   are in ``goals_optional``.
 
 ``DIR/maintenance.json``: ``{"days": [{"day", "strategy", "inlier_ratio", "iterations_mean",
-"localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s", ...}], "goals",
-"run"}`` and ``DIR/maintenance.png`` (each figure against days). ``map_cost_s`` is the CPU seconds
+"localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s",
+"localized_share_refit" / "r_err_median_refit" (the same queries with the map's Sim3 re-fitted to
+every image of its model, ``refit_figures``), ...}], "goals", "run"}`` and ``DIR/maintenance.png`` (each figure against days). ``map_cost_s`` is the CPU seconds
 (all threads of this process; the machine is shared, so wall time would count others' load) of
 making that day's map: a fresh SfM for remapped, bake + extend (+ compact) for maintained, day 0's
 SfM for both on day 0; ``prior_cost_s`` the CPU seconds of that day's walk's priors (the same for
@@ -112,6 +113,31 @@ def day_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "iterations_mean": float(np.mean(iters)) if iters else None,
             "localized_share": float(np.mean(ok)) if rows else None,
             "t_median": float(np.median(t)) if t and np.isfinite(np.median(t)) else None}
+
+
+def refit_figures(ds: Dataset, results: Path, mapdir: Path) -> dict[str, Any]:
+    """The day's localized share and median query rotation error with the map's Sim3 re-fitted to
+    every image of its model (``mapping.sim3.align_to_ground_truth``, the rule ``presist map`` fits
+    a map's Sim3 by), from the results' ``cam_from_map``. A maintained map carries day 0's Sim3,
+    fitted to day 0's 20 images; this separates a better measurement frame from better geometry.
+    Ground truth only measures here, as it does for the Sim3 itself."""
+    from presist.mapping import PersistentMap
+    from presist.mapping.sim3 import align_to_ground_truth
+    from presist.reloc.evaluate import query_errors
+
+    sim3, al = align_to_ground_truth(PersistentMap.load(mapdir).reconstruction, ds)
+    ok, rerr = [], []
+    for line in results.read_text().splitlines():
+        r = json.loads(line)
+        P = r.get("cam_from_map")
+        t, R = (None, None) if not r.get("success") or P is None else query_errors(
+            np.asarray(P, dtype=np.float64), ds.image(r["image"]).cam_from_world, sim3)
+        ok.append(t is not None and R is not None and t < LOCALIZED_T_M and R < LOCALIZED_R_DEG)
+        if R is not None:
+            rerr.append(R)
+    return {"localized_share_refit": float(np.mean(ok)) if ok else None,
+            "r_err_median_refit": float(np.median(rerr)) if rerr else None,
+            "map_rotation_error_all_deg": al.get("rotation_error_median_deg"), "map_images": al.get("num_images")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,6 +310,13 @@ def main(argv: list[str] | None = None) -> int:
                             f"loc {row['localized_share'] or 0:.2f} pts {n_pts}")
         print(" | ".join(log_line), flush=True)
 
+    for d in range(days):  # the Sim3 re-fitted to the whole model (a post-pass: cheap, and added to older units)
+        for s_ in a.strategies:
+            u = state.unit(s_, d)
+            if u is None or "localized_share_refit" in u or s_ == "existence":
+                continue
+            mapdir = day0 if d == 0 or s_ in ("static", "static+prune") else out / s_ / f"map_day{d}"
+            state.set_unit(s_, d, {**u, **refit_figures(ds, out / s_ / "results" / f"day{d}.jsonl", mapdir)})
     rows = [state.unit(s, d) for d in range(days) for s in a.strategies if state.unit(s, d) is not None]
     for s in a.strategies:  # cumulative cost per strategy
         acc = 0.0
@@ -433,6 +466,40 @@ def markdown(doc: dict[str, Any]) -> str:
         out += ["", f"The store's month (ground truth): category resets on days {ev['category_resets_days'] or 'none'}, "
                 f"signs moved on days {ev['fixture_moves_days'] or 'none'}, {ev['displays']} displays, "
                 f"{ev['shelf_restocks']} shelf restocks."]
+    return "\n".join(out) + "\n"
+
+
+def readjust_markdown(doc: dict[str, Any]) -> str:
+    """The table of a run with ``maintained+readjust``: per day the localized share of maintained
+    (its own Sim3, day 0's / re-fitted to its whole model), maintained+readjust and remapped, the
+    map cameras' and the queries' median rotation errors, and each variant's goals."""
+    rows = doc["days"]
+    by = {(r["strategy"], r["day"]): r for r in rows}
+    days = sorted({r["day"] for r in rows if ("maintained+readjust", r["day"]) in by})
+
+    def f(v: float | None, spec: str, unit: str = "") -> str:
+        return "—" if v is None else format(v, spec) + unit
+
+    out = [f"Localized share (t < 5 cm and R < 1°) per day, 12 queries a day; `maintained+readjust` re-adjusts "
+           f"after every {doc.get('readjust_every')}. day's extension; the map's camera rotation error is the median "
+           "over every image of its model against a Sim3 fitted to all of them; the queries' is their median:", "",
+           "| day | maintained (day-0 Sim3 / re-fitted) | maintained+readjust | remapped | map cameras' R err: "
+           "maintained / +readjust / remapped | queries' R err: maintained re-fitted / +readjust / remapped |",
+           "|---|---|---|---|---|---|"]
+    for d in days:
+        m, a, r = by.get(("maintained", d)) or {}, by[("maintained+readjust", d)], by.get(("remapped", d)) or {}
+        out.append(f"| {d} | {f(m.get('localized_share'), '.2f')} / {f(m.get('localized_share_refit'), '.2f')} | "
+                   f"{f(a.get('localized_share'), '.2f')} | {f(r.get('localized_share'), '.2f')} | "
+                   f"{f(m.get('map_rotation_error_all_deg'), '.2f', '°')} / {f(a.get('map_rotation_error_all_deg'), '.2f', '°')}"
+                   f" / {f(r.get('map_rotation_error_all_deg'), '.2f', '°')} | {f(m.get('r_err_median_refit'), '.2f', '°')} / "
+                   f"{f(a.get('r_err_median_refit'), '.2f', '°')} / {f(r.get('r_err_median_refit'), '.2f', '°')} |")
+    out += ["", "| against remapped, days ≥ 7 | inlier ratio, worst day | localized share, worst day (days below 95 %) "
+            "| cumulative mapping CPU | points on the last day / day 0 |", "|---|---|---|---|---|"]
+    for name, g in (("maintained", doc.get("goals") or {}),
+                    ("maintained+readjust", (doc.get("goals_optional") or {}).get("maintained+readjust") or {})):
+        out.append(f"| {name} | {f(g.get('inlier_ratio_ratio_min'), '.1%')} | {f(g.get('localized_share_ratio_min'), '.1%')}"
+                   f" ({g.get('localized_share_days_below_95pct') or 'none'}) | {f(g.get('cost_ratio'), '.1%')} | "
+                   f"{f(g.get('points_ratio_last_day'), '.2f', '×')} |")
     return "\n".join(out) + "\n"
 
 

@@ -941,6 +941,18 @@ def maintenance_summary(ctx: Ctx, args: list[str]) -> str:
     return _table(head, rows) + "\n" + "".join(measured(ctx, run, [p]) + "\n" for run, p in zip(runs, paths))
 
 
+@block("maintenance-readjust", "DIR under results/: scripts/bench_maintenance.py --strategies maintained remapped "
+                              "maintained+readjust --json DIR/maintenance.json")
+def maintenance_readjust(ctx: Ctx, args: list[str]) -> str:
+    d = _run_dir(args, "results/maintenance_readjust")
+    path = d / "maintenance.json"
+    if not path.exists():
+        return missing(ctx, path, "python scripts/bench_maintenance.py STORE --out DIR --strategies maintained remapped "
+                                  f"maintained+readjust --json {path.relative_to(ROOT)}")
+    doc = _load(path)
+    return _script("bench_maintenance").readjust_markdown(doc) + "\n" + measured(ctx, doc.get("run"), [path])
+
+
 @block("maintenance-fox", "FILE (default results/maintenance/fox.json): scripts/check_extend_fox.py --out")
 def maintenance_fox(ctx: Ctx, args: list[str]) -> str:
     doc, path, note = _bench(ctx, args, "results/maintenance/fox.json", "python scripts/check_extend_fox.py --out {out}")
