@@ -2,8 +2,8 @@
 
 The session's map images are registered into the map's existing model, new points are triangulated
 from what the map does not hold yet, and what the session saw of the old points goes into their
-filters. The old model is never re-optimized: old images, old points (ids, positions, tracks,
-priors, descriptors) stay as they are and only gain observations, so every id, log and result that
+filters. The old model is never re-optimized (unless ``readjust`` asks for it, step 7): old
+images, old points (ids, positions, tracks, priors, descriptors) stay as they are and only gain observations, so every id, log and result that
 refers to the map keeps its meaning.
 
 Per session image (in time order), with the map's SIFT options (features cached in NEWMAP.work):
@@ -36,7 +36,8 @@ Per session image (in time order), with the map's SIFT options (features cached 
 5. **Evidence.** The old points observed in step 2 are detections; old points the image should
    have seen (``mapping.visibility``: in view, a comparable map view, not occluded) but did not
    observe are misses. ``evidence="calibrated"`` (default): each look has the likelihoods of the
-   map's detection model (:class:`WalkDetector`: P_M by viewing angle and scale, P_F), and the
+   map's detection model (``persistence.detection_model.DetectionModel``, the query side's:
+   P_M by viewing angle and scale, P_F; :func:`walk_rates`), and the
    session's looks at a point fold into one observation at its last look with the model's
    session correlation (``persistence.filter.fold_session_looks``). ``"fixed"``: every look
    independent at ``p_miss`` / ``p_miss_unseen`` / ``p_false``, the multi-session rule of
@@ -46,6 +47,10 @@ Per session image (in time order), with the map's SIFT options (features cached 
    their filters start at their first observation with one detection per observation time, their
    descriptors are the mean of their track's, and they get ids above every id the map (and its
    archive) ever used.
+
+7. **Re-adjustment** (``readjust``, off by default): every image and every point of the new model,
+   old ones included, bundle-adjusted with each image's odometry pose as a prior
+   (:func:`readjust_model`), every point id, track and row kept, and the map's Sim3 re-fitted.
 
 NEWMAP is written atomically through ``PersistentMap.save`` (with the map's archive, if any);
 MAPDIR is only read. A rerun after a kill resumes from the cached features and writes the same
@@ -68,6 +73,7 @@ import numpy as np
 
 from presist.mapping.dataset import Dataset, ImageRecord, as_dataset, colmap_to_opencv_px, opencv_to_colmap_px
 from presist.mapping.point_priors import P_MISS_UNSEEN, PriorConfig
+from presist.persistence.detection_model import RATE_HI, RATE_LO, DetectionModel, EvidenceError
 from presist.persistence.filter import fold_session_looks
 
 if TYPE_CHECKING:
@@ -154,6 +160,13 @@ class ExtendConfig(PriorConfig):
     # with p_miss / p_miss_unseen / p_false (P_F 0.05: about a quarter of the measured rate).
     evidence: str = "calibrated"
     ba_iterations: int = 10
+    # Step 7 (off by default): after the session, bundle-adjust the WHOLE model -- every image and
+    # every point, old ones included -- with each image's odometry pose as a prior (rotation
+    # included; mapping.odometry_ba, GTSAM), every point id kept, and re-fit the map's Sim3. The
+    # old model is otherwise never re-optimized, so a day-0 map whose geometry is off stays off.
+    # It needs DATASET/odometry.jsonl for every image of the map, all in one frame.
+    readjust: bool = False
+    readjust_iterations: int = 20
     seed: int = 0
     visibility: dict[str, Any] = field(default_factory=dict)  # mapping.visibility.VisibilityConfig overrides
 
@@ -176,6 +189,8 @@ class ExtendConfig(PriorConfig):
             raise ExtendError(f"every: a whole number >= 1 (every N-th image), got {self.every}")
         if self.min_inliers < 4:
             raise ExtendError(f"min_inliers: need at least 4 (a pose), got {self.min_inliers}")
+        if int(self.readjust_iterations) != self.readjust_iterations or self.readjust_iterations < 1:
+            raise ExtendError(f"readjust_iterations: a whole number >= 1, got {self.readjust_iterations}")
 
 
 @dataclass
@@ -196,62 +211,21 @@ class SessionImage:
     old_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # their map rows
 
 
-@dataclass
-class WalkDetector:
-    """The likelihoods of a session image's look at an old point (the guided search of step 2: a
-    keypoint with a close descriptor near the projection), from a detection model of
-    ``presist calibrate`` (``reloc.evidence.DetectionModel``'s fields: the query side's evidence
-    uses the same search and the same calibration): P(not found | present) by viewing angle and
-    scale to the nearest map view, P(found | departed), and the correlation of one session's
-    looks at a point."""
-
-    angle_edges: np.ndarray
-    scale_edges: np.ndarray
-    p_miss: np.ndarray  # (angle bins, scale bins)
-    p_false: float
-    session_rho: float
-    source: str
-
-    @classmethod
-    def of_map(cls, pmap: MaintainedMap) -> WalkDetector:
-        """The map's model (map.json ``detection_model``) over the built-in calibration."""
-        from importlib import resources
-
-        shipped = resources.files("presist.persistence") / "data" / "detection_model.json"
-        try:
-            doc = json.loads(shipped.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ExtendError(f"{shipped}: the built-in detection model is unreadable ({e}); reinstall presist") from None
-        own = pmap.meta.get("detection_model")
-        source = "built-in calibration"
-        if isinstance(own, dict):
-            doc = {**doc, **own}
-            source = "map.json detection_model"
-        try:
-            pm = np.clip(np.asarray(doc["p_miss"], dtype=np.float64), RATE_LO, RATE_HI)
-            a, sc = np.asarray(doc["angle_edges"], np.float64), np.asarray(doc["scale_edges"], np.float64)
-            if pm.ndim == 0:
-                pm, a, sc = pm.reshape(1, 1), np.array([0.0, np.inf]), np.array([1.0, np.inf])
-            if pm.shape != (len(a) - 1, len(sc) - 1):
-                raise ValueError(f"p_miss is {pm.shape}, the edges give {(len(a) - 1, len(sc) - 1)}")
-            rho = doc.get("session_rho")
-            return cls(a, sc, pm, float(np.clip(float(doc["p_false"]), RATE_LO, RATE_HI)),
-                       0.0 if rho is None else float(np.clip(float(rho), 0.0, 1.0)), source)
-        except (KeyError, TypeError, ValueError) as e:
-            where = Path(pmap.root or ".") / "map.json" if isinstance(own, dict) else shipped
-            raise ExtendError(f"{where}: detection model: {e} (write it with presist calibrate)") from None
-
-    def p_miss_at(self, angle_deg: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        a = np.nan_to_num(np.asarray(angle_deg, dtype=np.float64), nan=1e9, posinf=1e9)
-        s = np.asarray(scale, dtype=np.float64)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.nan_to_num(np.maximum(s, 1.0 / s), nan=1e9, posinf=1e9)  # farther or nearer alike
-        ai = np.clip(np.searchsorted(self.angle_edges, a, side="right") - 1, 0, len(self.angle_edges) - 2)
-        si = np.clip(np.searchsorted(self.scale_edges, s, side="right") - 1, 0, len(self.scale_edges) - 2)
-        return self.p_miss[ai, si]
-
-
-RATE_LO, RATE_HI = 1e-3, 0.999  # as the evidence log clips every rate
+def walk_rates(pmap: MaintainedMap) -> tuple[DetectionModel, float, float, str]:
+    """(the map's detection model, P_F, the session correlation, where the model came from) for a
+    walk's looks at old points (the guided search of step 2: a keypoint with a close descriptor near
+    the projection, the query side's search after the pose, so the same calibration): the map's
+    ``map.json`` ``detection_model`` over the built-in calibration (``DetectionModel.of_map``);
+    P_M comes from ``DetectionModel.p_miss_at`` by viewing angle and scale to the nearest map view.
+    The rates are clipped as the evidence log clips them; a model without a measured correlation
+    folds a session's looks as one observation (rho 1), as the log's session fold does."""
+    try:
+        model = DetectionModel.of_map(pmap)
+    except EvidenceError as e:
+        raise ExtendError(f"{e} (write it with presist calibrate)") from None
+    source = "map.json detection_model" if isinstance(pmap.meta.get("detection_model"), dict) else "built-in calibration"
+    rho = 1.0 if model.session_rho is None else float(np.clip(float(model.session_rho), 0.0, 1.0))
+    return model, float(np.clip(float(model.p_false), RATE_LO, RATE_HI)), rho, source
 
 
 # ----------------------------------------------------------------------------- checks
@@ -909,13 +883,12 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     if cfg.evidence == "calibrated":
         det_a, det_s = np.concatenate(det_geo[0] or [np.zeros(0)]), np.concatenate(det_geo[1] or [np.zeros(0)])
         mis_a, mis_s = np.concatenate(miss_geo[0] or [np.zeros(0)]), np.concatenate(miss_geo[1] or [np.zeros(0)])
-        rates = WalkDetector.of_map(pmap)
-        pm = rates.p_miss_at(np.r_[det_a, mis_a], np.r_[det_s, mis_s])
-        rows_u, t_u, pm_u, pf_u = fold_session_looks(all_rows, all_det, all_t, pm, rates.p_false, rates.session_rho)
+        model, p_false, rho, source = walk_rates(pmap)
+        pm = np.clip(model.p_miss_at(np.r_[det_a, mis_a], np.r_[det_s, mis_s]), RATE_LO, RATE_HI)
+        rows_u, t_u, pm_u, pf_u = fold_session_looks(all_rows, all_det, all_t, pm, p_false, rho)
         if rows_u.size:
             bank.update(rows_u, True, t_u, pm_u, pf_u)
-        evidence_info.update(detector=rates.source, p_false=rates.p_false, session_rho=rates.session_rho,
-                             points=int(rows_u.size))
+        evidence_info.update(detector=source, p_false=p_false, session_rho=rho, points=int(rows_u.size))
     else:
         all_pm = np.r_[np.full(d_rows.size, cfg.p_miss), np.full(m_rows.size, cfg.p_miss_unseen)]
         order = np.lexsort((~all_det, all_t))  # time order, detections before misses at one time
@@ -957,6 +930,15 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     full_bank = FilterBank.concat([bank, new_bank]) if new_bank is not None else bank
     n_reg = {h: sum(s.how == h for s in imgs) for h in ("features", "odometry", "failed")}
     align = session_alignment(imgs, pmap.sim3)
+    all_ids = np.concatenate([pmap.point_ids, new_ids])
+    all_xyz = np.concatenate([xyz, new_pts])
+    sim3_new, readjusted = pmap.sim3, None
+    if cfg.readjust:
+        t = time.perf_counter()
+        c0 = time.process_time()
+        rec, all_xyz, sim3_new, readjusted = readjust_model(rec, all_ids, ds, pmap.sim3, cfg)
+        readjusted.update(seconds=time.perf_counter() - t, cpu_s=time.process_time() - c0)
+        timings["readjust_s"] = time.perf_counter() - t
     info = {
         "session": session, "dataset": str(ds.root.resolve()), "images": len(imgs), "session_images": len(all_images),
         "registered_by_features": n_reg["features"], "registered_by_odometry": n_reg["odometry"],
@@ -965,7 +947,8 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         "misses": int(m_rows.size), "new_points": n_new,
         "new_points_with_prior": int(assoc.stats.get("points_with_prior", 0)) if n_new else 0,
         "odometry": None if odo is None else ("map images" if sim3_odo is map_from_odo else "session"),
-        "priors": prior_info, "evidence": evidence_info, "bundle_adjustment": ba, "alignment": align, "notes": notes,
+        "priors": prior_info, "evidence": evidence_info, "bundle_adjustment": ba, "alignment": align,
+        "readjust": readjusted, "notes": notes,
         "time_start": float(images[0].time), "time_end": float(images[-1].time),
         "config": asdict(cfg), "work": str(work.resolve()), "timings": timings,
     }
@@ -981,9 +964,11 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
     counts.update(points=len(pmap) + n_new, registered_images=int(rec.num_reg_images()))
     meta["counts"] = counts
     desc = np.concatenate([pmap.descriptors, new_desc]) if pmap.descriptors is not None else None
+    if readjusted is not None and readjusted.get("alignment_after"):
+        meta["alignment"] = readjusted["alignment_after"]  # the whole model's, against the re-fitted Sim3
     newmap = replace(
-        pmap, root=out, reconstruction=rec,
-        point_ids=np.concatenate([pmap.point_ids, new_ids]), xyz=np.concatenate([xyz, new_pts]),
+        pmap, root=out, reconstruction=rec, sim3=sim3_new,
+        point_ids=all_ids, xyz=all_xyz,
         q25=np.concatenate([pmap.q25, assoc.q25]), q75=np.concatenate([pmap.q75, assoc.q75]),
         k=full_bank.k, lam=full_bank.lam, t0=full_bank.t0,
         votes=np.concatenate([pmap.votes, assoc.votes]).astype(np.int32), bank=full_bank, descriptors=desc,
@@ -995,6 +980,54 @@ def extend_map(pmap: MaintainedMap, dataset: Dataset | str | os.PathLike, sessio
         f"{n_reg['failed']} not; {info['old_points_detected']} old points seen, {int(m_rows.size)} misses, "
         f"{n_new} new points -> {out}")
     return newmap
+
+
+def readjust_model(rec: pycolmap.Reconstruction, point_ids: np.ndarray, ds: Dataset, sim3: Sim3 | None,
+                   cfg: ExtendConfig) -> tuple[pycolmap.Reconstruction, np.ndarray, Sim3 | None, dict[str, Any]]:
+    """Step 7 (``cfg.readjust``): every image and every point of ``rec`` bundle-adjusted with each
+    image's odometry pose as a prior (``mapping.odometry_ba.bundle_adjust_with_odometry``, in the
+    odometry frame, then back in the map's by the same Sim3), no point or observation deleted, so
+    every point id, track and row stays. Returns (the adjusted model, the points' xyz in the rows of
+    ``point_ids``, the map's Sim3 re-fitted to the dataset's poses as ``presist map`` fits it (a
+    measurement frame: ground truth in a synthetic store, never an input of the adjustment), what
+    was done). A map without odometry for all its images is left as it is, with the reason."""
+    import pycolmap
+
+    from presist.mapping.sim3 import align_to_ground_truth
+    from presist.mapping.odometry import OdometryError, read_odometry
+    from presist.mapping.odometry_ba import OdometryBAError, bundle_adjust_with_odometry, to_odometry_frame
+
+    info: dict[str, Any] = {"done": False}
+    xyz_of = lambda r: np.stack([np.asarray(r.points3D[int(p)].xyz, dtype=np.float64) for p in point_ids.tolist()]) \
+        if len(point_ids) else np.zeros((0, 3))  # noqa: E731
+    try:
+        odo = read_odometry(ds.root)
+    except OdometryError as e:
+        raise ExtendError(f"readjust: {e}") from None
+    regs = [im.name for im in rec.images.values() if im.has_pose]
+    missing = [n for n in regs if odo is None or n not in odo]
+    if missing:
+        info["reason"] = (f"{len(missing)} of the map's {len(regs)} images have no odometry pose (first {missing[0]}): "
+                          "the model is not re-adjusted")
+        return rec, xyz_of(rec), sim3, info
+    before = align_to_ground_truth(rec, ds)[1] if sim3 is not None else None
+    adj = pycolmap.Reconstruction(rec)
+    try:
+        odo_from_map = to_odometry_frame(adj, odo)
+        stats = bundle_adjust_with_odometry(adj, odo, int(cfg.readjust_iterations))
+    except (OdometryBAError, RuntimeError) as e:  # GTSAM raises RuntimeError on an indeterminate system
+        info["reason"] = f"the adjustment failed ({e}): the model is not re-adjusted"
+        return rec, xyz_of(rec), sim3, info
+    inv = odo_from_map.inverse()
+    adj.transform(pycolmap.Sim3d(inv.scale, pycolmap.Rotation3d(inv.R), inv.t))  # back in the map's frame
+    new_sim3, after = (align_to_ground_truth(adj, ds) if sim3 is not None else (None, None))
+    xyz_new = xyz_of(adj)
+    moved = np.linalg.norm(xyz_new - xyz_of(rec), axis=1) if len(point_ids) else np.zeros(0)
+    info.update(done=True, images=len(regs), **{k: stats[k] for k in ("points", "observations", "iterations",
+                                                                       "error_before", "error_after")},
+                point_shift_median=float(np.median(moved)) if moved.size else 0.0,
+                alignment_before=before, alignment_after=after)
+    return adj, xyz_new, (new_sim3 if new_sim3 is not None else sim3), info
 
 
 def _opencv_intrinsics(cam: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
