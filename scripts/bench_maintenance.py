@@ -16,11 +16,16 @@ sessions through each day). Per day d, the day's queries are localized against
 * ``remapped``: a fresh map of the day's walk alone (``presist map --session day{d}_map``), the
   reference a team would otherwise pay for; pruning and evidence (within the day) as above;
 * ``existence``: the day-0 map pruned by ground truth (the points whose object has left): the upper
-  bound of pruning a static map, labelled as ground truth.
+  bound of pruning a static map, labelled as ground truth;
+* ``maintained+readjust`` (only when ``--strategies`` names it): ``maintained`` with extend's
+  ``readjust`` after every ``--readjust-every``-th day's extension (the whole model bundle-adjusted
+  with each image's odometry pose as a prior, every point id kept, the Sim3 re-fitted); its goals
+  are in ``goals_optional``.
 
 ``DIR/maintenance.json``: ``{"days": [{"day", "strategy", "inlier_ratio", "iterations_mean",
-"localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s", ...}], "goals",
-"run"}`` and ``DIR/maintenance.png`` (each figure against days). ``map_cost_s`` is the CPU seconds
+"localized_share" (t < 5 cm and R < 1 deg), "t_median", "n_points", "map_cost_s",
+"localized_share_refit" / "r_err_median_refit" (the same queries with the map's Sim3 re-fitted to
+every image of its model, ``refit_figures``), ...}], "goals", "run"}`` and ``DIR/maintenance.png`` (each figure against days). ``map_cost_s`` is the CPU seconds
 (all threads of this process; the machine is shared, so wall time would count others' load) of
 making that day's map: a fresh SfM for remapped, bake + extend (+ compact) for maintained, day 0's
 SfM for both on day 0; ``prior_cost_s`` the CPU seconds of that day's walk's priors (the same for
@@ -51,6 +56,9 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import provenance  # noqa: E402
 
 STRATEGIES = ("static", "static+prune", "maintained", "remapped", "existence")
+# Not run by default (--strategies names it): maintained with the whole model re-adjusted every
+# --readjust-every days (presist extend's readjust: every image and point, odometry pose priors).
+OPTIONAL = ("maintained+readjust",)
 THRESHOLD = 0.25
 LOCALIZED_T_M, LOCALIZED_R_DEG = 0.05, 1.0
 
@@ -107,6 +115,31 @@ def day_rows(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "t_median": float(np.median(t)) if t and np.isfinite(np.median(t)) else None}
 
 
+def refit_figures(ds: Dataset, results: Path, mapdir: Path) -> dict[str, Any]:
+    """The day's localized share and median query rotation error with the map's Sim3 re-fitted to
+    every image of its model (``mapping.sim3.align_to_ground_truth``, the rule ``presist map`` fits
+    a map's Sim3 by), from the results' ``cam_from_map``. A maintained map carries day 0's Sim3,
+    fitted to day 0's 20 images; this separates a better measurement frame from better geometry.
+    Ground truth only measures here, as it does for the Sim3 itself."""
+    from presist.mapping import PersistentMap
+    from presist.mapping.sim3 import align_to_ground_truth
+    from presist.reloc.evaluate import query_errors
+
+    sim3, al = align_to_ground_truth(PersistentMap.load(mapdir).reconstruction, ds)
+    ok, rerr = [], []
+    for line in results.read_text().splitlines():
+        r = json.loads(line)
+        P = r.get("cam_from_map")
+        t, R = (None, None) if not r.get("success") or P is None else query_errors(
+            np.asarray(P, dtype=np.float64), ds.image(r["image"]).cam_from_world, sim3)
+        ok.append(t is not None and R is not None and t < LOCALIZED_T_M and R < LOCALIZED_R_DEG)
+        if R is not None:
+            rerr.append(R)
+    return {"localized_share_refit": float(np.mean(ok)) if ok else None,
+            "r_err_median_refit": float(np.median(rerr)) if rerr else None,
+            "map_rotation_error_all_deg": al.get("rotation_error_median_deg"), "map_images": al.get("num_images")}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path, help="a presist synth --preset long store")
@@ -118,7 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--extend-every", type=int, default=2,
                     help="maintained: extend with every N-th image of the day's walk (keyframes; 2)")
     ap.add_argument("--below", type=float, default=0.05, help="maintained: compact below this survival (0.05)")
-    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
+    ap.add_argument("--strategies", nargs="+", choices=STRATEGIES + OPTIONAL, default=list(STRATEGIES),
+                    help=f"default: {' '.join(STRATEGIES)}; also {' '.join(OPTIONAL)}")
+    ap.add_argument("--readjust-every", type=int, default=1, metavar="N",
+                    help="maintained+readjust: re-adjust the whole model (bundle adjustment of every image and point "
+                         "with odometry pose priors, extend's readjust) after every N-th day's extension (1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, metavar="FILE", help="also write maintenance.json here")
     a = ap.parse_args(argv)
@@ -197,7 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         c0 = fresh_map(0, day0)
         n0 = len(PersistentMap.load(day0).point_ids)
         for strategy in a.strategies:
-            if state.unit(strategy, d) is not None:
+            done = state.unit(strategy, d)
+            if done is not None and strategy in OPTIONAL and done.get("readjust_every") != a.readjust_every:
+                raise SystemExit(f"{out}: {strategy} day {d} was run with --readjust-every "
+                                 f"{done.get('readjust_every')}; use another --out for {a.readjust_every}")
+            if done is not None:
                 continue
             cost = {"map_cost_s": 0.0, "map_wall_s": 0.0, "prior_cost_s": 0.0}
             if strategy == "static":
@@ -226,13 +267,14 @@ def main(argv: list[str] | None = None) -> int:
                         "prior_cost_s": prior_cpu_per_image * walk_images(d)}
                 row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
                 n_pts = len(PersistentMap.load(mapdir).point_ids)
-            else:  # maintained
+            else:  # maintained, maintained+readjust
+                readjust = strategy == "maintained+readjust" and d > 0 and d % max(1, a.readjust_every) == 0
                 mapdir = day0 if d == 0 else out / strategy / f"map_day{d}"
                 if d == 0:
                     cost = {"map_cost_s": c0["cpu_s"], "map_wall_s": c0["wall_s"],
                             "prior_cost_s": prior_cpu_per_image * walk_images(0)}
                 else:
-                    name = f"maintained_day{d}"
+                    name = f"maintained_day{d}" if strategy == "maintained" else f"{strategy}{a.readjust_every}_day{d}"
                     if state.cost(name) is None or not (mapdir / "map.json").exists():
                         prev = day0 if d == 1 else out / strategy / f"map_day{d - 1}"
                         prev_log = out / strategy / "evidence" / f"day{d - 1}.jsonl"
@@ -246,16 +288,20 @@ def main(argv: list[str] | None = None) -> int:
                                     "records": len(read_log(prev_log).records)}]
                             compact = a.compact_every > 0 and d % a.compact_every == 0
                             target = mapdir.parent / f"{mapdir.name}.extended" if compact else mapdir
-                            new = pmap.extend(ds, walks[d], target, priors=priors, config={"seed": a.seed, "every": a.extend_every},
+                            new = pmap.extend(ds, walks[d], target, priors=priors,
+                                              config={"seed": a.seed, "every": a.extend_every, "readjust": readjust},
                                               work=mapdir.parent / f"{mapdir.name}.work", log=lambda s: None)
                             if compact:
                                 new.compact(mapdir, below=a.below, log=lambda s: None)
-                        state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall, "compacted": compact})
+                        state.set_cost(name, {"cpu_s": c.cpu, "wall_s": c.wall, "compacted": compact,
+                                              "readjusted": readjust})
                     c = state.cost(name)
                     cost = {"map_cost_s": c["cpu_s"], "map_wall_s": c["wall_s"],
                             "prior_cost_s": prior_cpu_per_image * walk_images(d)}
                 row = localize(strategy, d, mapdir, True, out / strategy / "evidence" / f"day{d}.jsonl")
                 n_pts = len(PersistentMap.load(mapdir).point_ids)
+            if strategy in OPTIONAL:
+                row["readjust_every"] = a.readjust_every
             row = {"day": d, "strategy": strategy, **row, "n_points": n_pts, **cost,
                    "map_rotation_error_deg": map_rotation_error(day0 if strategy in ("static", "static+prune", "existence")
                                                                 else mapdir)}
@@ -264,6 +310,13 @@ def main(argv: list[str] | None = None) -> int:
                             f"loc {row['localized_share'] or 0:.2f} pts {n_pts}")
         print(" | ".join(log_line), flush=True)
 
+    for d in range(days):  # the Sim3 re-fitted to the whole model (a post-pass: cheap, and added to older units)
+        for s_ in a.strategies:
+            u = state.unit(s_, d)
+            if u is None or "localized_share_refit" in u or s_ == "existence":
+                continue
+            mapdir = day0 if d == 0 or s_ in ("static", "static+prune") else out / s_ / f"map_day{d}"
+            state.set_unit(s_, d, {**u, **refit_figures(ds, out / s_ / "results" / f"day{d}.jsonl", mapdir)})
     rows = [state.unit(s, d) for d in range(days) for s in a.strategies if state.unit(s, d) is not None]
     for s in a.strategies:  # cumulative cost per strategy
         acc = 0.0
@@ -275,6 +328,10 @@ def main(argv: list[str] | None = None) -> int:
            "extend_every": a.extend_every,
            "localized": {"t_m": LOCALIZED_T_M, "r_deg": LOCALIZED_R_DEG},
            "costs": state.doc["costs"], "events": store_events(ds), "days": rows, "goals": goals(rows)}
+    opt = [s for s in OPTIONAL if s in a.strategies]
+    if opt:
+        doc["readjust_every"] = a.readjust_every
+        doc["goals_optional"] = {s: goals(rows, s) for s in opt}
     provenance.write_json(out / "maintenance.json", doc)
     if a.json is not None:
         provenance.write_json(a.json, doc)
@@ -289,17 +346,20 @@ def map_rotation_error(mapdir: Path) -> float | None:
     against the dataset's poses after its Sim3: the floor under the localized share (R < 1 deg)."""
     meta = json.loads((mapdir / "map.json").read_text())
     al = meta.get("alignment") or {}
-    ext = [x.get("alignment") or {} for x in meta.get("extensions", [])]
-    vals = [al.get("rotation_error_median_deg")] + [x.get("rotation_error_median_deg") for x in ext[-1:]]
+    last = meta.get("extensions", [])[-1:]
+    # A re-adjusted model (extend's readjust): its cameras against the re-fitted Sim3.
+    ext = [((x.get("readjust") or {}).get("alignment_after") or x.get("alignment") or {}) for x in last]
+    vals = [al.get("rotation_error_median_deg")] + [x.get("rotation_error_median_deg") for x in ext]
     vals = [v for v in vals if v is not None]
     return float(vals[-1]) if vals else None
 
 
-def goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's goals, checked on the rows: maintained within 95 % of remapped on inlier ratio and
-    localized share every day after the first week, at <= 25 % of its cumulative mapping cost, with
-    at most 2x the day-0 map's points on the last day."""
-    by = {(r["strategy"], r["day"]): r for r in rows}
+def goals(rows: list[dict[str, Any]], strategy: str = "maintained") -> dict[str, Any]:
+    """The issue's goals, checked on the rows: maintained (or ``strategy``) within 95 % of remapped on
+    inlier ratio and localized share every day after the first week, at <= 25 % of its cumulative
+    mapping cost, with at most 2x the day-0 map's points on the last day."""
+    by = {(r["strategy"] if r["strategy"] != strategy else "maintained", r["day"]): r
+          for r in rows if r["strategy"] != "maintained" or strategy == "maintained"}
     days = sorted({r["day"] for r in rows})
     late = [d for d in days if d >= 7 and ("maintained", d) in by and ("remapped", d) in by]
     out: dict[str, Any] = {"days_checked": late}
@@ -406,6 +466,40 @@ def markdown(doc: dict[str, Any]) -> str:
         out += ["", f"The store's month (ground truth): category resets on days {ev['category_resets_days'] or 'none'}, "
                 f"signs moved on days {ev['fixture_moves_days'] or 'none'}, {ev['displays']} displays, "
                 f"{ev['shelf_restocks']} shelf restocks."]
+    return "\n".join(out) + "\n"
+
+
+def readjust_markdown(doc: dict[str, Any]) -> str:
+    """The table of a run with ``maintained+readjust``: per day the localized share of maintained
+    (its own Sim3, day 0's / re-fitted to its whole model), maintained+readjust and remapped, the
+    map cameras' and the queries' median rotation errors, and each variant's goals."""
+    rows = doc["days"]
+    by = {(r["strategy"], r["day"]): r for r in rows}
+    days = sorted({r["day"] for r in rows if ("maintained+readjust", r["day"]) in by})
+
+    def f(v: float | None, spec: str, unit: str = "") -> str:
+        return "—" if v is None else format(v, spec) + unit
+
+    out = [f"Localized share (t < 5 cm and R < 1°) per day, 12 queries a day; `maintained+readjust` re-adjusts "
+           f"after every {doc.get('readjust_every')}. day's extension; the map's camera rotation error is the median "
+           "over every image of its model against a Sim3 fitted to all of them; the queries' is their median:", "",
+           "| day | maintained (day-0 Sim3 / re-fitted) | maintained+readjust | remapped | map cameras' R err: "
+           "maintained / +readjust / remapped | queries' R err: maintained re-fitted / +readjust / remapped |",
+           "|---|---|---|---|---|---|"]
+    for d in days:
+        m, a, r = by.get(("maintained", d)) or {}, by[("maintained+readjust", d)], by.get(("remapped", d)) or {}
+        out.append(f"| {d} | {f(m.get('localized_share'), '.2f')} / {f(m.get('localized_share_refit'), '.2f')} | "
+                   f"{f(a.get('localized_share'), '.2f')} | {f(r.get('localized_share'), '.2f')} | "
+                   f"{f(m.get('map_rotation_error_all_deg'), '.2f', '°')} / {f(a.get('map_rotation_error_all_deg'), '.2f', '°')}"
+                   f" / {f(r.get('map_rotation_error_all_deg'), '.2f', '°')} | {f(m.get('r_err_median_refit'), '.2f', '°')} / "
+                   f"{f(a.get('r_err_median_refit'), '.2f', '°')} / {f(r.get('r_err_median_refit'), '.2f', '°')} |")
+    out += ["", "| against remapped, days ≥ 7 | inlier ratio, worst day | localized share, worst day (days below 95 %) "
+            "| cumulative mapping CPU | points on the last day / day 0 |", "|---|---|---|---|---|"]
+    for name, g in (("maintained", doc.get("goals") or {}),
+                    ("maintained+readjust", (doc.get("goals_optional") or {}).get("maintained+readjust") or {})):
+        out.append(f"| {name} | {f(g.get('inlier_ratio_ratio_min'), '.1%')} | {f(g.get('localized_share_ratio_min'), '.1%')}"
+                   f" ({g.get('localized_share_days_below_95pct') or 'none'}) | {f(g.get('cost_ratio'), '.1%')} | "
+                   f"{f(g.get('points_ratio_last_day'), '.2f', '×')} |")
     return "\n".join(out) + "\n"
 
 
