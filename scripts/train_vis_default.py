@@ -15,8 +15,8 @@ measured against it in docs/vis.md):
 
 Both labels are the generator's truth: the model is not zero-shot, and its card says so.
 ``--from-scratch`` trains ``--label`` from random weights with ``OFFLINE_TRAIN`` and the
-validation store instead (> 10 h on this project's shared machine; the comparison for a quiet
-one). ``--label`` / ``--train-seed`` train the comparisons of docs/vis.md (the ``oracle-context``
+validation store instead (the comparison of docs/vis.md not run yet: as long as stage 1, 27 min
+of wall on one thread at a load of 1-3, more than ten hours under a load of 8-9). ``--label`` / ``--train-seed`` train the comparisons of docs/vis.md (the ``oracle-context``
 control, a second seed). Resumable (stores, priors and each training). Prints the wall and the
 CPU time (on a machine shared with other jobs, the CPU time is the cost).
 

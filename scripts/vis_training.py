@@ -50,8 +50,8 @@ def markdown(doc: dict[str, Any]) -> str:
 
     def spread(vals: list[Any], fmt: str = ".3f") -> str:
         v = [x for x in vals if x is not None]
-        if not v:
-            return "—"
+        if len(v) < 2:  # one seed has it (the 0.1.0 checkpoint predates the balanced median): no spread
+            return "—" if not v else f"{v[0]:{fmt}} (one seed)"
         return f"{np.mean(v):{fmt}} ± {(max(v) - min(v)) / 2:{fmt}}"
 
     def split_text(t: dict[str, Any]) -> str:

@@ -60,5 +60,9 @@ def test_training_table_spreads_over_training_seeds_only():
     spread = md.split("Mean ± half the range over the training seeds:")[1].strip().splitlines()[2:]
     assert spread == ["| s0, s1 | oracle (fine-tune) | 0, 1 | 1.500 ± 0.000 / — / — | 12.0 ± 2.0 | "
                       "1.100 ± 0.100 / 0.500 ± 0.000 / — |"]
+    # A number only one seed's checkpoint has (the 0.1.0 file predates the balanced median) has no spread.
+    doc["models"]["s1"]["training"]["kept"]["val_median_abs_log_q25_balanced"] = 0.7
+    spread = mod.markdown(doc).split("Mean ± half the range over the training seeds:")[1]
+    assert "/ 0.700 (one seed) |" in spread and "0.700 ± 0.000" not in spread
     del doc["models"]["s1"]  # one seed per training: no spread row
     assert "Mean ± half the range" not in mod.markdown(doc)

@@ -68,9 +68,10 @@ OFFLINE_TRAIN: dict[str, Any] = {
 # checkpoint is its result, bit for bit reproducible with this code). Stage 2 fine-tunes it with
 # OFFLINE_FINETUNE on OFFLINE_LABEL labels of the same stores, validated on the VAL_SEEDS store.
 # Why two stages: a from-scratch 300-epoch training on the remaining-life labels took > 10 h of
-# this project's shared 2-core machine (measured: 2.5 s per step under load, 0.115 s alone), the
-# fine-tune 30 epochs. scripts/train_vis_default.py --from-scratch trains stage 2's labels from
-# random weights with OFFLINE_TRAIN (the comparison to run on a quiet machine).
+# this project's shared 2-core machine under a load of 8-9 (2.5 s per step; 0.115 s alone: stage
+# 1's 300 epochs at a second training seed took 27 min of wall at a load of 1-3), the fine-tune 30
+# epochs. scripts/train_vis_default.py --from-scratch trains stage 2's labels from random weights
+# with OFFLINE_TRAIN (that comparison, not run yet).
 PRETRAIN_LABEL = "oracle-context"
 OFFLINE_FINETUNE: dict[str, Any] = {
     **OFFLINE_TRAIN,
