@@ -96,7 +96,10 @@ def bundle_adjust_with_odometry(
                                   f"(rotation_sigma_deg {o.rotation_sigma_deg}, position_sigma_m {o.position_sigma_m})")
         graph.add(gtsam.PriorFactorPose3(X(im.image_id), _pose3(np.asarray(o.cam_from_world, dtype=np.float64)),
                                          gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        pts = [(p.xy, p.point3D_id) for p in im.points2D if p.has_point3D()]
+        # The observed keypoints only, in keypoint order (the same list as filtering every points2D
+        # by has_point3D, in half the time: a day-28 long-store model has 8x more keypoints than
+        # observations)
+        pts = [(p.xy, p.point3D_id) for p in im.get_observation_points2D()]
         if not pts:
             continue
         K, f = cal[im.camera_id]
@@ -129,7 +132,7 @@ def drop_bad_observations(rec: pycolmap.Reconstruction, max_error_px: float) -> 
     for im in rec.images.values():
         if not im.has_pose:
             continue
-        idx = [i for i, p in enumerate(im.points2D) if p.has_point3D()]
+        idx = im.get_observation_point2D_idxs()  # in keypoint order, as a scan of points2D gives them
         if not idx:
             continue
         P = np.asarray(im.cam_from_world().matrix())
