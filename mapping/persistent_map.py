@@ -119,6 +119,15 @@ class PersistentMap:
             return None
         return arch.descriptors
 
+    def archived_unit_descriptors(self) -> np.ndarray | None:
+        """Unit-L2 float32 rows of a compacted map's retired points (its archive): the whole-map
+        ratio test's references (``reloc.matching.MapMatcher``), the rows after the map's in
+        :meth:`search_unit_descriptors`; None for a map never compacted."""
+        from presist.mapping.features import descriptors_to_float
+
+        ref = self._archived_descriptors()
+        return None if ref is None else descriptors_to_float(ref)
+
     def search_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """(point ids, stored descriptors) of the rows the whole-map search holds: the map's, then a
         compacted map's archived points' (the ratio test's references, ``reloc.matching.MapMatcher``),
@@ -135,13 +144,11 @@ class PersistentMap:
     def search_unit_descriptors(self) -> np.ndarray:
         """Unit-L2 float32 rows of :meth:`search_rows` (the map's :meth:`unit_descriptors`, then the
         archived ones): what the matcher's graph indexes, row for row."""
-        from presist.mapping.features import descriptors_to_float
-
         unit = self.unit_descriptors()
         if unit is None:
             raise MapError(f"{self.root}: the map has no descriptors, so it has no descriptor index")
-        ref = self._archived_descriptors()
-        return unit if ref is None else np.concatenate([unit, descriptors_to_float(ref)])
+        ref = self.archived_unit_descriptors()
+        return unit if ref is None else np.concatenate([unit, ref])
 
     def _index_key(self) -> tuple[Any, ...]:
         # What the held graph was made for: the arrays themselves (identity; the fingerprint catches

@@ -283,15 +283,6 @@ def map_sift_conf(pmap: PersistentMap) -> dict[str, Any] | None:
     return dict(conf) if isinstance(conf, dict) else None
 
 
-def retired_descriptors(pmap: PersistentMap) -> np.ndarray | None:
-    """Unit-L2 descriptors of a compacted map's retired points (its archive), the ratio test's
-    references (``reloc.matching.MapMatcher``); None for a map never compacted."""
-    arch = getattr(pmap, "archive", None)
-    if arch is None or arch.descriptors is None or len(arch.descriptors) == 0:
-        return None
-    return descriptors_to_float(arch.descriptors)
-
-
 def map_st_time(pmap: PersistentMap) -> float | None:
     v = pmap.meta.get("timings", {}).get("S_T_s")
     return float(v) if isinstance(v, (int, float)) else None
@@ -415,7 +406,7 @@ class Localizer:
                 def graph() -> Any:
                     return self._descriptor_index().index
             self._map_matcher = MapMatcher(self.desc, self.conf.match, visibility=lambda: map_visibility(self.pmap),
-                                           hnsw_index=graph, references=retired_descriptors(self.pmap))
+                                           hnsw_index=graph, references=self.pmap.archived_unit_descriptors())
         return self._map_matcher
 
     def prepare_quality(self, ds: Dataset) -> None:

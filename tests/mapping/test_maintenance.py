@@ -371,7 +371,7 @@ def test_compacted_maps_save_the_graph_their_queries_search(long_store: tuple[Pa
     nothing, with the matches and pose of a graph the matcher builds itself; a missing file is
     rebuilt once, with a message, and saved."""
     from presist.mapping import descriptor_index as di
-    from presist.reloc.localize import Localizer, retired_descriptors, select_queries
+    from presist.reloc.localize import Localizer, select_queries
     from presist.reloc.matching import MapMatcher
 
     ds_root, priors, _ = long_store
@@ -401,7 +401,7 @@ def test_compacted_maps_save_the_graph_their_queries_search(long_store: tuple[Pa
         assert pm.descriptor_index().source == "file" and res.match_info["n_references"] == len(pm.archive)
         assert "descriptor index" not in capsys.readouterr().err
         # The same matches as the graph the matcher builds over map + archive rows when given none.
-        fresh = MapMatcher(loc.desc, loc.conf.match, references=retired_descriptors(pm))
+        fresh = MapMatcher(loc.desc, loc.conf.match, references=pm.archived_unit_descriptors())
         a, b = loc.map_matcher.match_whole(res.descriptors), fresh.match_whole(res.descriptors)
         assert fresh.full._hnsw.built and len(a) > 50
         np.testing.assert_array_equal(a.query_idx, b.query_idx)
