@@ -32,17 +32,23 @@ def test_bench_query_on_a_small_synthetic_map(tmp_path):
     assert "retrieval / numpy" in (out / "bench_query.md").read_text()
 
 
-def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_path_factory):
-    """The demo part on the tiny map laid out as a `presist demo` folder: the cold start (fresh load,
-    saved graph opened), per-row first query and tails, and pruning against none per search."""
+def _demo_layout(tmp_path_factory, name: str) -> Path:
+    """The tiny map laid out as a `presist demo` folder (dataset/, map_oracle/)."""
     import shutil
 
     from tests.tiny_map import tiny_map
 
     ds_dir, _, map_dir = tiny_map(tmp_path_factory)
-    demo = tmp_path_factory.mktemp("bq_demo")
+    demo = tmp_path_factory.mktemp(name)
     (demo / "dataset").symlink_to(ds_dir)
     shutil.copytree(map_dir, demo / "map_oracle")
+    return demo
+
+
+def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_path_factory):
+    """The demo part on the tiny map laid out as a `presist demo` folder: the cold start (fresh load,
+    saved graph opened), per-row first query and tails, and pruning against none per search."""
+    demo = _demo_layout(tmp_path_factory, "bq_demo")
     bench = _bench()
     out = demo / "out"
     assert bench.main(["--demo-dir", str(demo), "--queries", "3", "--only", "hnsw ef=12", "--hnsw-ef", "12",
@@ -67,14 +73,7 @@ def test_bench_query_on_a_demo_layout_reports_tails_cold_start_and_pruning(tmp_p
 def test_bench_query_goals_runs_only_the_goal_rows_each_over_all_queries(tmp_path_factory):
     """--goals: the cold start, the default row and `none` with the same search, beside the exact
     full-map rows, not interleaved; the goal lines judge both the cold start and the default row."""
-    import shutil
-
-    from tests.tiny_map import tiny_map
-
-    ds_dir, _, map_dir = tiny_map(tmp_path_factory)
-    demo = tmp_path_factory.mktemp("bq_goals")
-    (demo / "dataset").symlink_to(ds_dir)
-    shutil.copytree(map_dir, demo / "map_oracle")
+    demo = _demo_layout(tmp_path_factory, "bq_goals")
     bench = _bench()
     out = demo / "out"
     assert bench.main(["--demo-dir", str(demo), "--queries", "3", "--goals", "--sizes", "--out", str(out)]) == 0
